@@ -1,0 +1,53 @@
+# ReflectVLM services. `make run` and `make test` set everything up first.
+SHELL := /bin/bash
+.DEFAULT_GOAL := help
+
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.reflectvlm-installed
+APT_PACKAGES := redis-server libegl1 libgl1-mesa-dri libegl-mesa0
+# Headless MuJoCo rendering (EGL; Mesa's software renderer where there is no GPU).
+MUJOCO_GL ?= egl
+export MUJOCO_GL
+# Extra pytest arguments, e.g. make test PYTEST_ARGS='-k actions'
+PYTEST_ARGS ?=
+# Benchmarks to run (names in bench/ without .py); all when empty.
+BENCH ?=
+
+.PHONY: help setup system-deps test run bench clean distclean
+
+help:
+	@echo "make run    set up, then batch-evaluate the expert on eval100 (results table in runs/expert-eval100)"
+	@echo "make test   set up, then run the tests"
+	@echo "make setup  Debian packages ($(APT_PACKAGES)) and $(VENV) with the project installed"
+	@echo "make bench  set up, then run the benchmarks in bench/ (BENCH='name ...' picks some)"
+	@echo "make clean  remove caches and build leftovers; make distclean also removes $(VENV)"
+
+setup: system-deps $(STAMP)
+
+system-deps:
+	@scripts/system_deps.sh $(APT_PACKAGES)
+
+# Reinstalled only when pyproject.toml changes (or the venv is new).
+$(STAMP): pyproject.toml
+	@scripts/make_venv.sh $(VENV)
+	$(PY) -m pip install --quiet -e '.[test]'
+	@touch $@
+
+test: setup
+	@scripts/ensure_redis.sh
+	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+run: setup
+	@scripts/ensure_redis.sh
+	$(VENV)/bin/reflectvlm eval --mode expert --tasks eval100 --seeds 1 --concurrency 2 --out runs/expert-eval100
+
+bench: setup
+	@scripts/run_bench.sh $(PY) $(BENCH)
+
+clean:
+	find . -path ./$(VENV) -prune -o -type d \( -name __pycache__ -o -name .pytest_cache \) -print0 | xargs -0 rm -rf
+	rm -rf build dist *.egg-info
+
+distclean: clean
+	rm -rf $(VENV)

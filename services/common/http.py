@@ -1,0 +1,453 @@
+"""HTTP helpers every service uses: app factory, probes, metrics, request ids, error
+shapes, JSON-lines logging and the uvicorn runner.
+
+Routes stay thin: they translate the wire models and call pure logic. Errors leave
+every service in one shape:
+
+* validation error -> 422 ``{"error": "invalid request", "detail": [{"field", "message", "got"}]}``
+* :class:`ClientError` -> its status, ``{"error": message[, "detail": ...]}``
+* :class:`~services.common.actions.ActionError` / :class:`~services.common.images.ImageError`
+  escaping a route -> 422 ``{"error": message, "detail": {"got", "valid"}}``
+* anything unexpected -> 500 ``{"error": "internal error", "request_id": ...}``, traceback logged,
+  the process keeps serving.
+"""
+
+from __future__ import annotations
+
+import contextvars
+import hmac
+import json
+import logging
+import re
+import sys
+import time
+import traceback
+import uuid
+from collections.abc import Awaitable, Callable, Mapping
+from typing import Any, TextIO
+
+from fastapi import FastAPI, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from .actions import ActionError
+from .images import ImageError
+from .settings import ServiceSettings
+
+logger = logging.getLogger("reflectvlm.http")
+
+REQUEST_ID_HEADER = "X-Request-Id"
+_request_id: contextvars.ContextVar[str | None] = contextvars.ContextVar("reflectvlm_request_id", default=None)
+_VALID_REQUEST_ID = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
+# Routes that never need the bearer token (probes and scraping).
+PUBLIC_PATHS = frozenset({"/healthz", "/readyz", "/metrics"})
+UNMATCHED_ROUTE = "<unmatched>"
+LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0)
+
+
+def get_request_id() -> str | None:
+    """The id of the request being served in this context (``None`` outside a request)."""
+    return _request_id.get()
+
+
+class ClientError(ValueError):
+    """Raise from a route for a client mistake: answered with ``status_code`` and
+    ``{"error": message}`` (plus ``detail`` when given)."""
+
+    def __init__(self, status_code: int, message: str, detail: Any = None) -> None:
+        if not 400 <= status_code <= 499:
+            raise ValueError(f"ClientError needs a 4xx status, got {status_code}")
+        super().__init__(message)
+        self.status_code = status_code
+        self.message = message
+        self.detail = detail
+
+
+class NotReady(Exception):
+    """Raise from a ready check to answer /readyz with 503 and this reason."""
+
+
+# --- metrics ----------------------------------------------------------------
+
+
+class HttpMetrics:
+    """The per-app Prometheus metrics. Services register their own metrics (batch
+    sizes, queue depth) on ``app.state.registry``."""
+
+    def __init__(self, registry: CollectorRegistry) -> None:
+        self.registry = registry
+        self.requests = Counter(
+            "reflectvlm_http_requests",
+            "HTTP requests served, by route template, method and status",
+            ["route", "method", "status"],
+            registry=registry,
+        )
+        self.latency = Histogram(
+            "reflectvlm_http_request_duration_seconds",
+            "HTTP request latency in seconds, by route template",
+            ["route"],
+            buckets=LATENCY_BUCKETS,
+            registry=registry,
+        )
+        self.in_flight = Gauge(
+            "reflectvlm_http_requests_in_flight", "HTTP requests being served now", registry=registry
+        )
+
+
+def _route_template(scope: Mapping[str, Any]) -> str:
+    route = scope.get("route")
+    path = getattr(route, "path", None)
+    return path if isinstance(path, str) else UNMATCHED_ROUTE
+
+
+# --- middleware -------------------------------------------------------------
+
+
+def _json_body(status: int, body: dict[str, Any], request_id: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    payload = json.dumps(body).encode()
+    start = {
+        "type": "http.response.start",
+        "status": status,
+        "headers": [
+            (b"content-type", b"application/json"),
+            (b"content-length", str(len(payload)).encode()),
+            (REQUEST_ID_HEADER.lower().encode(), request_id.encode()),
+        ],
+    }
+    return start, {"type": "http.response.body", "body": payload}
+
+
+class RequestContextMiddleware:
+    """Pure ASGI middleware: request id (header in, header out, contextvar),
+    metrics, body-size and bearer-token checks, and the last-resort 500."""
+
+    def __init__(self, app: Any, metrics: HttpMetrics, settings: ServiceSettings | None = None) -> None:
+        self.app = app
+        self.metrics = metrics
+        self.max_body_bytes = getattr(settings, "max_body_bytes", None)
+        token = getattr(settings, "auth_token", None)
+        self.auth_token = token.get_secret_value() if token is not None else None
+
+    async def __call__(
+        self, scope: dict[str, Any], receive: Callable[[], Awaitable[Any]], send: Callable[[Any], Awaitable[None]]
+    ) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
+        incoming = headers.get(REQUEST_ID_HEADER.lower(), "")
+        request_id = incoming if _VALID_REQUEST_ID.match(incoming) else uuid.uuid4().hex
+        token = _request_id.set(request_id)
+        method = scope.get("method", "")
+        started = time.perf_counter()
+        state = {"status": 500, "started": False}
+        rid_header = (REQUEST_ID_HEADER.lower().encode(), request_id.encode())
+
+        async def send_with_id(message: Any) -> None:
+            if message["type"] == "http.response.start":
+                state["status"] = message["status"]
+                state["started"] = True
+                hdrs = [h for h in message.get("headers", []) if h[0].lower() != rid_header[0]]
+                message = {**message, "headers": [*hdrs, rid_header]}
+            await send(message)
+
+        async def reply(status: int, body: dict[str, Any]) -> None:
+            start, body_msg = _json_body(status, body, request_id)
+            state["status"] = status
+            state["started"] = True
+            await send(start)
+            await send(body_msg)
+
+        self.metrics.in_flight.inc()
+        try:
+            length = headers.get("content-length")
+            if (
+                self.max_body_bytes is not None
+                and length is not None
+                and length.isdigit()
+                and int(length) > self.max_body_bytes
+            ):
+                await reply(
+                    413, {"error": f"request body too large: {length} bytes, at most {self.max_body_bytes} allowed"}
+                )
+                return
+            if self.auth_token is not None and scope.get("path") not in PUBLIC_PATHS:
+                auth = headers.get("authorization", "")
+                scheme, _, given = auth.partition(" ")
+                if scheme.lower() != "bearer" or not hmac.compare_digest(
+                    given.strip().encode(), self.auth_token.encode()
+                ):
+                    await reply(
+                        401, {"error": "missing or wrong bearer token: expected 'Authorization: Bearer <token>'"}
+                    )
+                    return
+            await self.app(scope, receive, send_with_id)
+        except Exception:
+            logger.error(
+                "unhandled error in %s %s",
+                method,
+                scope.get("path"),
+                exc_info=True,
+                extra={"route": _route_template(scope), "method": method},
+            )
+            if not state["started"]:
+                await reply(500, {"error": "internal error", "request_id": request_id})
+        finally:
+            elapsed = time.perf_counter() - started
+            route = _route_template(scope)
+            self.metrics.in_flight.dec()
+            self.metrics.requests.labels(route=route, method=method, status=str(state["status"])).inc()
+            self.metrics.latency.labels(route=route).observe(elapsed)
+            logger.info(
+                "%s %s %s %.1fms",
+                method,
+                scope.get("path"),
+                state["status"],
+                elapsed * 1000,
+                extra={
+                    "route": route,
+                    "method": method,
+                    "status": state["status"],
+                    "duration_ms": round(elapsed * 1000, 3),
+                },
+            )
+            _request_id.reset(token)
+
+
+# --- error handlers ---------------------------------------------------------
+
+
+def _brief(value: Any, limit: int = 200) -> Any:
+    """A JSON-safe, size-bounded echo of what a client sent."""
+    try:
+        value = jsonable_encoder(value)
+    except Exception:
+        value = repr(value)
+    if isinstance(value, (bool, int, float)) or value is None:
+        return value
+    if isinstance(value, str):
+        return value if len(value) <= limit else value[: limit - 3] + "..."
+    text = json.dumps(value)
+    return value if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _readable_message(err: Mapping[str, Any]) -> str:
+    kind = err.get("type", "")
+    msg = str(err.get("msg", "invalid value"))
+    if kind == "missing":
+        return "field required"
+    if kind == "extra_forbidden":
+        return "unknown field (not part of this request; check the spelling)"
+    if kind == "json_invalid":
+        ctx = err.get("ctx") or {}
+        return f"invalid JSON: {ctx.get('error', msg)}"
+    return msg.removeprefix("Value error, ")
+
+
+def validation_detail(errors: list[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """Pydantic errors as ``[{"field": "body.task.seed", "message": ..., "got": ...}]``."""
+    out = []
+    for err in errors:
+        kind = err.get("type", "")
+        item = {
+            "field": ".".join(str(p) for p in err.get("loc", ())),
+            "message": _readable_message(err),
+            "got": None if kind == "missing" else _brief(err.get("input")),
+        }
+        out.append(item)
+    return out
+
+
+async def _on_validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+    return JSONResponse(
+        status_code=422, content={"error": "invalid request", "detail": validation_detail(list(exc.errors()))}
+    )
+
+
+async def _on_client_error(request: Request, exc: ClientError) -> JSONResponse:
+    body: dict[str, Any] = {"error": exc.message}
+    if exc.detail is not None:
+        body["detail"] = jsonable_encoder(exc.detail)
+    return JSONResponse(status_code=exc.status_code, content=body)
+
+
+async def _on_action_error(request: Request, exc: ActionError) -> JSONResponse:
+    return JSONResponse(
+        status_code=422, content={"error": str(exc), "detail": {"got": _brief(exc.got), "valid": list(exc.valid)}}
+    )
+
+
+async def _on_image_error(request: Request, exc: ImageError) -> JSONResponse:
+    return JSONResponse(status_code=422, content={"error": str(exc)})
+
+
+async def _on_http_exception(request: Request, exc: StarletteHTTPException) -> Response:
+    headers = getattr(exc, "headers", None)
+    if exc.status_code in (204, 304):
+        return Response(status_code=exc.status_code, headers=headers)
+    return JSONResponse(status_code=exc.status_code, content={"error": str(exc.detail)}, headers=headers)
+
+
+# --- app factory ------------------------------------------------------------
+
+
+def create_app(
+    title: str,
+    version: str,
+    settings: ServiceSettings | None = None,
+    ready_check: Callable[[], bool] | None = None,
+    **fastapi_kwargs: Any,
+) -> FastAPI:
+    """A FastAPI app with /healthz, /readyz, /metrics, request ids, metrics and the
+    shared error shapes.
+
+    ``ready_check`` returns ``True`` when the service can serve (model loaded and
+    warmed up); returning ``False`` or raising :class:`NotReady` (its message is
+    the reason) answers /readyz with 503. ``None`` means always ready.
+    ``fastapi_kwargs`` go to ``FastAPI(...)`` (e.g. ``lifespan``).
+    """
+    app = FastAPI(title=title, version=version, **fastapi_kwargs)
+    registry = CollectorRegistry(auto_describe=True)
+    metrics = HttpMetrics(registry)
+    app.state.settings = settings
+    app.state.registry = registry
+    app.state.http_metrics = metrics
+    app.state.ready_check = ready_check
+
+    app.add_middleware(RequestContextMiddleware, metrics=metrics, settings=settings)
+    app.add_exception_handler(RequestValidationError, _on_validation_error)  # type: ignore[arg-type]
+    app.add_exception_handler(ClientError, _on_client_error)  # type: ignore[arg-type]
+    app.add_exception_handler(ActionError, _on_action_error)  # type: ignore[arg-type]
+    app.add_exception_handler(ImageError, _on_image_error)  # type: ignore[arg-type]
+    app.add_exception_handler(StarletteHTTPException, _on_http_exception)  # type: ignore[arg-type]
+
+    @app.get("/healthz", tags=["probes"], summary="liveness")
+    def healthz() -> dict[str, str]:
+        return {"status": "ok"}
+
+    @app.get("/readyz", tags=["probes"], summary="readiness (503 until ready)")
+    def readyz() -> JSONResponse:
+        check = app.state.ready_check
+        reason = None
+        try:
+            ready = True if check is None else bool(check())
+            if not ready:
+                reason = "ready check returned false"
+        except NotReady as exc:
+            ready, reason = False, str(exc) or "not ready"
+        except Exception as exc:  # a failing check means not ready, not a crash
+            logger.warning("ready check failed", exc_info=True)
+            ready, reason = False, f"ready check failed: {type(exc).__name__}: {exc}"
+        if ready:
+            return JSONResponse({"status": "ready"})
+        return JSONResponse({"status": "not ready", "reason": reason}, status_code=503)
+
+    @app.get("/metrics", tags=["probes"], summary="Prometheus metrics")
+    def metrics_endpoint() -> Response:
+        return Response(generate_latest(registry), media_type=CONTENT_TYPE_LATEST)
+
+    return app
+
+
+# --- logging ----------------------------------------------------------------
+
+_STD_RECORD_KEYS = frozenset(vars(logging.LogRecord("", 0, "", 0, "", None, None))) | {
+    "message",
+    "asctime",
+    "taskName",
+    "color_message",  # uvicorn's ANSI-coloured copy of the message
+}
+
+
+class JsonFormatter(logging.Formatter):
+    """One JSON object per line: ts, level, logger, message, request_id, extras, exc."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        out: dict[str, Any] = {
+            "ts": round(record.created, 6),
+            "level": record.levelname.lower(),
+            "logger": record.name,
+            "message": record.getMessage(),
+        }
+        rid = getattr(record, "request_id", None) or _request_id.get()
+        if rid:
+            out["request_id"] = rid
+        for key, value in record.__dict__.items():
+            if key not in _STD_RECORD_KEYS and key not in out and not key.startswith("_"):
+                out[key] = value
+        if record.exc_info:
+            out["exc"] = "".join(traceback.format_exception(*record.exc_info))
+        return json.dumps(out, default=str)
+
+
+def configure_logging(
+    level: str | int = "info", stream: TextIO | None = None, json_lines: bool = True
+) -> logging.Handler:
+    """Send all logs (uvicorn's too) as JSON lines to ``stream`` (stderr by default).
+
+    Idempotent: calling it again replaces the handler it installed before.
+    """
+    root = logging.getLogger()
+    for handler in list(root.handlers):
+        if getattr(handler, "_reflectvlm", False):
+            root.removeHandler(handler)
+    handler = logging.StreamHandler(stream or sys.stderr)
+    handler._reflectvlm = True  # type: ignore[attr-defined]
+    handler.setFormatter(
+        JsonFormatter() if json_lines else logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s")
+    )
+    root.addHandler(handler)
+    root.setLevel(level.upper() if isinstance(level, str) else level)
+    for name in ("uvicorn", "uvicorn.error", "uvicorn.access"):
+        lg = logging.getLogger(name)
+        lg.handlers.clear()
+        lg.propagate = True
+    return handler
+
+
+# --- server -----------------------------------------------------------------
+
+
+def run_server(app: FastAPI | str, settings: ServiceSettings, **uvicorn_kwargs: Any) -> None:
+    """Serve ``app`` with uvicorn on ``settings.host:settings.port``.
+
+    More than one worker needs an import string (``"pkg.module:app"`` or, with
+    ``factory=True``, a factory), because uvicorn re-imports the app in each worker.
+    """
+    import uvicorn
+
+    if settings.workers > 1 and not isinstance(app, str):
+        raise ValueError(
+            f"workers={settings.workers} needs the app as an import string like 'services.sim_worker.app:create_app' "
+            "(with factory=True), not an app object"
+        )
+    configure_logging(settings.log_level)
+    options: dict[str, Any] = {
+        "host": settings.host,
+        "port": settings.port,
+        "log_level": settings.log_level,
+        "log_config": None,
+        "access_log": False,
+        "workers": settings.workers if isinstance(app, str) else None,
+    }
+    options.update(uvicorn_kwargs)
+    uvicorn.run(app, **options)
+
+
+__all__ = [
+    "PUBLIC_PATHS",
+    "REQUEST_ID_HEADER",
+    "ClientError",
+    "HttpMetrics",
+    "JsonFormatter",
+    "NotReady",
+    "RequestContextMiddleware",
+    "configure_logging",
+    "create_app",
+    "get_request_id",
+    "run_server",
+    "validation_detail",
+]

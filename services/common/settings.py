@@ -1,0 +1,158 @@
+"""The one settings pattern: a typed pydantic-settings object per service, read from
+the environment (``REFLECTVLM_<SERVICE>_<FIELD>``), with :func:`load_settings`
+turning bad values into a :class:`SettingsError` that names the variable.
+
+Every field's environment variable is listed in README.md ("Configuration"); a test
+checks the table stays complete.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Literal, TypeVar
+
+import pydantic_settings
+from pydantic import Field, SecretStr, ValidationError, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from .schemas import MAX_IMAGE_SIDE, MIN_IMAGE_SIDE
+
+LogLevel = Literal["critical", "error", "warning", "info", "debug"]
+
+
+class SettingsError(ValueError):
+    """A setting that came with a value that does not fit; says which variable,
+    the value that came, and what was expected."""
+
+
+class ServiceSettings(BaseSettings):
+    """What every HTTP service has. Subclasses set ``env_prefix`` and a ``port`` default."""
+
+    model_config = SettingsConfigDict(env_prefix="REFLECTVLM_", extra="ignore", case_sensitive=False)
+
+    host: str = Field("127.0.0.1", description="address to bind (loopback unless told otherwise)")
+    port: int = Field(ge=0, le=65535, description="TCP port to listen on")
+    log_level: LogLevel = Field("info", description="critical, error, warning, info or debug")
+    workers: int = Field(1, ge=1, le=256, description="uvicorn worker processes")
+    max_body_bytes: int = Field(
+        32 * 1024 * 1024, ge=1024, description="largest request body accepted (bytes); larger is a 413"
+    )
+    auth_token: SecretStr | None = Field(
+        None,
+        description="when set, every route except /healthz, /readyz and /metrics needs 'Authorization: Bearer <token>'",
+    )
+
+    @field_validator("log_level", mode="before")
+    @classmethod
+    def _lower_log_level(cls, value: Any) -> Any:
+        return value.strip().lower() if isinstance(value, str) else value
+
+    @field_validator("auth_token", mode="before")
+    @classmethod
+    def _empty_token_is_none(cls, value: Any) -> Any:
+        return None if isinstance(value, str) and not value.strip() else value
+
+
+class SimWorkerSettings(ServiceSettings):
+    """Settings of the sim_worker service (``REFLECTVLM_SIM_*``)."""
+
+    model_config = SettingsConfigDict(env_prefix="REFLECTVLM_SIM_", extra="ignore", case_sensitive=False)
+
+    port: int = Field(8001, ge=0, le=65535, description="TCP port to listen on")
+    model_cache_size: int = Field(64, ge=1, description="compiled MuJoCo models kept in memory (LRU, keyed by task)")
+    default_image_size: int = Field(
+        224,
+        ge=MIN_IMAGE_SIDE,
+        le=MAX_IMAGE_SIDE,
+        description="side of rendered images when a request gives no image_size",
+    )
+    max_image_size: int = Field(
+        1024, ge=MIN_IMAGE_SIDE, le=MAX_IMAGE_SIDE, description="largest image side a request may ask for"
+    )
+
+    @model_validator(mode="after")
+    def _default_fits(self) -> SimWorkerSettings:
+        if self.default_image_size > self.max_image_size:
+            raise ValueError(
+                f"default_image_size ({self.default_image_size}) must be <= max_image_size ({self.max_image_size})"
+            )
+        return self
+
+
+S = TypeVar("S", bound=BaseSettings)
+
+
+def env_prefix(cls: type[BaseSettings]) -> str:
+    return str(cls.model_config.get("env_prefix", ""))
+
+
+def env_var(cls: type[BaseSettings], field: str) -> str:
+    """The environment variable that sets ``field`` of ``cls``."""
+    return f"{env_prefix(cls)}{field}".upper()
+
+
+def env_vars(cls: type[BaseSettings]) -> dict[str, str]:
+    """``{ENV_VAR: description}`` for every field of ``cls``."""
+    return {env_var(cls, name): (info.description or "") for name, info in cls.model_fields.items()}
+
+
+def _brief(value: Any, limit: int = 80) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _expected(msg: str) -> str:
+    """Pydantic's "Input should be X" as "X" (for "got ..., expected X")."""
+    prefix = "Input should be "
+    if msg.startswith(prefix):
+        rest = msg[len(prefix) :]
+        return "a value " + rest if rest.startswith(("greater", "less")) else rest
+    return msg[:1].lower() + msg[1:]
+
+
+def load_settings(cls: type[S], **overrides: Any) -> S:
+    """Build ``cls`` from the environment, with ``overrides`` (e.g. CLI flags) on top.
+
+    Raises :class:`SettingsError` naming each bad variable, the value that came and
+    what was expected.
+    """
+    try:
+        return cls(**overrides)
+    except ValidationError as exc:
+        problems = []
+        for err in exc.errors(include_url=False):
+            loc = err.get("loc") or ()
+            msg = str(err.get("msg", "invalid value")).removeprefix("Value error, ")
+            if not loc:
+                problems.append(msg)
+                continue
+            field = str(loc[0])
+            var = env_var(cls, field)
+            if field in overrides:
+                source = f"{field} (argument; env {var})"
+                got = overrides[field]
+            elif var in {k.upper() for k in os.environ}:
+                source = var
+                got = next(v for k, v in os.environ.items() if k.upper() == var)
+            else:
+                source = var
+                got = err.get("input")
+            if err.get("type") == "missing":
+                problems.append(f"{source}: not set, a value is required")
+            else:
+                problems.append(f"{source}: got {_brief(got)}, expected {_expected(msg)}")
+        raise SettingsError(f"invalid {cls.__name__}: " + "; ".join(problems)) from exc
+    except pydantic_settings.SettingsError as exc:
+        raise SettingsError(f"invalid {cls.__name__}: {exc}") from exc
+
+
+__all__ = [
+    "LogLevel",
+    "ServiceSettings",
+    "SettingsError",
+    "SimWorkerSettings",
+    "env_prefix",
+    "env_var",
+    "env_vars",
+    "load_settings",
+]

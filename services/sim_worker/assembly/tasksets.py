@@ -1,0 +1,60 @@
+"""The task sets: the one place that says which board seeds make up each set.
+
+A task is a board seed (`generator.generate_board(seed)`). The evaluation set is the
+paper's: the first boards from seed 1000000 upward with at least 5 pieces ("hard").
+Training uses seeds 0-999, all sizes, which never reach the evaluation range.
+"""
+
+from __future__ import annotations
+
+import re
+from functools import lru_cache
+
+from services.sim_worker.assembly.generator import generate_board
+
+EVAL_SEED_START = 1_000_000
+EVAL_MIN_PIECES = 5
+TRAIN_SEEDS = range(0, 1000)
+
+EVAL_INIT_SEEDS = (0, 1, 2, 3, 4)
+"""Initial-state seeds of the five evaluation runs: seed run s (0-4) resets every
+task with init_seed = s, so run s of every method starts from the same table layouts."""
+
+_EVAL_NAME = re.compile(r"eval(\d+)")
+_RANGE_NAME = re.compile(r"seeds:(\d+)-(\d+)")
+VALID_NAMES = ("eval100", "eval<N>", "train", "seeds:<a>-<b>")
+
+
+def eval_task_seeds(count: int = 100) -> list[int]:
+    """The first `count` seeds >= EVAL_SEED_START whose default board has >= 5 pieces."""
+    if count < 0:
+        raise ValueError(f"count must be >= 0, got {count}")
+    return list(_eval_task_seeds(count))
+
+
+@lru_cache(maxsize=None)
+def _eval_task_seeds(count: int) -> tuple[int, ...]:
+    seeds, seed = [], EVAL_SEED_START
+    while len(seeds) < count:
+        if len(generate_board(seed).pieces) >= EVAL_MIN_PIECES:
+            seeds.append(seed)
+        seed += 1
+    return tuple(seeds)
+
+
+def task_set(name: str) -> list[int]:
+    """Seeds of a named task set.
+
+    "eval100": the 100 evaluation tasks; "eval<N>": the first N of that sequence;
+    "train": seeds 0-999; "seeds:<a>-<b>": seeds a to b, both included.
+    """
+    if name == "train":
+        return list(TRAIN_SEEDS)
+    if match := _EVAL_NAME.fullmatch(name):
+        return eval_task_seeds(int(match.group(1)))
+    if match := _RANGE_NAME.fullmatch(name):
+        first, last = int(match.group(1)), int(match.group(2))
+        if first > last:
+            raise ValueError(f"empty seed range in {name!r}: {first} > {last}")
+        return list(range(first, last + 1))
+    raise ValueError(f"unknown task set {name!r}; valid names: {', '.join(VALID_NAMES)}")

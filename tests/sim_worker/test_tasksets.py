@@ -1,0 +1,79 @@
+"""The task sets: which seeds, in which order, and the names that select them."""
+
+from collections import Counter
+
+import pytest
+
+from services.sim_worker.assembly.generator import generate_board
+from services.sim_worker.assembly.tasksets import (
+    EVAL_INIT_SEEDS,
+    EVAL_MIN_PIECES,
+    EVAL_SEED_START,
+    TRAIN_SEEDS,
+    eval_task_seeds,
+    task_set,
+)
+
+
+@pytest.fixture(scope="module")
+def eval100() -> list[int]:
+    return eval_task_seeds(100)
+
+
+@pytest.fixture(scope="module")
+def scanned(eval100) -> dict:
+    """seed -> board for every seed from the start of the eval range to its last task."""
+    return {seed: generate_board(seed) for seed in range(EVAL_SEED_START, eval100[-1] + 1)}
+
+
+def test_eval100_is_the_first_100_hard_boards(eval100, scanned):
+    assert len(eval100) == 100
+    assert eval100 == sorted(set(eval100))
+    assert eval100[0] >= EVAL_SEED_START == 1_000_000 and EVAL_MIN_PIECES == 5
+    hard = [seed for seed, board in scanned.items() if len(board.pieces) >= EVAL_MIN_PIECES]
+    assert hard == eval100
+
+
+def test_eval100_resembles_the_authors_difficulty(eval100, scanned):
+    boards = [scanned[seed] for seed in eval100]
+    counts = Counter(len(b.pieces) for b in boards)
+    assert counts[5] + counts[6] >= 80, counts  # authors: 57 + 35
+    assert counts[7] + counts[8] >= 1, counts  # authors: 6 + 2
+    assert sum(b.depth() >= 3 for b in boards) >= 70
+    assert sum(len(b.edges) for b in boards) / len(boards) >= 5
+
+
+def test_eval_seeds_are_memoised_prefixes(eval100):
+    assert eval_task_seeds(7) == eval100[:7]
+    again = eval_task_seeds(100)
+    assert again == eval100 and again is not eval100, "a fresh list each call"
+    again.clear()
+    assert eval_task_seeds(100) == eval100
+    assert eval_task_seeds(0) == []
+
+
+def test_named_sets(eval100):
+    assert task_set("eval100") == eval100
+    assert task_set("eval3") == eval100[:3]
+    assert task_set("train") == list(range(1000)) == list(TRAIN_SEEDS)
+    assert task_set("seeds:5-8") == [5, 6, 7, 8]
+    assert task_set("seeds:4-4") == [4]
+
+
+@pytest.mark.parametrize("name", ["", "eval", "evalx", "test", "seeds:8-5", "seeds:1", "train "])
+def test_bad_names_raise(name):
+    with pytest.raises(ValueError):
+        task_set(name)
+
+
+def test_unknown_name_lists_the_valid_ones():
+    with pytest.raises(ValueError, match="eval100.*train.*seeds:"):
+        task_set("nope")
+
+
+def test_train_and_eval_do_not_overlap(eval100):
+    assert not set(TRAIN_SEEDS) & set(eval100)
+
+
+def test_eval_init_seeds():
+    assert EVAL_INIT_SEEDS == (0, 1, 2, 3, 4)
