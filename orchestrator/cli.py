@@ -1,0 +1,129 @@
+"""``reflectvlm``: serve a service, or run a batch evaluation. Thin: parse, then call."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+SERVICES = ("sim-worker",)
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from services.common.http import configure_logging, run_server
+
+    if args.service == "sim-worker":
+        from services.common.settings import SimWorkerSettings, load_settings
+
+        overrides = {k: v for k, v in (("host", args.host), ("port", args.port), ("workers", args.workers)) if v}
+        settings = load_settings(SimWorkerSettings, **overrides)
+        configure_logging(settings.log_level)
+        target = "services.sim_worker.app:app_from_env"
+        if settings.workers > 1:
+            run_server(target, settings, factory=True)
+        else:
+            from services.sim_worker.app import create_sim_app
+
+            run_server(create_sim_app(settings), settings)
+    return 0
+
+
+def _modes(values: list[str]) -> list[str]:
+    from orchestrator.planners import PLANNERS
+
+    modes = [m.strip() for v in values for m in v.split(",") if m.strip()]
+    unknown = [m for m in modes if m not in PLANNERS]
+    if unknown:
+        raise SystemExit(f"unknown mode(s) {', '.join(unknown)}; registered modes: {', '.join(sorted(PLANNERS))}")
+    return modes
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from orchestrator.clients import HttpSimClient
+    from orchestrator.evaluate import evaluate, markdown_table
+    from orchestrator.planners import create_planner
+    from orchestrator.processes import start_service
+    from services.sim_worker.assembly.tasksets import EVAL_INIT_SEEDS, task_set
+
+    modes = _modes(args.mode)
+    try:
+        seeds = task_set(args.tasks)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
+    if args.limit:
+        seeds = seeds[: args.limit]
+    if not 1 <= args.seeds <= len(EVAL_INIT_SEEDS):
+        raise SystemExit(f"--seeds must be 1..{len(EVAL_INIT_SEEDS)}, got {args.seeds}")
+    init_seeds = list(EVAL_INIT_SEEDS[: args.seeds])
+    out = Path(args.out)
+    started = []
+    try:
+        if args.in_process:
+            from services.sim_worker.simulator import Simulator
+
+            shared = Simulator()
+            make_sim = lambda: shared  # noqa: E731
+        else:
+            urls = list(args.sim_url or [])
+            if not urls:
+                count = args.sim_workers or args.concurrency
+                print(f"starting {count} local sim worker(s) ...", file=sys.stderr)
+                started = [start_service("sim-worker", log_dir=out / "logs") for _ in range(count)]
+                urls = [p.url for p in started]
+            make_sim = lambda: HttpSimClient(urls)  # noqa: E731
+
+        def make_planner(mode: str):
+            return create_planner(mode, sim=make_sim(), seed=0)
+
+        summary = evaluate(modes, seeds, init_seeds, make_planner, make_sim, out, concurrency=args.concurrency,
+                           max_steps=args.max_steps, progress=not args.quiet)
+    finally:
+        for proc in started:
+            proc.stop()
+    print(markdown_table(summary))
+    for mode, m in summary["modes"].items():
+        print(f"\n{mode}: steps per episode {json.dumps(m['steps_histogram'])}; "
+              f"pieces per board {json.dumps(m['pieces_histogram'])}")
+        for case in m["unsolved"]:
+            print(f"  unsolved: task {case['task']} init_seed {case['init_seed']} after {case['steps']} steps")
+        for case in m["failures"]:
+            print(f"  failed: task {case['task']} init_seed {case['init_seed']}: {case['reason']}")
+    print(f"\nwrote {out / 'results.jsonl'}, {out / 'summary.json'}, {out / 'results.md'}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="reflectvlm", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    serve = sub.add_parser("serve", help="run one service")
+    serve.add_argument("service", choices=SERVICES)
+    serve.add_argument("--host", help="address to bind (default from settings: 127.0.0.1)")
+    serve.add_argument("--port", type=int, help="port (default from settings)")
+    serve.add_argument("--workers", type=int, help="uvicorn worker processes")
+    serve.set_defaults(func=_serve)
+
+    ev = sub.add_parser("eval", help="batch evaluation of one or more modes")
+    ev.add_argument("--mode", action="append", required=True, help="planner mode(s); repeat or comma-separate")
+    ev.add_argument("--tasks", default="eval100", help="task set: eval100, eval<N>, train, seeds:<a>-<b>")
+    ev.add_argument("--limit", type=int, default=0, help="only the first N tasks of the set")
+    ev.add_argument("--seeds", type=int, default=1, help="seed runs (init_seed 0..N-1), at most 5")
+    ev.add_argument("--concurrency", type=int, default=2, help="episodes in parallel")
+    ev.add_argument("--out", required=True, help="output directory (a rerun skips finished episodes)")
+    ev.add_argument("--sim-url", action="append", help="sim worker URL(s); default: start local workers")
+    ev.add_argument("--sim-workers", type=int, default=0, help="local sim workers to start (default: concurrency)")
+    ev.add_argument("--in-process", action="store_true", help="run the simulator in this process, no HTTP")
+    ev.add_argument("--max-steps", type=int, default=50)
+    ev.add_argument("--quiet", action="store_true", help="no progress bar")
+    ev.set_defaults(func=_eval)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,148 @@
+"""One small Protocol per role, met by an HTTP client and by the in-process
+implementation, so planners and tests do not care which they hold."""
+
+from __future__ import annotations
+
+import itertools
+import threading
+import time
+from collections.abc import Sequence
+from typing import Protocol, TypeVar
+
+import httpx
+from pydantic import BaseModel
+
+from services.common.http import REQUEST_ID_HEADER, get_request_id
+from services.common.schemas import (
+    DescribeResponse,
+    ExpertResponse,
+    ResetResponse,
+    RolloutResponse,
+    StepResponse,
+    TaskSpec,
+)
+
+R = TypeVar("R", bound=BaseModel)
+
+
+class SimClient(Protocol):
+    def reset(self, task: TaskSpec, init_seed: int, image_size: tuple[int, int] | None = None) -> ResetResponse: ...
+
+    def step(
+        self, task: TaskSpec, state: str, action: str, image_size: tuple[int, int] | None = None
+    ) -> StepResponse: ...
+
+    def rollout(
+        self,
+        task: TaskSpec,
+        state: str,
+        actions: list[str],
+        image_size: tuple[int, int] | None = None,
+        return_frames: bool = False,
+    ) -> RolloutResponse: ...
+
+    def expert(self, task: TaskSpec, state: str) -> ExpertResponse: ...
+
+    def describe(self, task: TaskSpec) -> DescribeResponse: ...
+
+
+class ServiceError(RuntimeError):
+    """A service answered with an error, or could not be reached after retries."""
+
+    def __init__(self, message: str, status: int | None = None):
+        super().__init__(message)
+        self.status = status
+
+
+class HttpJsonClient:
+    """POSTs JSON to one of several replicas (round robin), retrying connection
+    errors and 503s with exponential backoff on the next replica."""
+
+    def __init__(
+        self,
+        base_urls: str | Sequence[str],
+        timeout: float = 60.0,
+        retries: int = 4,
+        backoff: float = 0.2,
+        token: str | None = None,
+    ):
+        urls = [base_urls] if isinstance(base_urls, str) else list(base_urls)
+        if not urls:
+            raise ValueError("expected at least one service URL, got none")
+        self.base_urls = [u.rstrip("/") for u in urls]
+        self.retries = retries
+        self.backoff = backoff
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        self._http = httpx.Client(timeout=timeout, headers=headers)
+        self._next = itertools.cycle(range(len(self.base_urls)))
+        self._lock = threading.Lock()
+
+    def _pick(self) -> str:
+        with self._lock:
+            return self.base_urls[next(self._next)]
+
+    def post(self, path: str, body: dict, response_model: type[R]) -> R:
+        last_error = "no attempt"
+        headers = {}
+        request_id = get_request_id()
+        if request_id:
+            headers[REQUEST_ID_HEADER] = request_id
+        for attempt in range(self.retries + 1):
+            url = self._pick() + path
+            try:
+                resp = self._http.post(url, json=body, headers=headers)
+            except (httpx.ConnectError, httpx.RemoteProtocolError, httpx.ReadError, httpx.WriteError) as exc:
+                last_error = f"{url}: {type(exc).__name__}: {exc}"
+            except httpx.TimeoutException as exc:
+                raise ServiceError(f"{url} timed out: {exc}") from exc
+            else:
+                if resp.status_code == 503:
+                    last_error = f"{url}: 503 {resp.text[:200]}"
+                elif resp.status_code >= 400:
+                    raise ServiceError(f"{url} answered {resp.status_code}: {resp.text[:500]}", resp.status_code)
+                else:
+                    return response_model.model_validate_json(resp.content)
+            if attempt < self.retries:
+                time.sleep(self.backoff * 2**attempt)
+        raise ServiceError(f"gave up after {self.retries + 1} attempts: {last_error}")
+
+    def close(self) -> None:
+        self._http.close()
+
+
+class HttpSimClient:
+    """The simulator role over HTTP (sim_worker, DESIGN.md 3.1)."""
+
+    def __init__(self, base_urls: str | Sequence[str], **kwargs):
+        self._client = HttpJsonClient(base_urls, **kwargs)
+
+    @staticmethod
+    def _size(image_size):
+        return list(image_size) if image_size else None
+
+    def reset(self, task, init_seed, image_size=None) -> ResetResponse:
+        body = {"task": task.model_dump(), "init_seed": init_seed, "image_size": self._size(image_size)}
+        return self._client.post("/v1/reset", body, ResetResponse)
+
+    def step(self, task, state, action, image_size=None) -> StepResponse:
+        body = {"task": task.model_dump(), "state": state, "action": action, "image_size": self._size(image_size)}
+        return self._client.post("/v1/step", body, StepResponse)
+
+    def rollout(self, task, state, actions, image_size=None, return_frames=False) -> RolloutResponse:
+        body = {
+            "task": task.model_dump(),
+            "state": state,
+            "actions": list(actions),
+            "image_size": self._size(image_size),
+            "return_frames": return_frames,
+        }
+        return self._client.post("/v1/rollout", body, RolloutResponse)
+
+    def expert(self, task, state) -> ExpertResponse:
+        return self._client.post("/v1/expert", {"task": task.model_dump(), "state": state}, ExpertResponse)
+
+    def describe(self, task) -> DescribeResponse:
+        return self._client.post("/v1/describe", {"task": task.model_dump()}, DescribeResponse)
+
+    def close(self) -> None:
+        self._client.close()

@@ -1,0 +1,185 @@
+"""Batch evaluation: many episodes in parallel, results on disk as they finish, a
+rerun into the same directory skips what is done, one comparison table."""
+
+from __future__ import annotations
+
+import json
+import statistics
+import threading
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+
+from tqdm import tqdm
+
+from services.common.schemas import TaskSpec
+
+from .episode import MAX_STEPS, EpisodeRecord, run_episode
+from .planners.base import Planner
+
+RESULTS = "results.jsonl"
+SUMMARY = "summary.json"
+TABLE = "results.md"
+
+
+@dataclass(frozen=True)
+class EpisodeKey:
+    mode: str
+    task_seed: int
+    init_seed: int
+
+    @classmethod
+    def of(cls, row: dict) -> EpisodeKey:
+        return cls(row["mode"], int(row["task"]["seed"]), int(row["init_seed"]))
+
+
+def load_results(out_dir: Path) -> dict[EpisodeKey, dict]:
+    """The latest line per episode; a torn last line (a crash mid-write) is ignored."""
+    rows: dict[EpisodeKey, dict] = {}
+    path = out_dir / RESULTS
+    if not path.exists():
+        return rows
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        rows[EpisodeKey.of(row)] = row
+    return rows
+
+
+def evaluate(
+    modes: Sequence[str],
+    task_seeds: Sequence[int],
+    init_seeds: Sequence[int],
+    make_planner: Callable[[str], Planner],
+    make_sim: Callable[[], object],
+    out_dir: Path,
+    concurrency: int = 1,
+    max_steps: int = MAX_STEPS,
+    progress: bool = True,
+) -> dict:
+    """Run every (mode, task, init seed) not already completed in ``out_dir``; write
+    each episode to results.jsonl as it ends, then summary.json and results.md."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    done = {k for k, row in load_results(out_dir).items() if row.get("status") == "completed"}
+    todo = [
+        EpisodeKey(mode, seed, init)
+        for init in init_seeds
+        for mode in modes
+        for seed in task_seeds
+        if EpisodeKey(mode, seed, init) not in done
+    ]
+    write_lock = threading.Lock()
+    local = threading.local()
+
+    def worker_clients():
+        if not hasattr(local, "sim"):
+            local.sim = make_sim()
+            local.planners = {}
+        return local
+
+    def run(key: EpisodeKey) -> dict:
+        clients = worker_clients()
+        planner = clients.planners.get(key.mode) or clients.planners.setdefault(key.mode, make_planner(key.mode))
+        task = TaskSpec(seed=key.task_seed)
+        try:
+            row = run_episode(clients.sim, planner, task, key.init_seed, max_steps=max_steps).to_json()
+        except Exception as exc:  # a dead service fails this episode, not the batch
+            failed = EpisodeRecord(key.mode, task.model_dump(), key.init_seed, status="failed",
+                                   reason=f"{type(exc).__name__}: {exc}")
+            row = failed.to_json()
+        with write_lock, open(out_dir / RESULTS, "a") as f:
+            f.write(json.dumps(row) + "\n")
+            f.flush()
+        return row
+
+    started = time.perf_counter()
+    with ThreadPoolExecutor(max_workers=max(1, concurrency)) as pool:
+        futures = [pool.submit(run, key) for key in todo]
+        bar = tqdm(total=len(futures), desc="episodes", unit="ep", disable=not progress)
+        for future in as_completed(futures):
+            row = future.result()
+            bar.set_postfix_str(f"{row['mode']} {row['task']['seed']}/{row['init_seed']} "
+                                f"{'ok' if row['success'] else row['status']}")
+            bar.update(1)
+        bar.close()
+    rows = [r for r in load_results(out_dir).values() if r["mode"] in modes and r["task"]["seed"] in set(task_seeds)
+            and r["init_seed"] in set(init_seeds)]
+    summary = summarize(rows)
+    summary["wall_s"] = round(time.perf_counter() - started, 2)
+    summary["episodes_run_now"] = len(todo)
+    (out_dir / SUMMARY).write_text(json.dumps(summary, indent=2) + "\n")
+    (out_dir / TABLE).write_text(markdown_table(summary) + "\n")
+    return summary
+
+
+def summarize(rows: list[dict]) -> dict:
+    """Per mode: success mean and std over init seeds, steps, time per step."""
+    modes: dict[str, dict] = {}
+    for mode in sorted({r["mode"] for r in rows}):
+        mine = [r for r in rows if r["mode"] == mode]
+        completed = [r for r in mine if r["status"] == "completed"]
+        by_seed: dict[int, list[bool]] = {}
+        for r in completed:
+            by_seed.setdefault(r["init_seed"], []).append(bool(r["success"]))
+        rates = [100.0 * sum(v) / len(v) for _, v in sorted(by_seed.items())]
+        steps = [r["num_steps"] for r in completed]
+        total_steps = max(1, sum(steps))
+        components: dict[str, float] = {}
+        for r in completed:
+            for name, seconds in r["time_s"].items():
+                components[name] = components.get(name, 0.0) + seconds
+        modes[mode] = {
+            "episodes": len(mine),
+            "completed": len(completed),
+            "failed": len(mine) - len(completed),
+            "failures": [
+                {"task": r["task"]["seed"], "init_seed": r["init_seed"], "reason": r["reason"]}
+                for r in mine if r["status"] != "completed"
+            ],
+            "success_rate": statistics.fmean(rates) if rates else 0.0,
+            "success_std": statistics.pstdev(rates) if len(rates) > 1 else 0.0,
+            "success_by_seed": rates,
+            "steps_mean": statistics.fmean(steps) if steps else 0.0,
+            "steps_median": statistics.median(steps) if steps else 0.0,
+            "steps_successful_mean": statistics.fmean([r["num_steps"] for r in completed if r["success"]] or [0]),
+            "time_per_step_s": {k: v / total_steps for k, v in sorted(components.items())},
+            "pieces_histogram": _histogram(r["num_pieces"] for r in completed),
+            "steps_histogram": _histogram(r["num_steps"] for r in completed),
+            "unsolved": [
+                {"task": r["task"]["seed"], "init_seed": r["init_seed"], "steps": r["num_steps"]}
+                for r in completed if not r["success"]
+            ],
+            "model_versions": sorted({f"{k}={v}" for r in completed for k, v in r.get("model_versions", {}).items()}),
+        }
+    return {"modes": modes}
+
+
+def _histogram(values) -> dict[str, int]:
+    counts: dict[int, int] = {}
+    for v in values:
+        counts[v] = counts.get(v, 0) + 1
+    return {str(k): counts[k] for k in sorted(counts)}
+
+
+def markdown_table(summary: dict) -> str:
+    components = sorted({c for m in summary["modes"].values() for c in m["time_per_step_s"]})
+    header = ["mode", "episodes", "success % (mean ± std over seeds)", "steps (mean)", "time/step s"]
+    header += [f"{c} s/step" for c in components] + ["failed", "models"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for mode, m in summary["modes"].items():
+        per_step = m["time_per_step_s"]
+        cells = [
+            mode,
+            str(m["completed"]),
+            f"{m['success_rate']:.1f} ± {m['success_std']:.1f}",
+            f"{m['steps_mean']:.1f}",
+            f"{sum(per_step.values()):.3f}",
+        ]
+        cells += [f"{per_step.get(c, 0.0):.3f}" for c in components]
+        cells += [str(m["failed"]), ", ".join(m["model_versions"]) or "-"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)

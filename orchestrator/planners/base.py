@@ -1,0 +1,62 @@
+"""The planner interface and its registry."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from services.common.schemas import ImagePayload, TaskSpec
+
+
+@dataclass
+class Observation:
+    """What a planner sees at one step. ``state`` is the simulator token: only
+    privileged planners (the expert) and simulator imagination may use it."""
+
+    task: TaskSpec
+    init_seed: int
+    state: str
+    goal_image: ImagePayload
+    image: ImagePayload
+    history: list[str]
+    colors: list[str]
+    step: int
+
+
+@dataclass
+class PlannerDecision:
+    action: str
+    proposed: str | None = None  # the first proposal, when reflection revised it
+    plan: list[str] = field(default_factory=list)
+    future_image: ImagePayload | None = None
+    timings: dict[str, float] = field(default_factory=dict)  # seconds by component
+    model_versions: dict[str, str] = field(default_factory=dict)
+
+
+class Planner(ABC):
+    mode: str = ""
+
+    @abstractmethod
+    def act(self, obs: Observation) -> PlannerDecision: ...
+
+
+PLANNERS: dict[str, type[Planner]] = {}
+
+
+def register(name: str) -> Callable[[type[Planner]], type[Planner]]:
+    def wrap(cls: type[Planner]) -> type[Planner]:
+        cls.mode = name
+        PLANNERS[name] = cls
+        return cls
+
+    return wrap
+
+
+def create_planner(mode: str, **deps: Any) -> Planner:
+    """Build the planner registered as ``mode`` from the role clients it needs."""
+    cls = PLANNERS.get(mode)
+    if cls is None:
+        raise ValueError(f"unknown mode {mode!r}; registered modes: {', '.join(sorted(PLANNERS))}")
+    return cls(**deps)
