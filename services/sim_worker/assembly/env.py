@@ -177,26 +177,39 @@ class AssemblyEnv:
 
     def _sample_homes(self, rng, board_xy, board_yaw) -> np.ndarray:
         """Non-overlapping table spots (x, y, yaw) for every piece, clear of the board
-        and the fixture."""
+        and the fixture: largest pieces first, the whole layout redrawn if one does
+        not fit."""
         nx, ny, _ = self.board.size
-        board_half = np.array([nx, ny]) * 0.005 + 0.015
-        obstacles = [(board_xy, board_half, board_yaw), (FIXTURE_POS, FIXTURE_HALF[:2] + 0.015, 0.0)]
-        homes = np.zeros((self.n, 3))
-        for i, piece in enumerate(self.pieces):
+        fixed = [
+            (board_xy, np.array([nx, ny]) * 0.005 + 0.015, board_yaw),
+            (FIXTURE_POS, FIXTURE_HALF[:2] + 0.015, 0.0),
+        ]
+        halves = []
+        for piece in self.pieces:
             # A footprint that holds the piece upright or lying, as it may be either later.
             hx, hy, hz = piece.half_extent
-            half = np.array([hx, max(hy, hz)] if piece.long_axis == 0 else [max(hx, hz), hy]) + 0.008
-            for _attempt in range(400):
-                yaw = float(rng.uniform(-np.pi, np.pi))
-                reach = np.hypot(*half)
-                xy = rng.uniform(-TABLE_HALF + reach, TABLE_HALF - reach)
-                if all(not obb_overlap(xy, half, yaw, c, h, a) for c, h, a in obstacles):
-                    break
+            halves.append(np.array([hx, max(hy, hz)] if piece.long_axis == 0 else [max(hx, hz), hy]) + 0.008)
+        order = sorted(range(self.n), key=lambda i: -float(np.prod(halves[i])))
+        for _layout in range(50):
+            obstacles, homes = list(fixed), np.zeros((self.n, 3))
+            for i in order:
+                half = halves[i]
+                for _attempt in range(200):
+                    yaw = float(rng.uniform(-np.pi, np.pi))
+                    c, s = abs(np.cos(yaw)), abs(np.sin(yaw))
+                    extent = np.array([c * half[0] + s * half[1], s * half[0] + c * half[1]])
+                    if np.any(extent >= TABLE_HALF):
+                        continue
+                    xy = rng.uniform(-TABLE_HALF + extent, TABLE_HALF - extent)
+                    if all(not obb_overlap(xy, half, yaw, c2, h2, a2) for c2, h2, a2 in obstacles):
+                        obstacles.append((xy, half, yaw))
+                        homes[i] = (*xy, yaw)
+                        break
+                else:
+                    break  # this layout is stuck: draw a new one
             else:
-                raise RuntimeError(f"no free table spot for piece {piece.color} on board {self.task.seed}")
-            obstacles.append((xy, half, yaw))
-            homes[i] = (*xy, yaw)
-        return homes
+                return homes
+        raise RuntimeError(f"no free table layout for the {self.n} pieces of board {self.task.seed}")
 
     # ------------------------------------------------------------------ poses
     def board_pose(self) -> tuple[np.ndarray, np.ndarray]:

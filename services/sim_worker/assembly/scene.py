@@ -30,19 +30,19 @@ RGB: dict[str, tuple[float, float, float]] = {
     "gray": (0.50, 0.50, 0.50),
     "yellow": (1.00, 0.90, 0.05),
 }
-TABLE_RGB = (0.93, 0.93, 0.90)
+TABLE_RGB = (0.82, 0.80, 0.74)
 FIXTURE_RGB = (0.02, 0.02, 0.02)
 
 # Workspace (metres, table top at z = 0). The board sits at the back, pieces in front
 # and beside it, the fixture in the front-right corner.
-BOARD_CENTER = np.array([0.0, 0.10])
-TABLE_HALF = np.array([0.42, 0.32])
-FIXTURE_POS = np.array([0.33, -0.23])
+BOARD_CENTER = np.array([0.0, 0.09])
+TABLE_HALF = np.array([0.34, 0.27])
+FIXTURE_POS = np.array([0.25, -0.19])
 FIXTURE_HALF = np.array([0.065, 0.065, 0.015])
 
-CAMERA_POS = (0.0, -0.62, 0.78)
-CAMERA_TARGET = (0.0, 0.0, 0.0)
-CAMERA_FOVY = 50.0
+CAMERA_POS = (0.0, -0.50, 0.62)
+CAMERA_TARGET = (0.0, -0.01, 0.0)
+CAMERA_FOVY = 54.0
 
 PHYSICS_OPTIONS = dict(timestep=0.002, integrator="implicitfast", solver="Newton", iterations=50)
 CONTACT_SOLREF = "0.004 1"
@@ -180,7 +180,7 @@ def build_scene_xml(board: Board, geometries: list[PieceGeometry]) -> str:
   <visual>
     <global offwidth="{MAX_RENDER_SIZE}" offheight="{MAX_RENDER_SIZE}"/>
     <quality shadowsize="0"/>
-    <headlight ambient="0.45 0.45 0.45" diffuse="0.45 0.45 0.45" specular="0.05 0.05 0.05"/>
+    <headlight ambient="0.3 0.3 0.3" diffuse="0.35 0.35 0.35" specular="0.05 0.05 0.05"/>
   </visual>
   <default>
     <default class="solid">
@@ -191,8 +191,8 @@ def build_scene_xml(board: Board, geometries: list[PieceGeometry]) -> str:
   </default>
   <worldbody>
     <light name="sun" directional="true" pos="0 -0.3 1.5" dir="0.1 0.3 -1" castshadow="false"
-           diffuse="0.5 0.5 0.5" specular="0.05 0.05 0.05"/>
-    <geom name="table" type="plane" size="{_fmt(TABLE_HALF + 0.3)} 0.05" rgba="{_rgba(TABLE_RGB)}" class="solid"/>
+           diffuse="0.35 0.35 0.35" specular="0.05 0.05 0.05"/>
+    <geom name="table" type="plane" size="2 2 0.05" rgba="{_rgba(TABLE_RGB)}" class="solid"/>
     <geom name="fixture" type="box" pos="{_fmt((*FIXTURE_POS, FIXTURE_HALF[2]))}" size="{_fmt(FIXTURE_HALF)}"
           rgba="{_rgba(FIXTURE_RGB)}" class="solid"/>
     <camera name="observer" mode="fixed" pos="{_fmt(CAMERA_POS)}" fovy="{CAMERA_FOVY}"
