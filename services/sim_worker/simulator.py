@@ -139,7 +139,7 @@ class Simulator:
                 info=_info(env, outcome.physics_steps, physics_ms=physics_ms, render_ms=render_ms),
             )
 
-    def rollout(
+    def _rollout(
         self,
         task: TaskSpec,
         state: str,

@@ -258,8 +258,12 @@ BAD_INPUTS = [
         ["body.actions", "at least 1"],
     ),
     ("expert-bad-state", "/v1/expert", lambda r, e: {"task": TASK, "state": "@@@@"}, ["base64"]),
-    ("rollout-unknown-colour", "/v1/rollout",
-     lambda r, e: {"task": TASK, "state": r["state"], "actions": [e["action"], "pick up silver"]}, ["silver"]),
+    (
+        "rollout-unknown-colour",
+        "/v1/rollout",
+        lambda r, e: {"task": TASK, "state": r["state"], "actions": [e["action"], "pick up silver"]},
+        ["silver"],
+    ),
 ]
 
 
@@ -315,9 +319,7 @@ def test_token_from_another_task_is_422(http, reset, expert0):
         assert "belongs to task" in resp.json()["error"]
         assert "same task spec" in resp.json()["error"]
     # Same board seed, different physics options: still another task.
-    resp = http.post(
-        "/v1/expert", json={"task": {**TASK, "failure_rate": 0.5}, "state": reset["state"]}
-    )
+    resp = http.post("/v1/expert", json={"task": {**TASK, "failure_rate": 0.5}, "state": reset["state"]})
     assert resp.status_code == 422, resp.text
     assert "belongs to task" in resp.json()["error"]
     assert_still_serves(http, reset, expert0)

@@ -71,7 +71,7 @@ def decode_state(blob: bytes, fingerprint: str | None = None) -> EnvState:
         (head_len,) = struct.unpack_from("<I", blob, len(MAGIC))
         start = len(MAGIC) + 4
         header = json.loads(blob[start : start + head_len])
-        if header["version"] != STATE_VERSION:
+        if type(header["version"]) is not int or header["version"] != STATE_VERSION:
             raise StateTokenError(f"state token version {header['version']} is not supported (expected {STATE_VERSION})")
         offset = start + head_len
         arrays = {}
@@ -83,9 +83,13 @@ def decode_state(blob: bytes, fingerprint: str | None = None) -> EnvState:
                 raise StateTokenError(f"state token is truncated: array {name!r} needs {8 * count} bytes")
             arrays[name] = np.frombuffer(blob, dtype="<f8", count=count, offset=offset).reshape(shape).copy()
             offset = end
+        for name, array in arrays.items():
+            if not np.all(np.isfinite(array)):
+                raise StateTokenError(f"state token array {name!r} holds non-finite values")
         if offset != len(blob):
             raise StateTokenError(f"state token has {len(blob) - offset} unexpected trailing bytes")
         rng = header["rng"]
+        _check_header(header)
         state = EnvState(
             fingerprint=header["fingerprint"],
             held=int(header["held"]),
@@ -110,6 +114,27 @@ def decode_state(blob: bytes, fingerprint: str | None = None) -> EnvState:
             "send the same task spec that produced the token"
         )
     return state
+
+
+def _check_header(header: dict) -> None:
+    """Types and ranges, so a tampered token is refused here and never reaches MuJoCo."""
+    def integer(name: str, value, low: int, high: int) -> None:
+        if type(value) is not int or not low <= value <= high:
+            raise StateTokenError(f"state token is malformed: field {name!r} must be an integer in [{low}, {high}], got {value!r}")
+
+    integer("held", header["held"], -1, 255)
+    integer("step", header["step"], 0, 2**31)
+    integer("init_seed", header["init_seed"], 0, 2**63)
+    rng = header["rng"]
+    integer("rng.has_uint32", rng["has_uint32"], 0, 1)
+    integer("rng.uinteger", rng["uinteger"], 0, 2**32 - 1)
+    for name in ("state", "inc"):
+        value = rng[name]
+        if not isinstance(value, str) or not 0 < len(value) <= 32 or any(c not in "0123456789abcdef" for c in value):
+            raise StateTokenError(f"state token is malformed: field 'rng.{name}' must be a 128-bit hex number, got {value!r}")
+    opening = header["gripper_open"]
+    if type(opening) not in (int, float) or not 0 <= opening <= 1:
+        raise StateTokenError(f"state token is malformed: field 'gripper_open' must be a width in metres, got {opening!r}")
 
 
 def token_to_text(blob: bytes) -> str:
