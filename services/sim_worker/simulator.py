@@ -65,6 +65,26 @@ class Simulator:
     def _on_sim_thread(self, fn, *args):
         return self._thread.submit(fn, *args).result()
 
+    def close(self) -> None:
+        """Free the renderers on the thread that owns their GL context."""
+        if self._thread is None:
+            return
+
+        def close_all() -> None:
+            for env, _ in self._envs.values():
+                env.close()
+            self._envs.clear()
+
+        self._thread.submit(close_all).result()
+        self._thread.shutdown()
+        self._thread = None
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # interpreter shutdown: nothing left to free
+            pass
+
     @contextmanager
     def scene(self, task: TaskSpec) -> Iterator[AssemblyEnv]:
         config = task_config(task)
@@ -82,7 +102,7 @@ class Simulator:
                 self.cache_misses += 1
                 entry = self._envs.setdefault(config, (env, threading.Lock()))
                 while len(self._envs) > self.cache_size:
-                    self._envs.popitem(last=False)
+                    self._envs.popitem(last=False)[1][0].close()  # on the sim thread, as required
         env, lock = entry
         with lock:
             yield env
