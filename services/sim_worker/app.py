@@ -3,12 +3,14 @@ and simulator errors to 4xx answers, nothing more (DESIGN.md section 3.1)."""
 
 from __future__ import annotations
 
+import asyncio
 import time
+from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 from prometheus_client import Counter, Gauge, Histogram
 
-from services.common.http import ClientError, create_app
+from services.common.http import ClientError, NotReady, create_app
 from services.common.schemas import (
     DescribeRequest,
     DescribeResponse,
@@ -34,7 +36,24 @@ def create_sim_app(settings: SimWorkerSettings | None = None, simulator: Simulat
     settings = settings or load_settings(SimWorkerSettings)
     size = (settings.default_image_size, settings.default_image_size)
     sim = simulator or Simulator(cache_size=settings.model_cache_size, default_image_size=size)
-    app = create_app("ReflectVLM sim_worker", VERSION, settings=settings)
+    @asynccontextmanager
+    async def lifespan(_app: FastAPI):
+        try:
+            await asyncio.to_thread(sim.warm_up)
+        except Exception as exc:  # stay up and say why on /readyz
+            warm_up_error.append(f"{type(exc).__name__}: {exc}")
+        yield
+        sim.close()
+
+    def ready() -> bool:
+        if warm_up_error:
+            raise NotReady(f"simulator warm-up failed: {warm_up_error[0]}")
+        if not sim.warmed:
+            raise NotReady("simulator is warming up")
+        return True
+
+    warm_up_error: list[str] = []
+    app = create_app("ReflectVLM sim_worker", VERSION, settings=settings, ready_check=ready, lifespan=lifespan)
     registry = app.state.registry
     primitive_seconds = Histogram(
         "reflectvlm_sim_primitive_seconds",

@@ -60,10 +60,17 @@ class Simulator:
         self._cache_lock = threading.Lock()
         self.cache_hits = 0
         self.cache_misses = 0
+        self.warmed = False
         self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mujoco")
 
     def _on_sim_thread(self, fn, *args):
         return self._thread.submit(fn, *args).result()
+
+    def warm_up(self, seed: int = 0) -> None:
+        """Compile one scene and render it: proves MuJoCo and the GL backend work
+        before the service says it is ready."""
+        self.reset(TaskSpec(seed=seed), 0, (32, 32))
+        self.warmed = True
 
     def close(self) -> None:
         """Free the renderers on the thread that owns their GL context."""
