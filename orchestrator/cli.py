@@ -57,12 +57,13 @@ def _eval(args: argparse.Namespace) -> int:
         raise SystemExit(f"--seeds must be 1..{len(EVAL_INIT_SEEDS)}, got {args.seeds}")
     init_seeds = list(EVAL_INIT_SEEDS[: args.seeds])
     out = Path(args.out)
-    started = []
+    started, local_sims = [], []
     try:
         if args.in_process:
             from services.sim_worker.simulator import Simulator
 
             shared = Simulator()
+            local_sims.append(shared)
             make_sim = lambda: shared  # noqa: E731
         else:
             urls = list(args.sim_url or [])
@@ -81,6 +82,8 @@ def _eval(args: argparse.Namespace) -> int:
     finally:
         for proc in started:
             proc.stop()
+        for sim in local_sims:
+            sim.close()
     print(markdown_table(summary))
     for mode, m in summary["modes"].items():
         print(f"\n{mode}: steps per episode {json.dumps(m['steps_histogram'])}; "
