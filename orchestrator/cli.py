@@ -96,6 +96,28 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _collect(args: argparse.Namespace) -> int:
+    from orchestrator.collect import LLAVA_FILE, MANIFEST_FILE, CollectRequest, collect
+
+    try:
+        request = CollectRequest(out_dir=Path(args.out), tasks=args.tasks, inits=args.inits, limit=args.limit,
+                                 workers=args.workers, horizon=args.horizon, image_size=args.image_size,
+                                 max_steps=args.max_steps, policy=args.policy, sim_urls=tuple(args.sim_url or ()))
+        manifest = collect(request, progress=not args.quiet)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
+    run = manifest["run"]
+    print(f"collected {run['episodes_new']} new episode(s), {run['steps_new']} steps in {run['wall_s']:.1f} s "
+          f"({run['steps_per_s']:.2f} steps/s); skipped {manifest['episodes_skipped']} already complete")
+    print(f"dataset: {manifest['episodes']} episodes, {manifest['steps']} steps, "
+          f"{manifest['examples']['propose']} propose + {manifest['examples']['reflect']} reflect examples")
+    for case in run["failures"]:
+        print(f"  failed: task {case['task']} init_seed {case['init_seed']}: {case['reason']}")
+    out = Path(args.out)
+    print(f"wrote {out / LLAVA_FILE}, {out / MANIFEST_FILE}")
+    return 1 if run["failures"] else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="reflectvlm", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -120,6 +142,20 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--max-steps", type=int, default=50)
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     ev.set_defaults(func=_eval)
+
+    co = sub.add_parser("collect", help="roll out the expert and build the LLaVA training set")
+    co.add_argument("--tasks", default="train", help="task set: train, eval<N>, seeds:<a>-<b>")
+    co.add_argument("--inits", type=int, default=5, help="init seeds 0..N-1 per task")
+    co.add_argument("--workers", type=int, default=2, help="worker processes, one simulator each")
+    co.add_argument("--out", required=True, help="output directory (a rerun skips finished episodes)")
+    co.add_argument("--horizon", type=int, default=5, help="reflection horizon H (plan length, future frame t+H)")
+    co.add_argument("--image-size", type=int, default=224, help="square frame side in pixels")
+    co.add_argument("--sim-url", action="append", help="sim worker URL(s); default: a simulator in each worker")
+    co.add_argument("--limit", type=int, default=0, help="only the first N tasks of the set")
+    co.add_argument("--policy", default="expert", choices=["expert"], help="policy that acts")
+    co.add_argument("--max-steps", type=int, default=50)
+    co.add_argument("--quiet", action="store_true", help="no progress bar")
+    co.set_defaults(func=_collect)
     return parser
 
 

@@ -243,3 +243,238 @@ __all__ = [
     "TaskSpec",
     "image_size_wh",
 ]
+
+
+# --- vlm_server -------------------------------------------------------------
+
+from pydantic import field_validator  # noqa: E402
+
+MAX_HISTORY_ACTIONS = 50  # the prompt shows the last 10; more is accepted and cut
+MAX_REFLECT_PLAN = 10
+MAX_TOP_K = 64
+MAX_CHAT_TOKENS = 512
+MAX_CHAT_MESSAGES = 64
+
+
+def check_colors(value: Any) -> list[str]:
+    """The board's colours: 1..MAX_PIECES distinct names from the palette (case and
+    surrounding spaces ignored), in the order given."""
+    from .actions import COLORS
+
+    valid = ", ".join(COLORS)
+    if not isinstance(value, list) or not value:
+        raise ValueError(f"colors must be a non-empty list of the board's piece colours, chosen from: {valid}")
+    if not all(isinstance(c, str) for c in value):
+        raise ValueError(f"colors must be colour names (strings), chosen from: {valid}")
+    colors = [c.strip().lower() for c in value]
+    unknown = [c for c in colors if c not in COLORS]
+    if unknown:
+        raise ValueError(f"unknown colour(s) {', '.join(repr(c) for c in unknown)}: valid colours are {valid}")
+    dupes = sorted({c for c in colors if colors.count(c) > 1})
+    if dupes:
+        raise ValueError(f"duplicate colour(s) {', '.join(repr(c) for c in dupes)}: each colour may appear once")
+    if len(colors) > MAX_PIECES:
+        raise ValueError(f"at most {MAX_PIECES} colours (one per piece), got {len(colors)}")
+    return colors
+
+
+BoardColors = Annotated[
+    list[str],
+    Field(
+        description="the colours of the pieces on this board (1..8 distinct palette names)",
+        json_schema_extra={"minItems": 1, "maxItems": MAX_PIECES},
+    ),
+]
+
+
+class _PolicyRequest(RequestModel):
+    goal_image: ImagePayload = Field(description="the goal state (the board fully assembled)")
+    image: ImagePayload = Field(description="the current observation")
+    history: list[ActionText] = Field(
+        default_factory=list,
+        max_length=MAX_HISTORY_ACTIONS,
+        description="actions executed so far, oldest first (the prompt shows the last 10)",
+    )
+    colors: BoardColors
+    top_k: int | None = Field(
+        None, ge=1, le=MAX_TOP_K, description="return only the k best candidates (default: every legal action)"
+    )
+
+    @field_validator("colors", mode="before")
+    @classmethod
+    def _check_colors(cls, value: Any) -> list[str]:
+        return check_colors(value)
+
+
+class ProposeRequest(_PolicyRequest):
+    """``POST /v1/propose``: the next action from the goal and current images."""
+
+
+class ReflectRequest(_PolicyRequest):
+    """``POST /v1/reflect``: the next action, revised after seeing where the plan leads."""
+
+    future_image: ImagePayload = Field(description="the (imagined) state after executing the whole plan")
+    plan: list[ActionText] = Field(
+        min_length=1, max_length=MAX_REFLECT_PLAN, description="the planned next actions (1..10)"
+    )
+
+
+class ActionCandidate(ResponseModel):
+    action: str
+    logprob: float = Field(description="log-probability of the action text under the model (EOS included)")
+
+
+class PolicyResponse(ResponseModel):
+    """Answer of ``/v1/propose`` and ``/v1/reflect``."""
+
+    action: str = Field(description="the best legal action")
+    candidates: list[ActionCandidate] = Field(description="legal actions, best first (top_k of them if asked)")
+    model_version: str
+    latency_ms: float = Field(description="time spent in the server, queueing and batching included")
+
+
+ProposeResponse = PolicyResponse
+ReflectResponse = PolicyResponse
+
+
+# OpenAI-compatible chat subset. Requests ignore fields they do not know (OpenAI
+# clients send many optional parameters); the ones this server cannot honour are
+# checked explicitly.
+
+
+class ChatTextPart(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+
+    type: Literal["text"]
+    text: str
+
+
+class ChatImageURL(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+
+    url: str = Field(description="a 'data:image/png;base64,...' URL (nothing is fetched from the network)")
+    detail: str | None = None
+
+
+class ChatImagePart(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+
+    type: Literal["image_url"]
+    image_url: ChatImageURL
+
+
+ChatContentPart = Annotated[ChatTextPart | ChatImagePart, Field(discriminator="type")]
+
+
+class ChatMessage(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+
+    role: Literal["system", "user", "assistant", "developer"]
+    content: str | list[ChatContentPart] | None = None
+
+
+class ChatCompletionRequest(BaseModel):
+    """``POST /v1/chat/completions``: greedy decoding; ``temperature`` is accepted and ignored."""
+
+    model_config = ConfigDict(extra="ignore")
+
+    model: str = Field(description="any name; the answer names the model actually served")
+    messages: list[ChatMessage] = Field(min_length=1, max_length=MAX_CHAT_MESSAGES)
+    max_tokens: int | None = Field(None, ge=1, le=MAX_CHAT_TOKENS, description="new tokens at most (default 16)")
+    max_completion_tokens: int | None = Field(None, ge=1, le=MAX_CHAT_TOKENS, description="alias of max_tokens")
+    temperature: float | None = Field(None, ge=0, le=2, description="accepted and ignored (decoding is greedy)")
+    n: int = Field(1, description="only 1 is supported")
+    stream: bool = Field(False, description="streaming is not supported")
+
+    @field_validator("n")
+    @classmethod
+    def _one_choice(cls, value: int) -> int:
+        if value != 1:
+            raise ValueError(f"only n=1 is supported, got n={value}")
+        return value
+
+    @field_validator("stream")
+    @classmethod
+    def _no_stream(cls, value: bool) -> bool:
+        if value:
+            raise ValueError("streaming is not supported: send stream=false (or leave it out)")
+        return value
+
+
+class ChatResponseMessage(ResponseModel):
+    role: Literal["assistant"] = "assistant"
+    content: str
+
+
+class ChatChoice(ResponseModel):
+    index: int = 0
+    message: ChatResponseMessage
+    finish_reason: str = "stop"
+
+
+class ChatUsage(ResponseModel):
+    prompt_tokens: int
+    completion_tokens: int
+    total_tokens: int
+
+
+class ChatCompletionResponse(ResponseModel):
+    id: str
+    object: Literal["chat.completion"] = "chat.completion"
+    created: int
+    model: str
+    choices: list[ChatChoice]
+    usage: ChatUsage
+
+
+class ModelCard(ResponseModel):
+    id: str
+    object: Literal["model"] = "model"
+    owned_by: str = "reflectvlm"
+
+
+class ModelList(ResponseModel):
+    object: Literal["list"] = "list"
+    data: list[ModelCard]
+
+
+class ReloadRequest(RequestModel):
+    checkpoint: str = Field(
+        min_length=1, max_length=4096, description="a local save_pretrained directory (relative: to the repo root)"
+    )
+
+
+class ReloadResponse(ResponseModel):
+    model_version: str
+    previous_version: str | None = None
+    checkpoint: str
+
+
+__all__ += [  # noqa: PLE0605
+    "MAX_CHAT_TOKENS",
+    "MAX_HISTORY_ACTIONS",
+    "MAX_REFLECT_PLAN",
+    "MAX_TOP_K",
+    "ActionCandidate",
+    "BoardColors",
+    "ChatChoice",
+    "ChatCompletionRequest",
+    "ChatCompletionResponse",
+    "ChatContentPart",
+    "ChatImagePart",
+    "ChatImageURL",
+    "ChatMessage",
+    "ChatResponseMessage",
+    "ChatTextPart",
+    "ChatUsage",
+    "ModelCard",
+    "ModelList",
+    "PolicyResponse",
+    "ProposeRequest",
+    "ProposeResponse",
+    "ReflectRequest",
+    "ReflectResponse",
+    "ReloadRequest",
+    "ReloadResponse",
+    "check_colors",
+]

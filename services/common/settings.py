@@ -156,3 +156,38 @@ __all__ = [
     "env_vars",
     "load_settings",
 ]
+
+
+from pathlib import Path  # noqa: E402
+
+REPO_ROOT = Path(__file__).resolve().parents[2]  # the parent of the ``services`` package
+
+
+class VLMServerSettings(ServiceSettings):
+    """Settings of the vlm_server service (``REFLECTVLM_VLM_*``)."""
+
+    model_config = SettingsConfigDict(env_prefix="REFLECTVLM_VLM_", extra="ignore", case_sensitive=False)
+
+    port: int = Field(8002, ge=0, le=65535, description="TCP port to listen on")
+    checkpoint: str = Field(
+        "models/vlm-default",
+        min_length=1,
+        description="the checkpoint to serve: a local save_pretrained directory (relative paths: to the repo root)",
+    )
+    max_batch_size: int = Field(16, ge=1, le=1024, description="score requests run together in one forward pass")
+    max_wait_ms: float = Field(
+        5.0, ge=0, le=10_000, description="how long the first request of a batch waits for others (milliseconds)"
+    )
+    max_queue: int = Field(256, ge=1, description="score requests waiting at most; more are answered 503 + Retry-After")
+    torch_threads: int = Field(2, ge=1, le=256, description="torch intra-op threads for the model")
+    image_max_side: int = Field(
+        1024, ge=MIN_IMAGE_SIDE, le=4096, description="largest width or height of an image a request may send"
+    )
+
+    def checkpoint_path(self, checkpoint: str | None = None) -> Path:
+        """``checkpoint`` (default: this setting) as a path; relative resolves against the repo root."""
+        path = Path(checkpoint if checkpoint is not None else self.checkpoint).expanduser()
+        return path if path.is_absolute() else REPO_ROOT / path
+
+
+__all__ += ["REPO_ROOT", "VLMServerSettings"]

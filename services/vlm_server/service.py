@@ -1,0 +1,214 @@
+"""What the vlm_server routes call: wire requests -> prompts and images -> the model,
+and back. No HTTP here: errors are :class:`ActionError` / :class:`ImageError` /
+:class:`ModelLoadError`, which the HTTP layer turns into 4xx answers.
+
+* :func:`propose_score_request` / :func:`reflect_score_request` build the
+  :class:`ScoreRequest` of a ``/v1/propose`` / ``/v1/reflect`` call: images decoded
+  and bounded, history and plan parsed against the board's colours, the paper's
+  prompt, every legal action as a candidate.
+* :func:`chat_inputs` turns OpenAI chat messages into one prompt with an image
+  token where each image was.
+* :class:`PolicySlot` holds the policy being served and swaps it atomically.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from services.common.actions import ActionError, normalize_action
+from services.common.images import ImageError, data_url_to_payload, decode_image
+from services.common.schemas import (
+    ActionCandidate,
+    ChatCompletionRequest,
+    ChatImagePart,
+    ImagePayload,
+    PolicyResponse,
+    ProposeRequest,
+    ReflectRequest,
+)
+
+from . import prompts
+from .model import ModelLoadError, ScoreRequest, VLMPolicy, candidates_for
+
+DEFAULT_CHAT_TOKENS = 16
+
+
+class ChatInputError(ValueError):
+    """Chat messages this server cannot turn into a prompt (the message says why)."""
+WARM_UP_COLORS = ("blue", "red")
+WARM_UP_SIDE = 224
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+def decode_field(payload: ImagePayload, name: str, max_side: int) -> np.ndarray:
+    """Decode one image field; errors name the field."""
+    if max(payload.width, payload.height) > max_side:
+        raise ImageError(
+            f"{name}: image is {payload.width}x{payload.height}, at most {max_side} pixels per side allowed"
+        )
+    try:
+        return decode_image(payload, max_pixels=max_side * max_side)
+    except ImageError as exc:
+        raise ImageError(f"{name}: {exc}") from exc
+
+
+def check_actions(texts: Sequence[str], colors: Sequence[str], name: str) -> list[str]:
+    """Canonical spellings of ``texts``; an invalid one is an :class:`ActionError`
+    naming its position and listing what is valid on this board."""
+    out = []
+    for i, text in enumerate(texts):
+        try:
+            out.append(normalize_action(text, colors))
+        except ActionError as exc:
+            raise ActionError(f"{name}[{i}]: {exc.message}", got=exc.got, valid=exc.valid) from exc
+    return out
+
+
+def propose_score_request(req: ProposeRequest, max_side: int) -> ScoreRequest:
+    history = check_actions(req.history, req.colors, "history")
+    images = [decode_field(req.goal_image, "goal_image", max_side), decode_field(req.image, "image", max_side)]
+    return ScoreRequest(prompts.propose_prompt(history, req.colors), images, candidates_for(req.colors))
+
+
+def reflect_score_request(req: ReflectRequest, max_side: int) -> ScoreRequest:
+    history = check_actions(req.history, req.colors, "history")
+    plan = check_actions(req.plan, req.colors, "plan")
+    images = [
+        decode_field(req.goal_image, "goal_image", max_side),
+        decode_field(req.image, "image", max_side),
+        decode_field(req.future_image, "future_image", max_side),
+    ]
+    return ScoreRequest(prompts.reflect_prompt(history, plan, req.colors), images, candidates_for(req.colors))
+
+
+def warm_up_request(side: int = WARM_UP_SIDE) -> ScoreRequest:
+    """A propose on blank images (what start-up and reload run once)."""
+    blank = np.zeros((side, side, 3), dtype=np.uint8)
+    return ScoreRequest(prompts.propose_prompt([], WARM_UP_COLORS), [blank, blank], candidates_for(WARM_UP_COLORS))
+
+
+def policy_response(ranked: Sequence[tuple[str, float]], top_k: int | None, model_version: str,
+                    latency_s: float) -> PolicyResponse:
+    shown = ranked if top_k is None else ranked[:top_k]
+    return PolicyResponse(
+        action=ranked[0][0],
+        candidates=[ActionCandidate(action=a, logprob=lp) for a, lp in shown],
+        model_version=model_version,
+        latency_ms=round(latency_s * 1000.0, 3),
+    )
+
+
+@dataclass
+class ChatInputs:
+    prompt: str
+    images: list[np.ndarray]
+    max_new_tokens: int
+
+
+def chat_inputs(req: ChatCompletionRequest, max_side: int) -> ChatInputs:
+    """The text parts of the user messages, in order, with an image token where
+    each image part is (parts joined by a space, messages by a newline). Only
+    ``data:image/png;base64`` URLs are accepted: nothing is fetched."""
+    messages, images = [], []
+    n_image = 0
+    for m_index, message in enumerate(req.messages):
+        if message.role != "user" or message.content is None:
+            continue
+        parts = [message.content] if isinstance(message.content, str) else message.content
+        texts = []
+        for p_index, part in enumerate(parts):
+            where = f"messages[{m_index}].content" + ("" if isinstance(message.content, str) else f"[{p_index}]")
+            if isinstance(part, ChatImagePart):
+                url = part.image_url.url
+                if not url.startswith("data:"):
+                    raise ImageError(
+                        f"{where}: only 'data:image/png;base64,...' image URLs are accepted (this server fetches "
+                        f"nothing from the network), got {url[:60]!r}"
+                    )
+                try:
+                    payload = data_url_to_payload(url)
+                except ImageError as exc:
+                    raise ImageError(f"{where}: {exc}") from exc
+                images.append(decode_field(payload, f"{where}.image_url", max_side))
+                texts.append(prompts.IMAGE_TOKEN)
+                n_image += 1
+            else:
+                text = part if isinstance(part, str) else part.text
+                if prompts.IMAGE_TOKEN in text:
+                    raise ChatInputError(
+                        f"{where}: text must not contain {prompts.IMAGE_TOKEN!r}; send each image as an "
+                        "image_url part where it belongs"
+                    )
+                texts.append(text)
+        messages.append(" ".join(t for t in texts if t))
+    prompt = "\n".join(m for m in messages if m)
+    if not prompt.strip():
+        raise ChatInputError("the messages hold no user text or image: expected at least one user message with content")
+    max_tokens = req.max_completion_tokens or req.max_tokens or DEFAULT_CHAT_TOKENS
+    return ChatInputs(prompt, images, max_tokens)
+
+
+def count_tokens(policy: VLMPolicy, text: str) -> int:
+    """Tokens of ``text`` under the policy's tokenizer (an image token counts as one)."""
+    return len(policy.tokenizer(text, add_special_tokens=False)["input_ids"])
+
+
+# --------------------------------------------------------------------------- the slot
+
+
+class PolicySlot:
+    """The policy being served. ``current`` is read per batch; :meth:`swap` replaces
+    it atomically (a batch already running finishes on the old one)."""
+
+    def __init__(self, policy: VLMPolicy | None = None) -> None:
+        self._policy = policy
+        self._lock = threading.Lock()
+        self.error: str | None = None  # why the last load failed, while none is loaded
+        self.warmed = False
+        self.reload_lock = threading.Lock()  # one reload at a time
+
+    @property
+    def current(self) -> VLMPolicy | None:
+        return self._policy
+
+    def swap(self, policy: VLMPolicy) -> VLMPolicy | None:
+        with self._lock:
+            old, self._policy = self._policy, policy
+            self.error = None
+            return old
+
+
+def load_policy(path: str | Path, warm_up: bool = True) -> VLMPolicy:
+    """Load a checkpoint directory and (by default) score once on blank images, so a
+    checkpoint that loads but cannot score is refused before it serves."""
+    policy = VLMPolicy.load(path)
+    if warm_up:
+        try:
+            policy.score([warm_up_request()])
+        except Exception as exc:
+            raise ModelLoadError(f"checkpoint {path} loaded but failed to score: {type(exc).__name__}: {exc}") from exc
+    return policy
+
+
+__all__ = [
+    "DEFAULT_CHAT_TOKENS",
+    "ChatInputError",
+    "ChatInputs",
+    "PolicySlot",
+    "chat_inputs",
+    "check_actions",
+    "count_tokens",
+    "decode_field",
+    "load_policy",
+    "policy_response",
+    "propose_score_request",
+    "reflect_score_request",
+    "warm_up_request",
+]

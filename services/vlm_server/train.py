@@ -1,0 +1,246 @@
+"""Behaviour cloning of the VLM on LLaVA-format conversation data (full fine-tune or
+LoRA), with a held-out split by board, ``save_pretrained`` checkpoints and a record
+of data, config and time beside each checkpoint.
+
+The loss is the paper's: cross-entropy on the answer tokens (the expert action)
+after the propose or reflect prompt; the prompt tokens are not supervised.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import re
+import subprocess
+import time
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+from tqdm import tqdm
+
+from services.common.actions import parse_action
+
+from .model import ScoreRequest, TinyLlavaSpec, VLMPolicy, build_processor, build_tiny_model, build_tokenizer, candidates_for
+
+_COLORS_IN_PROMPT = re.compile(r"following list: ([a-z, ]+)\.")
+
+
+@dataclass
+class TrainConfig:
+    data: list[str]
+    out: str
+    init: str | None = None  # a checkpoint directory to start from; None builds the embedded default
+    lora: bool = False
+    lora_rank: int = 16
+    epochs: float = 1.0
+    batch_size: int = 16
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    warmup: float = 0.03
+    held_out_from: int = 900  # task seeds >= this (in the training range) are held out
+    eval_examples: int = 2000
+    seed: int = 0
+    threads: int = 2
+    max_examples: int = 0
+    spec: dict = field(default_factory=dict)
+
+
+@dataclass
+class Example:
+    prompt: str
+    images: list[str]
+    answer: str
+    kind: str
+    task: int
+    acceptable: list[str]
+
+    @property
+    def colors(self) -> list[str]:
+        match = _COLORS_IN_PROMPT.search(self.prompt)
+        if not match:
+            raise ValueError(f"no colour list in prompt: {self.prompt[-120:]!r}")
+        return [c.strip() for c in match.group(1).split(",")]
+
+
+def load_examples(data_dirs: Sequence[str | Path]) -> list[Example]:
+    """Examples of every ``llava.json`` given (a directory holding one, or the file)."""
+    examples = []
+    for item in data_dirs:
+        path = Path(item)
+        file = path / "llava.json" if path.is_dir() else path
+        if not file.exists():
+            raise FileNotFoundError(f"expected a LLaVA dataset at {file} (run `reflectvlm collect` first)")
+        root = file.parent
+        for row in json.loads(file.read_text()):
+            human = next(c["value"] for c in row["conversations"] if c["from"] == "human")
+            answer = next(c["value"] for c in row["conversations"] if c["from"] == "gpt")
+            examples.append(
+                Example(human, [str(root / p) for p in row["image"]], answer, row.get("kind", "propose"),
+                        int(row.get("task", -1)), list(row.get("acceptable", [answer])))
+            )
+    return examples
+
+
+def split_by_board(examples: list[Example], held_out_from: int) -> tuple[list[Example], list[Example]]:
+    train = [e for e in examples if e.task < held_out_from]
+    held = [e for e in examples if e.task >= held_out_from]
+    return train, held
+
+
+def _image(path: str) -> Image.Image:
+    with Image.open(path) as im:
+        return im.convert("RGB")
+
+
+def collate(processor, batch: list[Example]) -> dict:
+    """Right-padded inputs with labels on the answer tokens and end-of-sequence only."""
+    tok = processor.tokenizer
+    texts = [f"{e.prompt} {e.answer}" for e in batch]
+    inputs = processor(text=texts, images=[[_image(p) for p in e.images] for e in batch], return_tensors="pt",
+                       padding=True, padding_side="right")
+    ids, mask = inputs["input_ids"], inputs["attention_mask"]
+    lengths = mask.sum(dim=1)
+    eos = torch.full((ids.shape[0], 1), tok.pad_token_id, dtype=ids.dtype)
+    ids = torch.cat([ids, eos], dim=1)
+    mask = torch.cat([mask, torch.zeros_like(eos)], dim=1)
+    labels = torch.full_like(ids, -100)
+    for row, example in enumerate(batch):
+        n = len(tok(example.answer, add_special_tokens=False)["input_ids"])
+        end = int(lengths[row])
+        ids[row, end] = tok.eos_token_id
+        mask[row, end] = 1
+        labels[row, end - n : end + 1] = ids[row, end - n : end + 1]
+    inputs["input_ids"], inputs["attention_mask"], inputs["labels"] = ids, mask, labels
+    return inputs
+
+
+def build_model(config: TrainConfig):
+    """The starting point: a checkpoint (full or LoRA) or a freshly built default."""
+    if config.init:
+        policy = VLMPolicy.load(config.init)
+        model, processor = policy.model, policy.processor
+    else:
+        tokenizer = build_tokenizer()
+        spec = TinyLlavaSpec(**config.spec)
+        processor = build_processor(tokenizer, spec)
+        model = build_tiny_model(spec, tokenizer, seed=config.seed)
+    if config.lora:
+        from peft import LoraConfig, get_peft_model
+
+        lora = LoraConfig(r=config.lora_rank, lora_alpha=2 * config.lora_rank, lora_dropout=0.0,
+                          target_modules=r".*language_model.*\.(q_proj|k_proj|v_proj|o_proj)")
+        model = get_peft_model(model, lora)
+    return model, processor
+
+
+def train(config: TrainConfig, progress: bool = True) -> dict:
+    torch.set_num_threads(config.threads)
+    torch.manual_seed(config.seed)
+    started = time.time()
+    examples = load_examples(config.data)
+    train_set, held_out = split_by_board(examples, config.held_out_from)
+    if config.max_examples:
+        train_set = random.Random(config.seed).sample(train_set, min(config.max_examples, len(train_set)))
+    if not train_set:
+        raise ValueError(f"no training examples with task seed < {config.held_out_from} in {config.data}")
+    model, processor = build_model(config)
+    model.train()
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
+    steps_per_epoch = math.ceil(len(train_set) / config.batch_size)
+    total = max(1, int(steps_per_epoch * config.epochs))
+    warmup = max(1, int(config.warmup * total))
+
+    def lr_at(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / warmup
+        return 0.5 * (1 + math.cos(math.pi * (step - warmup) / max(1, total - warmup)))
+
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_at)
+    rng = random.Random(config.seed)
+    order: list[Example] = []
+    losses = []
+    bar = tqdm(range(total), desc="train-vlm", unit="step", disable=not progress)
+    for step in bar:
+        if not order:
+            order = train_set[:]
+            rng.shuffle(order)
+        batch, order = order[: config.batch_size], order[config.batch_size :]
+        loss = model(**collate(processor, batch)).loss
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        optimizer.step()
+        scheduler.step()
+        optimizer.zero_grad(set_to_none=True)
+        losses.append(float(loss))
+        if step % 10 == 0:
+            bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}", lr=f"{scheduler.get_last_lr()[0]:.2e}")
+    bar.close()
+    train_seconds = time.time() - started
+
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if config.lora and config.init:
+        model.save_pretrained(str(out))  # an adapter over the --init checkpoint it names
+    else:
+        if config.lora:
+            model = model.merge_and_unload()  # the embedded default ships as one plain checkpoint
+        VLMPolicy(model.eval(), processor, "training").save(out)
+    policy = VLMPolicy.load(out)  # score what was saved (fp16 weights)
+    metrics = evaluate_accuracy(policy, [e for e in held_out if e.kind == "propose"][: config.eval_examples])
+    record = {
+        "config": asdict(config),
+        "data": {"train_examples": len(train_set), "held_out_examples": len(held_out),
+                 "held_out_boards": sorted({e.task for e in held_out})[:3] + ["..."],
+                 "kinds": dict(Counter(e.kind for e in train_set))},
+        "steps": total,
+        "final_loss": float(np.mean(losses[-50:])),
+        "train_seconds": round(train_seconds, 1),
+        "held_out": metrics,
+        "model_version": policy.model_version,
+        "git_commit": _git_commit(),
+        "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    (out / "training_record.json").write_text(json.dumps(record, indent=2) + "\n")
+    return record
+
+
+def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: int = 8,
+                      progress: bool = True) -> dict:
+    """A proposal is right when it is in the expert's acceptable set; exact match is
+    beside it; both broken down by the expert's verb."""
+    right, exact = Counter(), Counter()
+    totals = Counter()
+    bar = tqdm(range(0, len(examples), batch_size), desc="eval", unit="batch", disable=not progress)
+    for start in bar:
+        chunk = examples[start : start + batch_size]
+        requests = [ScoreRequest(e.prompt, [np.asarray(_image(p)) for p in e.images], candidates_for(e.colors))
+                    for e in chunk]
+        for example, ranked in zip(chunk, policy.score(requests)):
+            best = ranked[0][0]
+            verb = parse_action(example.answer).verb
+            totals[verb] += 1
+            right[verb] += best in example.acceptable
+            exact[verb] += best == example.answer
+    n = sum(totals.values())
+    return {
+        "states": n,
+        "accuracy": sum(right.values()) / max(1, n),
+        "exact_match": sum(exact.values()) / max(1, n),
+        "by_verb": {v: {"states": totals[v], "accuracy": right[v] / totals[v], "exact_match": exact[v] / totals[v]}
+                    for v in sorted(totals)},
+    }
+
+
+def _git_commit() -> str | None:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+                              cwd=Path(__file__).resolve().parents[2]).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
