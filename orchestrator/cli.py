@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-SERVICES = ("sim-worker",)
+SERVICES = ("sim-worker", "vlm-server")
 
 
 def _serve(args: argparse.Namespace) -> int:
@@ -26,6 +26,18 @@ def _serve(args: argparse.Namespace) -> int:
             from services.sim_worker.app import create_sim_app
 
             run_server(create_sim_app(settings), settings)
+    elif args.service == "vlm-server":
+        from services.common.settings import VLMServerSettings, load_settings
+
+        overrides = {k: v for k, v in (("host", args.host), ("port", args.port), ("workers", args.workers)) if v}
+        settings = load_settings(VLMServerSettings, **overrides)
+        configure_logging(settings.log_level)
+        if settings.workers > 1:
+            run_server("services.vlm_server.app:app_from_env", settings, factory=True)
+        else:
+            from services.vlm_server.app import create_vlm_app
+
+            run_server(create_vlm_app(settings), settings)
     return 0
 
 
@@ -118,6 +130,43 @@ def _collect(args: argparse.Namespace) -> int:
     return 1 if run["failures"] else 0
 
 
+def _spec(values: list[str]) -> dict:
+    """--spec key=value pairs for TinyLlavaSpec (integers)."""
+    spec = {}
+    for item in values or []:
+        key, sep, value = item.partition("=")
+        if not sep or not value.isdigit():
+            raise SystemExit(f"--spec expects key=integer (e.g. text_hidden=160), got {item!r}")
+        spec[key] = int(value)
+    return spec
+
+
+def _train_vlm(args: argparse.Namespace) -> int:
+    from services.vlm_server.train import TrainConfig, train
+
+    config = TrainConfig(data=args.data, out=args.out, init=args.init, lora=args.lora, lora_rank=args.lora_rank,
+                         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, held_out_from=args.held_out_from,
+                         eval_examples=args.eval_states, seed=args.seed, threads=args.threads,
+                         max_examples=args.max_examples, spec=_spec(args.spec))
+    record = train(config, progress=not args.quiet)
+    print(json.dumps({k: record[k] for k in ("steps", "final_loss", "train_seconds", "held_out", "model_version")},
+                     indent=2))
+    return 0
+
+
+def _eval_vlm(args: argparse.Namespace) -> int:
+    import torch
+
+    from services.vlm_server.model import VLMPolicy
+    from services.vlm_server.train import evaluate_accuracy, load_examples
+
+    torch.set_num_threads(args.threads)
+    examples = [e for e in load_examples(args.data) if e.kind == args.kind and e.task >= args.held_out_from]
+    metrics = evaluate_accuracy(VLMPolicy.load(args.checkpoint), examples[: args.states], progress=not args.quiet)
+    print(json.dumps(metrics, indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="reflectvlm", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -156,6 +205,34 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--max-steps", type=int, default=50)
     co.add_argument("--quiet", action="store_true", help="no progress bar")
     co.set_defaults(func=_collect)
+
+    tr = sub.add_parser("train-vlm", help="behaviour cloning of the VLM on collected LLaVA-format data")
+    tr.add_argument("--data", action="append", required=True, help="collect output dir(s) holding llava.json")
+    tr.add_argument("--out", required=True, help="checkpoint directory to write (save_pretrained)")
+    tr.add_argument("--init", help="start from this checkpoint directory (default: build the embedded model)")
+    tr.add_argument("--lora", action="store_true", help="train LoRA adapters instead of all weights")
+    tr.add_argument("--lora-rank", type=int, default=16)
+    tr.add_argument("--epochs", type=float, default=1.0)
+    tr.add_argument("--batch-size", type=int, default=16)
+    tr.add_argument("--lr", type=float, default=1e-3)
+    tr.add_argument("--held-out-from", type=int, default=900, help="task seeds >= this are held out")
+    tr.add_argument("--eval-states", type=int, default=2000, help="held-out propose states scored at the end")
+    tr.add_argument("--max-examples", type=int, default=0, help="subsample the training set (0: all)")
+    tr.add_argument("--spec", action="append", help="embedded model size, key=value (TinyLlavaSpec fields)")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--threads", type=int, default=2, help="torch threads")
+    tr.add_argument("--quiet", action="store_true")
+    tr.set_defaults(func=_train_vlm)
+
+    ev_vlm = sub.add_parser("eval-vlm", help="next-action accuracy of a checkpoint against the expert")
+    ev_vlm.add_argument("--checkpoint", required=True)
+    ev_vlm.add_argument("--data", action="append", required=True)
+    ev_vlm.add_argument("--states", type=int, default=2000)
+    ev_vlm.add_argument("--kind", choices=("propose", "reflect"), default="propose")
+    ev_vlm.add_argument("--held-out-from", type=int, default=900)
+    ev_vlm.add_argument("--threads", type=int, default=2)
+    ev_vlm.add_argument("--quiet", action="store_true")
+    ev_vlm.set_defaults(func=_eval_vlm)
     return parser
 
 

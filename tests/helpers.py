@@ -48,7 +48,8 @@ def serve_app(app: Any, *, host: str = LOOPBACK, timeout: float = 30.0, **config
         with serve_app(create_app(...)) as base_url:
             httpx.get(f"{base_url}/healthz")
     """
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    # IPPROTO_TCP so asyncio sets TCP_NODELAY (else every response waits ~40 ms for a delayed ACK)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM, socket.IPPROTO_TCP)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     sock.bind((host, 0))
     port = sock.getsockname()[1]

@@ -369,7 +369,7 @@ ChatContentPart = Annotated[ChatTextPart | ChatImagePart, Field(discriminator="t
 class ChatMessage(BaseModel):
     model_config = ConfigDict(extra="ignore")
 
-    role: Literal["system", "user", "assistant", "developer"]
+    role: Literal["system", "developer", "user", "assistant", "tool"]
     content: str | list[ChatContentPart] | None = None
 
 
@@ -450,7 +450,7 @@ class ReloadResponse(ResponseModel):
     checkpoint: str
 
 
-__all__ += [  # noqa: PLE0605
+__all__ += [
     "MAX_CHAT_TOKENS",
     "MAX_HISTORY_ACTIONS",
     "MAX_REFLECT_PLAN",

@@ -227,14 +227,14 @@ class VLMPolicy:
             ids[i, : len(seq)] = torch.tensor(seq)
             cand_mask[i, : len(seq)] = 1
         index = torch.tensor(rows)
-        cache = out.past_key_values
+        cache = getattr(out, "cache", None) or out.past_key_values
         cache.reorder_cache(index)
         start = positions[index, -1:] + 1
         cont = self.model(
             input_ids=ids,
             attention_mask=torch.cat([mask[index], cand_mask], dim=1),
             position_ids=start + torch.arange(width).unsqueeze(0),
-            past_key_values=cache,
+            cache=cache,
             use_cache=True,
         )
         logprobs = torch.log_softmax(cont.logits.float(), dim=-1)

@@ -188,7 +188,12 @@ class PolicySlot:
 def load_policy(path: str | Path, warm_up: bool = True) -> VLMPolicy:
     """Load a checkpoint directory and (by default) score once on blank images, so a
     checkpoint that loads but cannot score is refused before it serves."""
-    policy = VLMPolicy.load(path)
+    try:
+        policy = VLMPolicy.load(path)
+    except ModelLoadError:
+        raise
+    except Exception as exc:  # a corrupt file raises whatever its reader raises
+        raise ModelLoadError(f"cannot load a checkpoint from {path}: {type(exc).__name__}: {exc}") from exc
     if warm_up:
         try:
             policy.score([warm_up_request()])

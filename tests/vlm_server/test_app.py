@@ -1,0 +1,480 @@
+"""The vlm_server HTTP service (DESIGN.md section 3.2) under real uvicorn on loopback,
+serving an untrained tiny checkpoint (constrained decoding still gives legal actions).
+
+Covers propose/reflect (legal, sorted, top_k, equal to a direct ``policy.score``),
+every kind of bad input (a 4xx that says what was expected), the OpenAI-compatible
+chat and models routes through the official ``openai`` client, checkpoint reload,
+batching of concurrent requests into fewer forward passes, the bounded queue (503 +
+Retry-After), readiness with a missing checkpoint, and the metrics.
+"""
+
+from __future__ import annotations
+
+import base64
+import re
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+import torch
+
+from services.common.actions import COLORS
+from services.common.images import decode_image, encode_image, payload_to_data_url
+from services.common.settings import VLMServerSettings, env_vars, load_settings
+from services.vlm_server import prompts
+from services.vlm_server.app import create_vlm_app
+from services.vlm_server.model import (
+    ScoreRequest,
+    TinyLlavaSpec,
+    VLMPolicy,
+    build_processor,
+    build_tiny_model,
+    build_tokenizer,
+    candidates_for,
+)
+from tests.helpers import serve_app, wait_for_http
+
+torch.set_num_threads(1)
+
+COLORS3 = ["red", "blue", "green"]
+README = Path(__file__).resolve().parents[2] / "README.md"
+
+
+# --------------------------------------------------------------------------- fixtures
+
+
+def make_checkpoint(path: Path, seed: int) -> Path:
+    spec = TinyLlavaSpec()
+    tok = build_tokenizer()
+    VLMPolicy(build_tiny_model(spec, tok, seed=seed), build_processor(tok, spec), "test").save(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("vlm")
+    return make_checkpoint(root / "tiny-a", 0), make_checkpoint(root / "tiny-b", 1)
+
+
+@pytest.fixture(scope="module")
+def policy(checkpoints) -> VLMPolicy:
+    """An independent load of checkpoint A, to compare the server against."""
+    return VLMPolicy.load(checkpoints[0])
+
+
+def settings_for(checkpoint: Path | str, **kw) -> VLMServerSettings:
+    kw.setdefault("torch_threads", 1)
+    return VLMServerSettings(port=0, checkpoint=str(checkpoint), auth_token=None, **kw)
+
+
+def wait_ready(url: str) -> None:
+    wait_for_http(f"{url}/readyz", timeout=60)
+
+
+@pytest.fixture(scope="module")
+def base_url(checkpoints):
+    """The main server: loads checkpoint A from settings at start-up."""
+    with serve_app(create_vlm_app(settings_for(checkpoints[0], image_max_side=256))) as url:
+        wait_ready(url)
+        yield url
+
+
+@pytest.fixture(scope="module")
+def http(base_url):
+    with httpx.Client(base_url=base_url, timeout=60.0) as client:
+        yield client
+
+
+def image(seed: int, side: int = 64) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 256, (side, side, 3), dtype=np.uint8)
+
+
+def payload(seed: int, side: int = 64) -> dict:
+    return encode_image(image(seed, side)).model_dump()
+
+
+def propose_body(seed: int = 0, **over) -> dict:
+    body = {"goal_image": payload(seed), "image": payload(seed + 1), "history": ["pick up red"], "colors": COLORS3}
+    body.update(over)
+    return body
+
+
+def reflect_body(seed: int = 0, **over) -> dict:
+    body = propose_body(seed, future_image=payload(seed + 2), plan=["insert red", "pick up blue"])
+    body.update(over)
+    return body
+
+
+def post_ok(http: httpx.Client, path: str, body: dict) -> dict:
+    resp = http.post(path, json=body)
+    assert resp.status_code == 200, f"{path} answered {resp.status_code}: {resp.text[:1000]}"
+    return resp.json()
+
+
+def direct(policy: VLMPolicy, body: dict, reflect: bool = False) -> list[tuple[str, float]]:
+    images = [decode_image(body["goal_image"]), decode_image(body["image"])]
+    if reflect:
+        images.append(decode_image(body["future_image"]))
+        text = prompts.reflect_prompt(body["history"], body["plan"], body["colors"])
+    else:
+        text = prompts.propose_prompt(body["history"], body["colors"])
+    return policy.score([ScoreRequest(text, images, candidates_for(body["colors"]))])[0]
+
+
+def assert_same(served: list[dict], expected: list[tuple[str, float]], tol: float) -> None:
+    got = {c["action"]: c["logprob"] for c in served}
+    assert set(got) == {a for a, _ in expected}
+    for action, logprob in expected:
+        assert abs(got[action] - logprob) <= tol, (action, got[action], logprob)
+
+
+# --------------------------------------------------------------------------- happy paths
+
+
+def test_ready_and_models(http, policy) -> None:
+    assert http.get("/healthz").json() == {"status": "ok"}
+    assert http.get("/readyz").json() == {"status": "ready"}
+    models = http.get("/v1/models").json()
+    assert models == {"object": "list", "data": [{"id": policy.model_version, "object": "model",
+                                                  "owned_by": "reflectvlm"}]}
+
+
+@pytest.mark.parametrize("path", ["/v1/propose", "/v1/reflect"])
+def test_policy_routes_return_legal_sorted_actions(http, policy, path) -> None:
+    body = reflect_body(3) if path == "/v1/reflect" else propose_body(3)
+    out = post_ok(http, path, body)
+    legal = candidates_for(COLORS3)
+    assert out["action"] in legal
+    actions = [c["action"] for c in out["candidates"]]
+    assert sorted(actions) == sorted(legal)
+    logprobs = [c["logprob"] for c in out["candidates"]]
+    assert logprobs == sorted(logprobs, reverse=True) and all(lp < 0 for lp in logprobs)
+    assert out["action"] == actions[0]
+    assert out["model_version"] == policy.model_version
+    assert out["latency_ms"] > 0
+    assert_same(out["candidates"], direct(policy, body, reflect=path == "/v1/reflect"), 1e-5)
+
+    top = post_ok(http, path, {**body, "top_k": 3})
+    assert [c["action"] for c in top["candidates"]] == actions[:3]
+    assert top["action"] == out["action"]
+
+
+def test_history_is_canonicalised(http, policy) -> None:
+    body = propose_body(5, history=["Pick up  RED.", "'insert red'"])
+    out = post_ok(http, "/v1/propose", body)
+    canonical = {**body, "history": ["pick up red", "insert red"]}
+    assert_same(out["candidates"], direct(policy, canonical), 1e-5)
+
+
+def test_all_palette_colours_and_large_top_k(http) -> None:
+    colors = list(COLORS[:8])
+    out = post_ok(http, "/v1/propose", propose_body(7, colors=colors, history=[], top_k=64))
+    assert len(out["candidates"]) == len(candidates_for(colors)) == 33
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def _bad_base64(body):
+    body["image"]["data"] = "!!!not base64!!!"
+
+
+def _not_png(body):
+    body["image"]["data"] = base64.b64encode(b"GIF89a" + b"\0" * 40).decode()
+
+
+def _wrong_size(body):
+    body["image"]["width"] = 65
+
+
+def _too_big(body):
+    body["image"] = payload(1, side=300)
+
+
+BAD_PROPOSE = [
+    ("bad base64", _bad_base64, "base64"),
+    ("not a PNG", _not_png, "PNG"),
+    ("declared size mismatch", _wrong_size, "does not match"),
+    ("image too large", _too_big, "at most 256"),
+    ("empty colours", lambda b: b.update(colors=[]), "blue, orange"),
+    ("unknown colour", lambda b: b.update(colors=["red", "teal"]), "valid colours are blue"),
+    ("duplicate colour", lambda b: b.update(colors=["red", "Red"]), "duplicate"),
+    ("too many colours", lambda b: b.update(colors=list(COLORS)), "at most 8"),
+    ("colour not a string", lambda b: b.update(colors=[1]), "strings"),
+    ("bad history action", lambda b: b.update(history=["jump red"]), "history[0]"),
+    ("history colour off the board", lambda b: b.update(history=["pick up pink"]), "history[0]"),
+    ("top_k zero", lambda b: b.update(top_k=0), "greater than or equal to 1"),
+    ("missing image", lambda b: b.pop("image"), "field required"),
+    ("misspelt field", lambda b: b.update(colours=COLORS3), "unknown field"),
+]
+
+
+@pytest.mark.parametrize("name,mutate,needle", BAD_PROPOSE, ids=[b[0] for b in BAD_PROPOSE])
+def test_bad_propose_is_a_422_that_says_why(http, name, mutate, needle) -> None:
+    body = propose_body(11)
+    mutate(body)
+    resp = http.post("/v1/propose", json=body)
+    assert resp.status_code == 422, resp.text
+    assert needle in resp.text, resp.text
+    assert resp.json()["error"]
+
+
+BAD_REFLECT = [
+    ("no future image", lambda b: b.pop("future_image"), "future_image"),
+    ("empty plan", lambda b: b.update(plan=[]), "plan"),
+    ("plan too long", lambda b: b.update(plan=["done"] * 11), "plan"),
+    ("bad plan action", lambda b: b.update(plan=["pick up red", "fly"]), "plan[1]"),
+    ("bad future image", lambda b: b["future_image"].update(data="AAAA"), "future_image"),
+]
+
+
+@pytest.mark.parametrize("name,mutate,needle", BAD_REFLECT, ids=[b[0] for b in BAD_REFLECT])
+def test_bad_reflect_is_a_422_that_says_why(http, name, mutate, needle) -> None:
+    body = reflect_body(13)
+    mutate(body)
+    resp = http.post("/v1/reflect", json=body)
+    assert resp.status_code == 422, resp.text
+    assert needle in resp.text, resp.text
+
+
+def test_invalid_action_lists_valid_colours(http) -> None:
+    resp = http.post("/v1/propose", json=propose_body(1, history=["insert pink"]))
+    assert resp.status_code == 422
+    body = resp.json()
+    assert "history[0]" in body["error"] and body["detail"]["got"] == "pink"
+    assert sorted(body["detail"]["valid"]) == sorted(COLORS3)
+
+
+def test_service_still_answers_after_bad_input(http) -> None:
+    assert http.post("/v1/propose", json={"nonsense": True}).status_code == 422
+    assert post_ok(http, "/v1/propose", propose_body(2))["action"] in candidates_for(COLORS3)
+
+
+# --------------------------------------------------------------------------- OpenAI-compatible chat
+
+
+def test_chat_completions_with_the_openai_client(base_url, policy) -> None:
+    openai = pytest.importorskip("openai")
+    client = openai.OpenAI(base_url=f"{base_url}/v1", api_key="unused", max_retries=0, timeout=60)
+    assert [m.id for m in client.models.list().data] == [policy.model_version]
+    url = payload_to_data_url(encode_image(image(21)))
+    reply = client.chat.completions.create(
+        model="anything",
+        max_tokens=5,
+        temperature=0,
+        messages=[
+            {"role": "system", "content": "ignored"},
+            {"role": "user", "content": [
+                {"type": "text", "text": "The image of the goal state is:"},
+                {"type": "image_url", "image_url": {"url": url}},
+                {"type": "text", "text": "What action should be taken next?"},
+            ]},
+        ],
+    )
+    assert reply.object == "chat.completion" and reply.model == policy.model_version
+    assert reply.choices[0].message.role == "assistant" and reply.choices[0].finish_reason == "stop"
+    content = reply.choices[0].message.content
+    expected = policy.generate(
+        f"The image of the goal state is: {prompts.IMAGE_TOKEN} What action should be taken next?",
+        [image(21)], 5,
+    )
+    assert content == expected
+    assert reply.usage.prompt_tokens > 0 and reply.usage.total_tokens == (
+        reply.usage.prompt_tokens + reply.usage.completion_tokens
+    )
+    with pytest.raises(openai.UnprocessableEntityError) as info:
+        client.chat.completions.create(
+            model="x", messages=[{"role": "user", "content": [
+                {"type": "image_url", "image_url": {"url": "https://example.com/a.png"}}]}],
+        )
+    assert "data:image/png" in str(info.value.body)  # the client hands over our {"error": message}
+
+
+def test_chat_completions_plain_http(http) -> None:
+    out = post_ok(http, "/v1/chat/completions", {"model": "m", "messages": [{"role": "user", "content": "hello"}]})
+    assert out["object"] == "chat.completion" and out["id"].startswith("chatcmpl-")
+    assert isinstance(out["created"], int) and out["choices"][0]["index"] == 0
+    assert isinstance(out["choices"][0]["message"]["content"], str)
+    assert set(out["usage"]) == {"prompt_tokens", "completion_tokens", "total_tokens"}
+
+
+@pytest.mark.parametrize(
+    "messages,needle",
+    [
+        ([{"role": "user", "content": [{"type": "image_url", "image_url": {"url": "file:///etc/passwd"}}]}],
+         "fetches nothing"),
+        ([{"role": "user", "content": [{"type": "image_url", "image_url": {"url": "data:image/png;base64,@@"}}]}],
+         "base64"),
+        ([{"role": "user", "content": "look at <image>"}], "image_url part"),
+        ([{"role": "system", "content": "only a system message"}], "no user text"),
+        ([{"role": "user", "content": [{"type": "audio", "audio": {}}]}], "invalid request"),
+        ([], "invalid request"),
+    ],
+)
+def test_bad_chat_is_a_422(http, messages, needle) -> None:
+    resp = http.post("/v1/chat/completions", json={"model": "m", "messages": messages})
+    assert resp.status_code == 422, resp.text
+    assert needle in resp.text
+
+
+def test_chat_rejects_streaming(http) -> None:
+    resp = http.post("/v1/chat/completions",
+                     json={"model": "m", "stream": True, "messages": [{"role": "user", "content": "hi"}]})
+    assert resp.status_code == 422 and "streaming is not supported" in resp.text
+
+
+# --------------------------------------------------------------------------- metrics
+
+
+def test_metrics(http, policy) -> None:
+    post_ok(http, "/v1/propose", propose_body(4))
+    text = http.get("/metrics").text
+    assert re.search(r'^reflectvlm_vlm_model_info\{version="%s"\} 1\.0$' % re.escape(policy.model_version),
+                     text, re.M), text
+    assert re.search(r"^reflectvlm_vlm_batch_size_count [1-9]", text, re.M)
+    assert re.search(r"^reflectvlm_vlm_queue_depth 0\.0$", text, re.M)
+    assert 'reflectvlm_http_requests_total{method="POST",route="/v1/propose",status="200"}' in text
+
+
+# --------------------------------------------------------------------------- reload
+
+
+def test_reload_swaps_and_a_bad_path_keeps_the_old(checkpoints, policy, tmp_path) -> None:
+    with serve_app(create_vlm_app(settings_for(checkpoints[0]), policy=policy)) as url:
+        wait_ready(url)
+        with httpx.Client(base_url=url, timeout=60) as http:
+            before = post_ok(http, "/v1/propose", propose_body(8))
+            assert before["model_version"] == policy.model_version
+
+            resp = http.post("/admin/reload", json={"checkpoint": str(tmp_path / "missing")})
+            assert resp.status_code == 422 and "does not exist" in resp.text and "still serving" in resp.text
+            (tmp_path / "junk").mkdir()
+            (tmp_path / "junk" / "config.json").write_text("{}")
+            resp = http.post("/admin/reload", json={"checkpoint": str(tmp_path / "junk")})
+            assert resp.status_code == 422, resp.text
+            assert post_ok(http, "/v1/propose", propose_body(8))["model_version"] == policy.model_version
+
+            swapped = post_ok(http, "/admin/reload", {"checkpoint": str(checkpoints[1])})
+            new_version = swapped["model_version"]
+            assert new_version != policy.model_version and swapped["previous_version"] == policy.model_version
+            after = post_ok(http, "/v1/propose", propose_body(8))
+            assert after["model_version"] == new_version
+            assert after["candidates"] != before["candidates"]
+            assert http.get("/v1/models").json()["data"][0]["id"] == new_version
+            text = http.get("/metrics").text
+            assert f'reflectvlm_vlm_model_info{{version="{new_version}"}} 1.0' in text
+            assert policy.model_version not in text
+
+
+# --------------------------------------------------------------------------- batching and the queue
+
+
+class CountingPolicy:
+    """Wraps a policy: counts ``score`` calls and requests; optionally slow."""
+
+    def __init__(self, inner: VLMPolicy, delay: float = 0.0) -> None:
+        self.inner = inner
+        self.delay = delay
+        self.calls: list[int] = []
+        self._lock = threading.Lock()
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def score(self, requests):
+        with self._lock:
+            self.calls.append(len(requests))
+        if self.delay:
+            time.sleep(self.delay)
+        return self.inner.score(requests)
+
+
+def test_concurrent_requests_are_batched_and_match_alone(checkpoints, policy) -> None:
+    counting = CountingPolicy(policy)
+    settings = settings_for(checkpoints[0], max_batch_size=8, max_wait_ms=300)
+    bodies = [propose_body(100 + 3 * i, history=[] if i % 2 else ["pick up blue"]) for i in range(8)]
+    alone = [direct(policy, b) for b in bodies]
+    with serve_app(create_vlm_app(settings, policy=counting)) as url:
+        wait_ready(url)
+        counting.calls.clear()  # drop the warm-up
+        with httpx.Client(base_url=url, timeout=60) as http:
+            barrier = threading.Barrier(len(bodies))
+
+            def call(body):
+                barrier.wait()
+                return post_ok(http, "/v1/propose", body)
+
+            with ThreadPoolExecutor(len(bodies)) as pool:
+                served = list(pool.map(call, bodies))
+    print("forward passes for 8 concurrent requests:", counting.calls)
+    assert sum(counting.calls) == 8 and len(counting.calls) < 8, counting.calls
+    for out, expected in zip(served, alone):
+        assert_same(out["candidates"], expected, 1e-4)
+        assert out["action"] == expected[0][0]
+
+
+def test_full_queue_is_a_503_with_retry_after(checkpoints, policy) -> None:
+    slow = CountingPolicy(policy, delay=0.5)
+    settings = settings_for(checkpoints[0], max_batch_size=1, max_wait_ms=0, max_queue=1)
+    with serve_app(create_vlm_app(settings, policy=slow)) as url:
+        wait_ready(url)
+        with httpx.Client(base_url=url, timeout=60) as http:
+            with ThreadPoolExecutor(5) as pool:
+                responses = list(pool.map(lambda i: http.post("/v1/propose", json=propose_body(i)), range(5)))
+            codes = sorted(r.status_code for r in responses)
+            assert 200 in codes and 503 in codes and set(codes) <= {200, 503}, codes
+            refused = next(r for r in responses if r.status_code == 503)
+            assert int(refused.headers["Retry-After"]) >= 1
+            assert "queue is full" in refused.json()["error"]
+            assert post_ok(http, "/v1/propose", propose_body(1))["action"]
+            rejected = re.search(r"^reflectvlm_vlm_queue_rejected_total (\S+)$", http.get("/metrics").text, re.M)
+            assert rejected and float(rejected.group(1)) >= 1
+
+
+# --------------------------------------------------------------------------- readiness
+
+
+def test_missing_checkpoint_is_not_ready_then_reload_fixes_it(tmp_path, checkpoints) -> None:
+    with serve_app(create_vlm_app(settings_for(tmp_path / "no-such-model"))) as url:
+        resp = wait_for_http(f"{url}/readyz", expect_status=None)
+        deadline = time.monotonic() + 30
+        while "does not exist" not in resp.text and time.monotonic() < deadline:
+            time.sleep(0.05)
+            resp = httpx.get(f"{url}/readyz")
+        assert resp.status_code == 503 and "does not exist" in resp.json()["reason"], resp.text
+        assert httpx.get(f"{url}/healthz").status_code == 200
+        refused = httpx.post(f"{url}/v1/propose", json=propose_body(0), timeout=30)
+        assert refused.status_code == 503 and "Retry-After" in refused.headers
+        assert httpx.get(f"{url}/v1/models").status_code == 503
+        fixed = httpx.post(f"{url}/admin/reload", json={"checkpoint": str(checkpoints[0])}, timeout=60)
+        assert fixed.status_code == 200 and fixed.json()["previous_version"] is None
+        assert httpx.get(f"{url}/readyz").status_code == 200
+
+
+# --------------------------------------------------------------------------- settings and CLI
+
+
+def test_settings_defaults_env_and_paths(monkeypatch) -> None:
+    for key in list(__import__("os").environ):
+        if key.upper().startswith("REFLECTVLM_VLM_"):
+            monkeypatch.delenv(key)
+    s = load_settings(VLMServerSettings)
+    assert (s.port, s.checkpoint, s.max_batch_size, s.max_wait_ms, s.max_queue, s.torch_threads,
+            s.image_max_side) == (8002, "models/vlm-default", 16, 5.0, 256, 2, 1024)
+    assert s.checkpoint_path() == Path(__file__).resolve().parents[2] / "models" / "vlm-default"
+    assert s.checkpoint_path("/abs/dir") == Path("/abs/dir")
+    monkeypatch.setenv("REFLECTVLM_VLM_MAX_BATCH_SIZE", "4")
+    assert load_settings(VLMServerSettings).max_batch_size == 4
+    documented = set(re.findall(r"`(REFLECTVLM_[A-Z0-9_]+)`", README.read_text()))
+    assert not set(env_vars(VLMServerSettings)) - documented
+
+
+def test_cli_knows_the_service() -> None:
+    from orchestrator.cli import build_parser
+
+    args = build_parser().parse_args(["serve", "vlm-server", "--port", "9002"])
+    assert (args.service, args.port) == ("vlm-server", 9002)

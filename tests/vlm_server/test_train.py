@@ -1,0 +1,104 @@
+"""Training on LLaVA-format data: labels on the answer only, checkpoints that reload
+and serve with identical scores, accuracy against the expert's acceptable set."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from services.common.images import encode_image
+from services.common.settings import VLMServerSettings
+from services.vlm_server import prompts
+from services.vlm_server.app import create_vlm_app
+from services.vlm_server.model import ScoreRequest, VLMPolicy, candidates_for
+from services.vlm_server.train import TrainConfig, collate, evaluate_accuracy, load_examples, train
+from tests.helpers import serve_app
+
+SPEC = dict(image_size=32, vision_hidden=32, vision_layers=1, text_hidden=32, text_layers=1, text_heads=2)
+COLORS = ["red", "blue"]
+
+
+def write_dataset(root: Path, n: int = 12) -> Path:
+    """A small LLaVA-format set: half the boards below seed 900 (train), half above."""
+    rng = np.random.default_rng(0)
+    rows = []
+    for i in range(n):
+        paths = []
+        for k in range(2):
+            name = f"img{i}_{k}.png"
+            Image.fromarray(rng.integers(0, 255, (48, 48, 3), dtype=np.uint8)).save(root / name)
+            paths.append(name)
+        answer = "insert red" if i % 2 else "pick up blue"
+        rows.append({
+            "id": str(i), "image": paths, "kind": "propose", "task": 5 if i < n // 2 else 950,
+            "acceptable": [answer], "init_seed": 0, "t": i,
+            "conversations": [{"from": "human", "value": prompts.propose_prompt(["pick up red"], COLORS)},
+                              {"from": "gpt", "value": answer}],
+        })
+    (root / "llava.json").write_text(json.dumps(rows))
+    return root
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    torch.set_num_threads(1)
+    data = write_dataset(tmp_path_factory.mktemp("data"))
+    out = tmp_path_factory.mktemp("ckpt") / "vlm"
+    record = train(TrainConfig(data=[str(data)], out=str(out), epochs=3, batch_size=4, spec=SPEC, threads=1,
+                               eval_examples=6), progress=False)
+    return data, out, record
+
+
+def test_labels_cover_the_answer_and_end_of_sequence_only(trained):
+    data, out, _ = trained
+    policy = VLMPolicy.load(out)
+    batch = load_examples([data])[:3]
+    inputs = collate(policy.processor, batch)
+    tok = policy.tokenizer
+    for row, example in enumerate(batch):
+        supervised = inputs["labels"][row][inputs["labels"][row] != -100].tolist()
+        assert tok.decode(supervised[:-1]) == example.answer
+        assert supervised[-1] == tok.eos_token_id
+
+
+def test_record_and_checkpoint(trained):
+    _, out, record = trained
+    saved = json.loads((out / "training_record.json").read_text())
+    assert saved["steps"] == record["steps"] > 0
+    assert saved["data"]["train_examples"] == 6 and saved["held_out"]["states"] == 6
+    assert (out / "model.safetensors").exists() and saved["model_version"].startswith("vlm@")
+
+
+def test_reload_and_reload_through_the_server_give_identical_scores(trained):
+    data, out, _ = trained
+    example = load_examples([data])[0]
+    images = [np.asarray(Image.open(p).convert("RGB")) for p in example.images]
+    request = ScoreRequest(example.prompt, images, candidates_for(COLORS))
+    first = VLMPolicy.load(out).score([request])[0]
+    second = VLMPolicy.load(out).score([request])[0]
+    assert first == second
+    settings = VLMServerSettings(checkpoint=str(out), max_wait_ms=0)
+    with serve_app(create_vlm_app(settings)) as url:
+        deadline = time.monotonic() + 30
+        while httpx.get(f"{url}/readyz").status_code != 200 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        body = {"goal_image": encode_image(images[0]).model_dump(), "image": encode_image(images[1]).model_dump(),
+                "history": ["pick up red"], "colors": COLORS}
+        served = httpx.post(f"{url}/v1/propose", json=body, timeout=30).json()
+    assert [(c["action"], c["logprob"]) for c in served["candidates"]] == first
+
+
+def test_accuracy_counts_acceptable_and_exact(trained):
+    data, out, _ = trained
+    examples = load_examples([data])
+    metrics = evaluate_accuracy(VLMPolicy.load(out), examples, progress=False)
+    assert metrics["states"] == len(examples)
+    assert 0 <= metrics["exact_match"] <= metrics["accuracy"] <= 1
+    assert set(metrics["by_verb"]) <= {"insert", "pick up"}
