@@ -102,3 +102,16 @@ def test_accuracy_counts_acceptable_and_exact(trained):
     assert metrics["states"] == len(examples)
     assert 0 <= metrics["exact_match"] <= metrics["accuracy"] <= 1
     assert set(metrics["by_verb"]) <= {"insert", "pick up"}
+
+
+def test_lora_fine_tune_saves_an_adapter_that_loads_over_its_base(trained, tmp_path):
+    data, base, _ = trained
+    out = tmp_path / "lora"
+    train(TrainConfig(data=[str(data)], out=str(out), init=str(base), lora=True, lora_rank=4, epochs=1,
+                      batch_size=4, threads=1, eval_examples=2), progress=False)
+    assert (out / "adapter_config.json").exists() and not (out / "model.safetensors").exists()
+    adapted = VLMPolicy.load(out)
+    example = load_examples([data])[0]
+    images = [np.asarray(Image.open(p).convert("RGB")) for p in example.images]
+    ranked = adapted.score([ScoreRequest(example.prompt, images, candidates_for(COLORS))])[0]
+    assert {a for a, _ in ranked} == set(candidates_for(COLORS))
