@@ -279,7 +279,7 @@ def _init_worker(sim_urls: tuple[str, ...], image_size: int, policy: str) -> Non
     else:
         from services.sim_worker.simulator import Simulator
 
-        sim = Simulator(default_image_size=(image_size, image_size))
+        sim = Simulator(cache_size=4, default_image_size=(image_size, image_size))  # boards come once each
     mp_util.Finalize(None, sim.close, exitpriority=10)  # runs before the interpreter's thread shutdown
     _worker.update(sim=sim, policy=POLICIES[policy]())
 

@@ -59,7 +59,9 @@ class SimWorkerSettings(ServiceSettings):
     model_config = SettingsConfigDict(env_prefix="REFLECTVLM_SIM_", extra="ignore", case_sensitive=False)
 
     port: int = Field(8001, ge=0, le=65535, description="TCP port to listen on")
-    model_cache_size: int = Field(64, ge=1, description="compiled MuJoCo models kept in memory (LRU, keyed by task)")
+    model_cache_size: int = Field(
+        16, ge=1, description="compiled MuJoCo scenes kept in memory (LRU, keyed by task; each with its renderer is ~90 MB)"
+    )
     default_image_size: int = Field(
         224,
         ge=MIN_IMAGE_SIDE,

@@ -53,7 +53,7 @@ class Simulator:
     EGL context can be current in one thread only, and physics is CPU-bound, so a
     process serves one call at a time (scale with processes)."""
 
-    def __init__(self, cache_size: int = 64, default_image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE):
+    def __init__(self, cache_size: int = 16, default_image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE):
         self.cache_size = cache_size
         self.default_image_size = default_image_size
         self._envs: OrderedDict[TaskConfig, tuple[AssemblyEnv, threading.Lock]] = OrderedDict()

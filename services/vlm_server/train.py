@@ -26,7 +26,15 @@ from tqdm import tqdm
 
 from services.common.actions import parse_action
 
-from .model import ScoreRequest, TinyLlavaSpec, VLMPolicy, build_processor, build_tiny_model, build_tokenizer, candidates_for
+from .model import (
+    ScoreRequest,
+    TinyLlavaSpec,
+    VLMPolicy,
+    build_processor,
+    build_tiny_model,
+    build_tokenizer,
+    candidates_for,
+)
 
 _COLORS_IN_PROMPT = re.compile(r"following list: ([a-z, ]+)\.")
 

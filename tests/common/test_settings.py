@@ -29,7 +29,7 @@ def clean_env(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_defaults() -> None:
     s = load_settings(SimWorkerSettings)
     assert (s.host, s.port, s.log_level, s.workers) == ("127.0.0.1", 8001, "info", 1)
-    assert (s.model_cache_size, s.default_image_size, s.max_image_size) == (64, 224, 1024)
+    assert (s.model_cache_size, s.default_image_size, s.max_image_size) == (16, 224, 1024)
     assert s.auth_token is None
 
 

@@ -13,7 +13,15 @@ from collections.abc import Callable
 import numpy as np
 
 from .env import GRIPPER_HOME, GRIPPER_OPEN, AssemblyEnv, Outcome
-from .geometry import quat_from_axis_angle, quat_from_yaw, quat_mul, quat_slerp, quat_to_mat, rotation_between, wrap_angle
+from .geometry import (
+    quat_from_axis_angle,
+    quat_from_yaw,
+    quat_mul,
+    quat_slerp,
+    quat_to_mat,
+    rotation_between,
+    wrap_angle,
+)
 from .scene import FIXTURE_HALF, FIXTURE_POS
 
 TRAVEL_HEIGHT = 0.16  # lowest gripper height for moves across the table
@@ -23,6 +31,7 @@ VERTICAL_SPEED = 0.25
 SLOW_SPEED = 0.2  # m/s, the guarded descent into the board
 FINAL_SPEED = 0.05  # m/s, the last centimetres before the goal
 FINAL_DISTANCE = 0.015
+PRESENT_XY = (-0.22, -0.12)  # where a held piece is shown to the camera between actions
 LIFT_ZONE = 0.03  # metres next to a contact that are always simulated
 STUCK_LAG = 0.002  # piece this far behind the commanded height = blocked by contact
 SETTLE_STEPS = 40
@@ -136,7 +145,12 @@ class _Controller:
         return EMPTY_SPEED if self.env.held_index is None else TRAVEL_SPEED
 
     def retreat(self) -> None:
-        """Park the gripper behind the board so the next image shows the scene."""
+        """Park so the next image shows the scene: an empty gripper behind the board,
+        a held piece in plain view of the camera (its orientation matters to the
+        policy: a lying piece must be reoriented)."""
+        if self.env.held_index is not None:
+            self.traverse(PRESENT_XY, self.env.gripper_pose()[1])
+            return
         self.traverse(GRIPPER_HOME[:2], self.env.gripper_pose()[1])
         pos, quat = self.env.gripper_pose()
         self.move((pos[0], pos[1], GRIPPER_HOME[2]), physics=False)

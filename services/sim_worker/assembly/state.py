@@ -72,7 +72,9 @@ def decode_state(blob: bytes, fingerprint: str | None = None) -> EnvState:
         start = len(MAGIC) + 4
         header = json.loads(blob[start : start + head_len])
         if type(header["version"]) is not int or header["version"] != STATE_VERSION:
-            raise StateTokenError(f"state token version {header['version']} is not supported (expected {STATE_VERSION})")
+            raise StateTokenError(
+                f"state token version {header['version']} is not supported (expected {STATE_VERSION})"
+            )
         offset = start + head_len
         arrays = {}
         for name in _ARRAYS:
@@ -120,7 +122,9 @@ def _check_header(header: dict) -> None:
     """Types and ranges, so a tampered token is refused here and never reaches MuJoCo."""
     def integer(name: str, value, low: int, high: int) -> None:
         if type(value) is not int or not low <= value <= high:
-            raise StateTokenError(f"state token is malformed: field {name!r} must be an integer in [{low}, {high}], got {value!r}")
+            raise StateTokenError(
+                f"state token is malformed: field {name!r} must be an integer in [{low}, {high}], got {value!r}"
+            )
 
     integer("held", header["held"], -1, 255)
     integer("step", header["step"], 0, 2**31)
@@ -131,10 +135,14 @@ def _check_header(header: dict) -> None:
     for name in ("state", "inc"):
         value = rng[name]
         if not isinstance(value, str) or not 0 < len(value) <= 32 or any(c not in "0123456789abcdef" for c in value):
-            raise StateTokenError(f"state token is malformed: field 'rng.{name}' must be a 128-bit hex number, got {value!r}")
+            raise StateTokenError(
+                f"state token is malformed: field 'rng.{name}' must be a 128-bit hex number, got {value!r}"
+            )
     opening = header["gripper_open"]
     if type(opening) not in (int, float) or not 0 <= opening <= 1:
-        raise StateTokenError(f"state token is malformed: field 'gripper_open' must be a width in metres, got {opening!r}")
+        raise StateTokenError(
+            f"state token is malformed: field 'gripper_open' must be a width in metres, got {opening!r}"
+        )
 
 
 def token_to_text(blob: bytes) -> str:
