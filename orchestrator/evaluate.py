@@ -106,8 +106,8 @@ def evaluate(
                                 f"{'ok' if row['success'] else row['status']}")
             bar.update(1)
         bar.close()
-    rows = [r for r in load_results(out_dir).values() if r["mode"] in modes and r["task"]["seed"] in set(task_seeds)
-            and r["init_seed"] in set(init_seeds)]
+    wanted = {EpisodeKey(mode, seed, init) for mode in modes for seed in task_seeds for init in init_seeds}
+    rows = [row for key, row in load_results(out_dir).items() if key in wanted]
     summary = summarize(rows)
     summary["wall_s"] = round(time.perf_counter() - started, 2)
     summary["episodes_run_now"] = len(todo)

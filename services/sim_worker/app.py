@@ -10,6 +10,7 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 from prometheus_client import Counter, Gauge, Histogram
 
+from services.common.actions import parse_action
 from services.common.http import ClientError, NotReady, create_app
 from services.common.schemas import (
     DescribeRequest,
@@ -86,7 +87,7 @@ def create_sim_app(settings: SimWorkerSettings | None = None, simulator: Simulat
         finally:
             cache_events.labels("hit").inc(sim.cache_hits - hits)
             cache_events.labels("miss").inc(sim.cache_misses - misses)
-            cached_scenes.set(len(sim._envs))
+            cached_scenes.set(sim.cached_scenes)
 
     def timed_action(verb_source: list[str], fn, *args, **kwargs):
         started = time.perf_counter()
@@ -94,7 +95,7 @@ def create_sim_app(settings: SimWorkerSettings | None = None, simulator: Simulat
         elapsed = (time.perf_counter() - started) / max(1, len(verb_source))
         executed = result.executed if isinstance(result.executed, list) else [result.executed]
         for text, done in zip(verb_source, executed):
-            verb = text.strip().lower().rsplit(" ", 1)[0] if " " in text.strip() else text.strip().lower()
+            verb = parse_action(text).verb  # the simulator already accepted every action
             primitive_seconds.labels(verb).observe(elapsed)
             actions_total.labels(verb, str(done).lower()).inc()
         return result

@@ -8,12 +8,9 @@ return the same wire models.
 
 from __future__ import annotations
 
-import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from collections import OrderedDict
-from collections.abc import Iterator
-from contextlib import contextmanager
+from concurrent.futures import ThreadPoolExecutor
 
 from services.common.actions import parse_action
 from services.common.images import encode_image
@@ -56,8 +53,7 @@ class Simulator:
     def __init__(self, cache_size: int = 16, default_image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE):
         self.cache_size = cache_size
         self.default_image_size = default_image_size
-        self._envs: OrderedDict[TaskConfig, tuple[AssemblyEnv, threading.Lock]] = OrderedDict()
-        self._cache_lock = threading.Lock()
+        self._envs: OrderedDict[TaskConfig, AssemblyEnv] = OrderedDict()  # touched on the sim thread only
         self.cache_hits = 0
         self.cache_misses = 0
         self.warmed = False
@@ -78,7 +74,7 @@ class Simulator:
             return
 
         def close_all() -> None:
-            for env, _ in self._envs.values():
+            for env in self._envs.values():
                 env.close()
             self._envs.clear()
 
@@ -92,27 +88,27 @@ class Simulator:
         except Exception:  # interpreter shutdown: nothing left to free
             pass
 
-    @contextmanager
-    def scene(self, task: TaskSpec) -> Iterator[AssemblyEnv]:
+    @property
+    def cached_scenes(self) -> int:
+        return len(self._envs)
+
+    def _scene(self, task: TaskSpec) -> AssemblyEnv:
+        """The compiled scene of a task, from the LRU cache (runs on the sim thread)."""
         config = task_config(task)
-        with self._cache_lock:
-            entry = self._envs.get(config)
-            if entry is not None:
-                self._envs.move_to_end(config)
-                self.cache_hits += 1
-        if entry is None:
-            try:
-                env = AssemblyEnv(config)
-            except BoardGenerationError as exc:
-                raise TaskError(f"task {task.model_dump()} builds no board: {exc}") from exc
-            with self._cache_lock:
-                self.cache_misses += 1
-                entry = self._envs.setdefault(config, (env, threading.Lock()))
-                while len(self._envs) > self.cache_size:
-                    self._envs.popitem(last=False)[1][0].close()  # on the sim thread, as required
-        env, lock = entry
-        with lock:
-            yield env
+        env = self._envs.get(config)
+        if env is not None:
+            self._envs.move_to_end(config)
+            self.cache_hits += 1
+            return env
+        try:
+            env = AssemblyEnv(config)
+        except BoardGenerationError as exc:
+            raise TaskError(f"task {task.model_dump()} builds no board: {exc}") from exc
+        self.cache_misses += 1
+        self._envs[config] = env
+        while len(self._envs) > self.cache_size:
+            self._envs.popitem(last=False)[1].close()  # on the sim thread, as its GL context requires
+        return env
 
     def _size(self, image_size: tuple[int, int] | None) -> tuple[int, int]:
         return image_size or self.default_image_size
@@ -135,36 +131,36 @@ class Simulator:
         return self._on_sim_thread(self._describe, task)
 
     def _reset(self, task: TaskSpec, init_seed: int, image_size: tuple[int, int] | None = None) -> ResetResponse:
-        with self.scene(task) as env:
-            started = time.perf_counter()
-            goal, image = env.reset(init_seed, self._size(image_size))
-            return ResetResponse(
-                state=token_to_text(env.token()),
-                goal_image=encode_image(goal),
-                image=encode_image(image),
-                colors=list(env.colors),
-                pieces=_pieces(env),
-                info={"step": 0, "holding": None, "reset_ms": round(1000 * (time.perf_counter() - started), 2)},
-            )
+        env = self._scene(task)
+        started = time.perf_counter()
+        goal, image = env.reset(init_seed, self._size(image_size))
+        return ResetResponse(
+            state=token_to_text(env.token()),
+            goal_image=encode_image(goal),
+            image=encode_image(image),
+            colors=list(env.colors),
+            pieces=_pieces(env),
+            info={"step": 0, "holding": None, "reset_ms": round(1000 * (time.perf_counter() - started), 2)},
+        )
 
     def _step(self, task: TaskSpec, state: str, action: str, image_size: tuple[int, int] | None = None) -> StepResponse:
-        with self.scene(task) as env:
-            parsed = parse_action(action, env.colors)
-            env.load(text_to_token(state))
-            started = time.perf_counter()
-            outcome = env.apply(parsed)
-            physics_ms = 1000 * (time.perf_counter() - started)
-            started = time.perf_counter()
-            image = env.render(self._size(image_size))
-            render_ms = 1000 * (time.perf_counter() - started)
-            return StepResponse(
-                state=token_to_text(env.token()),
-                image=encode_image(image),
-                executed=outcome.executed,
-                reason=outcome.reason,
-                success=env.success(),
-                info=_info(env, outcome.physics_steps, physics_ms=physics_ms, render_ms=render_ms),
-            )
+        env = self._scene(task)
+        parsed = parse_action(action, env.colors)
+        env.load(text_to_token(state))
+        started = time.perf_counter()
+        outcome = env.apply(parsed)
+        physics_ms = 1000 * (time.perf_counter() - started)
+        started = time.perf_counter()
+        image = env.render(self._size(image_size))
+        render_ms = 1000 * (time.perf_counter() - started)
+        return StepResponse(
+            state=token_to_text(env.token()),
+            image=encode_image(image),
+            executed=outcome.executed,
+            reason=outcome.reason,
+            success=env.success(),
+            info=_info(env, outcome.physics_steps, physics_ms=physics_ms, render_ms=render_ms),
+        )
 
     def _rollout(
         self,
@@ -174,53 +170,53 @@ class Simulator:
         image_size: tuple[int, int] | None = None,
         return_frames: bool = False,
     ) -> RolloutResponse:
-        with self.scene(task) as env:
-            parsed = [parse_action(a, env.colors) for a in actions]  # all valid before anything runs
-            env.load(text_to_token(state))
-            size = self._size(image_size)
-            executed, reasons, frames, physics_steps = [], [], [], 0
-            for action in parsed:
-                outcome = env.apply(action)
-                executed.append(outcome.executed)
-                reasons.append(outcome.reason)
-                physics_steps += outcome.physics_steps
-                if return_frames:
-                    frames.append(encode_image(env.render(size)))
-            image = frames[-1] if return_frames else encode_image(env.render(size))
-            return RolloutResponse(
-                state=token_to_text(env.token()),
-                image=image,
-                frames=frames if return_frames else None,
-                executed=executed,
-                reasons=reasons,
-                success=env.success(),
-                info=_info(env, physics_steps),
-            )
+        env = self._scene(task)
+        parsed = [parse_action(a, env.colors) for a in actions]  # all valid before anything runs
+        env.load(text_to_token(state))
+        size = self._size(image_size)
+        executed, reasons, frames, physics_steps = [], [], [], 0
+        for action in parsed:
+            outcome = env.apply(action)
+            executed.append(outcome.executed)
+            reasons.append(outcome.reason)
+            physics_steps += outcome.physics_steps
+            if return_frames:
+                frames.append(encode_image(env.render(size)))
+        image = frames[-1] if return_frames else encode_image(env.render(size))
+        return RolloutResponse(
+            state=token_to_text(env.token()),
+            image=image,
+            frames=frames if return_frames else None,
+            executed=executed,
+            reasons=reasons,
+            success=env.success(),
+            info=_info(env, physics_steps),
+        )
 
     def _expert(self, task: TaskSpec, state: str) -> ExpertResponse:
-        with self.scene(task) as env:
-            env.load(text_to_token(state))
-            decision = env.expert()
-            return ExpertResponse(
-                action=decision.action,
-                acceptable=decision.acceptable,
-                piece_status=decision.piece_status,
-                task_status=decision.task_status,
-            )
+        env = self._scene(task)
+        env.load(text_to_token(state))
+        decision = env.expert()
+        return ExpertResponse(
+            action=decision.action,
+            acceptable=decision.acceptable,
+            piece_status=decision.piece_status,
+            task_status=decision.task_status,
+        )
 
     def _describe(self, task: TaskSpec) -> DescribeResponse:
-        with self.scene(task) as env:
-            board = env.board
-            return DescribeResponse(
-                seed=board.seed,
-                colors=list(env.colors),
-                board_color=board.board_color,
-                pieces=_pieces(env),
-                edges=[(env.colors[a], env.colors[b]) for a, b in board.edges],
-                board_size=list(board.size),
-                depth=board.depth(),
-                generator_version=board.version,
-            )
+        env = self._scene(task)
+        board = env.board
+        return DescribeResponse(
+            seed=board.seed,
+            colors=list(env.colors),
+            board_color=board.board_color,
+            pieces=_pieces(env),
+            edges=[(env.colors[a], env.colors[b]) for a, b in board.edges],
+            board_size=list(board.size),
+            depth=board.depth(),
+            generator_version=board.version,
+        )
 
 
 def _pieces(env: AssemblyEnv) -> list[PieceInfo]:

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from services.common.actions import COLORS, DONE, VERBS, legal_actions
+from services.common.actions import COLORS, DONE, VERBS, legal_actions, sort_colors
 
 from . import prompts
 
@@ -214,12 +214,12 @@ class VLMPolicy:
         out = self.model(**inputs, position_ids=positions, use_cache=True)
         last_logprobs = torch.log_softmax(out.logits[:, -1].float(), dim=-1)
 
-        rows, cand_ids = [], []
+        rows, texts, cand_ids = [], [], []
         for b, request in enumerate(requests):
             for text in request.candidates:
-                ids = tok(text, add_special_tokens=False)["input_ids"] + [tok.eos_token_id]
                 rows.append(b)
-                cand_ids.append(ids)
+                texts.append(text)
+                cand_ids.append(tok(text, add_special_tokens=False)["input_ids"] + [tok.eos_token_id])
         width = max(len(ids) for ids in cand_ids)
         ids = torch.full((len(cand_ids), width), tok.pad_token_id, dtype=torch.long)
         cand_mask = torch.zeros((len(cand_ids), width), dtype=torch.long)
@@ -243,14 +243,9 @@ class VLMPolicy:
         totals = (first + rest.sum(dim=1)).tolist()
 
         results: list[list[tuple[str, float]]] = [[] for _ in requests]
-        for row, request_index in enumerate(rows):
-            results[request_index].append((requests[request_index].candidates[len(results[request_index])],
-                                           float(totals[row])))
+        for request_index, text, total in zip(rows, texts, totals):
+            results[request_index].append((text, float(total)))
         return [sorted(r, key=lambda item: -item[1]) for r in results]
-
-    def best_action(self, request: ScoreRequest) -> tuple[str, list[tuple[str, float]]]:
-        ranked = self.score([request])[0]
-        return ranked[0][0], ranked
 
     # ------------------------------------------------------------------ text
     @torch.inference_mode()
@@ -264,13 +259,8 @@ class VLMPolicy:
 
 
 def candidates_for(colors: Sequence[str]) -> list[str]:
-    return legal_actions(prompts_colors(colors))
-
-
-def prompts_colors(colors: Sequence[str]) -> list[str]:
-    from services.common.actions import sort_colors
-
-    return sort_colors(colors)
+    """Every legal action for the colours, in the order the prompt lists them."""
+    return legal_actions(sort_colors(colors))
 
 
 def checkpoint_version(path: Path) -> str:

@@ -261,11 +261,13 @@ class AssemblyEnv:
         delta = pos - goal_pos
         return float(np.hypot(delta[0], delta[1])), float(abs(delta[2])), angle
 
-    def is_at_goal(self, i: int) -> bool:
-        if self.state.held == i:
-            return False
+    def pose_matches_goal(self, i: int) -> bool:
+        """Piece i sits at its goal within tolerance, held or not."""
         xy, z, angle = self.goal_error(i)
         return xy <= GOAL_XY_TOL and z <= GOAL_Z_TOL and angle <= GOAL_ANGLE_TOL
+
+    def is_at_goal(self, i: int) -> bool:
+        return self.state.held != i and self.pose_matches_goal(i)
 
     def is_upright(self, i: int) -> bool:
         return bool(quat_to_mat(self.piece_pose(i)[1])[2, 2] >= UPRIGHT_COS)

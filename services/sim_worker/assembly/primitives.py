@@ -272,15 +272,11 @@ class _Controller:
         goal_pos, goal_quat = env.goal_pose(i)
         piece = env.pieces[i]
         # Turn the gripper about z so the piece's long axis matches the goal's (the
-        # nearest symmetric goal yaw); a lying piece keeps its wrong roll.
-        held_quat = self.expected_piece_pose(i)[1]
+        # nearest symmetric goal yaw when upright); a lying piece keeps its wrong roll.
+        held_yaw = _yaw_of(self.expected_piece_pose(i)[1], piece.long_axis)
         goal_yaw = _yaw_of(goal_quat, piece.long_axis)
-        turn = min(
-            (wrap_angle(goal_yaw + sym - _yaw_of(held_quat, piece.long_axis)) for sym in piece.symmetric_yaws),
-            key=abs,
-        )
-        if not env.is_upright(i) or len(piece.symmetric_yaws) == 1:
-            turn = wrap_angle(goal_yaw - _yaw_of(held_quat, piece.long_axis))
+        symmetries = piece.symmetric_yaws if env.is_upright(i) else (0.0,)
+        turn = min((wrap_angle(goal_yaw + sym - held_yaw) for sym in symmetries), key=abs)
         target = goal_pos.copy()
         if fail:
             target[:2] += INSERT_FAILURE_OFFSET * np.array([np.cos(goal_yaw), np.sin(goal_yaw)]).dot(
@@ -305,8 +301,7 @@ class _Controller:
             self.rise()
             why = "random failure: missed the slot, " if fail else ""
             return Outcome(True, f"{why}{color} was stopped by contact {height * 1000:.0f} mm above its goal")
-        xy, z, angle = env.goal_error(i)
-        if not (xy <= 0.004 and z <= 0.0025 and angle <= 0.05):
+        if not env.pose_matches_goal(i):
             self.rise()
             return Outcome(True, f"{color} does not fit its slot in this orientation")
         self.open_and_release()
