@@ -147,7 +147,8 @@ def _train_vlm(args: argparse.Namespace) -> int:
     config = TrainConfig(data=args.data, out=args.out, init=args.init, lora=args.lora, lora_rank=args.lora_rank,
                          epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, held_out_from=args.held_out_from,
                          eval_examples=args.eval_states, seed=args.seed, threads=args.threads,
-                         max_examples=args.max_examples, spec=_spec(args.spec))
+                         max_examples=args.max_examples, spec=_spec(args.spec),
+                         checkpoint_every=args.checkpoint_every)
     record = train(config, progress=not args.quiet)
     print(json.dumps({k: record[k] for k in ("steps", "final_loss", "train_seconds", "held_out", "model_version")},
                      indent=2))
@@ -221,6 +222,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--spec", action="append", help="embedded model size, key=value (TinyLlavaSpec fields)")
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--threads", type=int, default=2, help="torch threads")
+    tr.add_argument("--checkpoint-every", type=int, default=200,
+                    help="steps between resume points in OUT/resume (a rerun with the same arguments continues)")
     tr.add_argument("--quiet", action="store_true")
     tr.set_defaults(func=_train_vlm)
 

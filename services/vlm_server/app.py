@@ -105,6 +105,7 @@ def create_vlm_app(settings: VLMServerSettings | None = None, policy: VLMPolicy 
         import torch
 
         torch.set_num_threads(settings.torch_threads)
+        torch.set_flush_denormal(True)  # denormal activations made elementwise ops ~3x slower on CPU
         await batcher.start()
         startup.append(asyncio.create_task(initial_load(), name="vlm-initial-load"))
         try:

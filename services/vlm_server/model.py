@@ -11,6 +11,7 @@ action.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import threading
@@ -29,6 +30,10 @@ from . import prompts
 TOKENIZER_EXTRA_WORDS = (
     "[", "]", "obj", ",", ".", ":", "?", "<", ">", "none", *COLORS, DONE, *prompts.NUMBER_WORDS,
 )
+
+
+PREFIX_MIN_TOKENS = 8  # a shorter shared prefix is not worth a cache
+PREFIX_CACHE_ENTRIES = 4  # propose and reflect share one preamble; a few spare
 
 
 class ModelLoadError(RuntimeError):
@@ -152,6 +157,7 @@ class VLMPolicy:
         self.model_version = version
         self.path = path
         self._lock = threading.Lock()  # one forward pass at a time per model
+        self._prefix_cache: dict[tuple[int, ...], object] = {}  # shared prompt prefix -> its key/value cache
 
     # ------------------------------------------------------------------ loading
     @classmethod
@@ -182,6 +188,7 @@ class VLMPolicy:
     def save(self, path: str | Path, dtype: torch.dtype = torch.float16) -> None:
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
+        self._prefix_cache.clear()  # computed in the dtype being changed
         model = self.model.to(dtype)
         try:
             model.save_pretrained(str(path), safe_serialization=True)
@@ -201,7 +208,6 @@ class VLMPolicy:
             return self._score(list(requests))
 
     def _score(self, requests: list[ScoreRequest]) -> list[list[tuple[str, float]]]:
-        tok = self.tokenizer
         inputs = self.processor(
             text=[r.prompt for r in requests],
             images=[[_to_pil(im) for im in r.images] for r in requests],
@@ -209,43 +215,96 @@ class VLMPolicy:
             padding=True,
             padding_side="left",
         )
-        mask = inputs["attention_mask"]
+        inputs, cache = self._split_shared_prefix(inputs)
+        mask = inputs["attention_mask"]  # covers the cached prefix too
         positions = (mask.cumsum(-1) - 1).clamp(min=0)
-        out = self.model(**inputs, position_ids=positions, use_cache=True)
+        prompt_positions = positions[:, mask.shape[1] - inputs["input_ids"].shape[1]:]
+        out = self.model(**inputs, position_ids=prompt_positions, cache=cache, use_cache=True)
         last_logprobs = torch.log_softmax(out.logits[:, -1].float(), dim=-1)
 
-        rows, texts, cand_ids = [], [], []
-        for b, request in enumerate(requests):
-            for text in request.candidates:
-                rows.append(b)
-                texts.append(text)
-                cand_ids.append(tok(text, add_special_tokens=False)["input_ids"] + [tok.eos_token_id])
-        width = max(len(ids) for ids in cand_ids)
-        ids = torch.full((len(cand_ids), width), tok.pad_token_id, dtype=torch.long)
-        cand_mask = torch.zeros((len(cand_ids), width), dtype=torch.long)
-        for i, seq in enumerate(cand_ids):
-            ids[i, : len(seq)] = torch.tensor(seq)
-            cand_mask[i, : len(seq)] = 1
-        index = torch.tensor(rows)
+        # Every request's candidates become one prefix tree, fed as one sequence
+        # that continues the request's own cache: a tree node attends the prompt and
+        # its ancestors only, so shared prefixes ("pick up") are computed once and no
+        # cache is copied per candidate.
+        trees = [CandidateTrie.build([self._candidate_ids(text) for text in r.candidates]) for r in requests]
+        width = max(1, max(len(tree.tokens) for tree in trees))
+        batch, prompt_len = mask.shape
+        ids = torch.full((batch, width), self.tokenizer.pad_token_id, dtype=torch.long)
+        depth = torch.zeros((batch, width), dtype=torch.long)
+        visible = torch.zeros((batch, width, prompt_len + width), dtype=torch.bool)
+        visible[:, :, :prompt_len] = mask.bool().unsqueeze(1)
+        for b, tree in enumerate(trees):
+            n = len(tree.tokens)
+            ids[b, :n] = torch.tensor(tree.tokens, dtype=torch.long)
+            depth[b, :n] = torch.tensor(tree.depths, dtype=torch.long)
+            visible[b, :n, prompt_len : prompt_len + n] = torch.from_numpy(tree.ancestry)
+            visible[b, n:, prompt_len:] = torch.eye(width, dtype=torch.bool)[n:]  # padding sees itself
+        dtype = self.model.dtype
+        additive = torch.zeros(visible.shape, dtype=dtype).masked_fill_(~visible, torch.finfo(dtype).min)
         cache = getattr(out, "cache", None) or out.past_key_values
-        cache.reorder_cache(index)
-        start = positions[index, -1:] + 1
         cont = self.model(
             input_ids=ids,
-            attention_mask=torch.cat([mask[index], cand_mask], dim=1),
-            position_ids=start + torch.arange(width).unsqueeze(0),
+            attention_mask=additive.unsqueeze(1),
+            position_ids=positions[:, -1:] + 1 + depth,
             cache=cache,
             use_cache=True,
         )
-        logprobs = torch.log_softmax(cont.logits.float(), dim=-1)
-        first = last_logprobs[index].gather(1, ids[:, :1]).squeeze(1)
-        rest = logprobs[:, :-1].gather(2, ids[:, 1:].unsqueeze(-1)).squeeze(-1) * cand_mask[:, 1:]
-        totals = (first + rest.sum(dim=1)).tolist()
+        node_logprobs = torch.log_softmax(cont.logits.float(), dim=-1)
 
-        results: list[list[tuple[str, float]]] = [[] for _ in requests]
-        for request_index, text, total in zip(rows, texts, totals):
-            results[request_index].append((text, float(total)))
-        return [sorted(r, key=lambda item: -item[1]) for r in results]
+        results: list[list[tuple[str, float]]] = []
+        for b, (request, tree) in enumerate(zip(requests, trees)):
+            ranked = []
+            for text, path in zip(request.candidates, tree.paths):
+                seq = self._candidate_ids(text)
+                total = float(last_logprobs[b, seq[0]])
+                for node, token in zip(path, seq[1:]):  # node k predicts token k+1
+                    total += float(node_logprobs[b, node, token])
+                ranked.append((text, total))
+            results.append(sorted(ranked, key=lambda item: -item[1]))
+        return results
+
+    def _split_shared_prefix(self, inputs):
+        """Take the text every prompt starts with (the template's preamble, up to the
+        first image) out of the batch and continue its cached keys/values instead:
+        about a third of each prompt, computed once per model rather than per request.
+        Returns the remaining inputs (left-padded, ``attention_mask`` spanning prefix
+        and rest) and the cache, or the inputs unchanged and ``None`` when the rows
+        share no text prefix."""
+        ids, mask = inputs["input_ids"], inputs["attention_mask"]
+        rows = [row[m.bool()].tolist() for row, m in zip(ids, mask)]
+        image_id = self.model.config.image_token_id
+        shared = 0
+        first = rows[0]
+        while (shared < min(len(r) for r in rows) - 1 and first[shared] != image_id
+               and all(r[shared] == first[shared] for r in rows)):
+            shared += 1
+        if shared < PREFIX_MIN_TOKENS:
+            return inputs, None
+        key = tuple(first[:shared])
+        prefix = self._prefix_cache.get(key)
+        if prefix is None:
+            out = self.model(input_ids=torch.tensor([key]), use_cache=True)
+            prefix = getattr(out, "cache", None) or out.past_key_values
+            if len(self._prefix_cache) >= PREFIX_CACHE_ENTRIES:
+                self._prefix_cache.pop(next(iter(self._prefix_cache)))
+            self._prefix_cache[key] = prefix
+        cache = copy.deepcopy(prefix)
+        cache.batch_repeat_interleave(len(rows))
+        width = max(len(r) for r in rows) - shared
+        rest = torch.full((len(rows), width), self.tokenizer.pad_token_id, dtype=torch.long)
+        rest_mask = torch.zeros((len(rows), width), dtype=torch.long)
+        for b, row in enumerate(rows):
+            tail = row[shared:]
+            rest[b, width - len(tail):] = torch.tensor(tail, dtype=torch.long)
+            rest_mask[b, width - len(tail):] = 1
+        remaining = dict(inputs)
+        remaining["input_ids"] = rest
+        remaining["attention_mask"] = torch.cat([torch.ones((len(rows), shared), dtype=torch.long), rest_mask], 1)
+        return remaining, cache
+
+    def _candidate_ids(self, text: str) -> list[int]:
+        tok = self.tokenizer
+        return tok(text, add_special_tokens=False)["input_ids"] + [tok.eos_token_id]
 
     # ------------------------------------------------------------------ text
     @torch.inference_mode()
@@ -256,6 +315,44 @@ class VLMPolicy:
             out = self.model.generate(**inputs, max_new_tokens=max_new_tokens, do_sample=False,
                                       pad_token_id=self.tokenizer.pad_token_id)
             return self.tokenizer.decode(out[0, inputs["input_ids"].shape[1]:], skip_special_tokens=True).strip()
+
+
+@dataclass
+class CandidateTrie:
+    """The prefix tree of the candidates' token sequences, minus each one's last
+    token (only predicted, never fed). ``paths[i]`` lists the nodes of candidate
+    ``i`` in order; node ``k`` of a path predicts its token ``k + 1``."""
+
+    tokens: list[int]
+    depths: list[int]  # 0 for a child of the prompt
+    ancestry: np.ndarray  # [node, node] bool: row attends column (itself and its ancestors)
+    paths: list[list[int]]
+
+    @classmethod
+    def build(cls, sequences: Sequence[Sequence[int]]) -> CandidateTrie:
+        index: dict[tuple[int, ...], int] = {}
+        tokens: list[int] = []
+        depths: list[int] = []
+        parents: list[int] = []
+        paths = []
+        for seq in sequences:
+            path, parent = [], -1
+            for k in range(len(seq) - 1):
+                key = tuple(seq[: k + 1])
+                if key not in index:
+                    index[key] = len(tokens)
+                    tokens.append(seq[k])
+                    depths.append(k)
+                    parents.append(parent)
+                parent = index[key]
+                path.append(parent)
+            paths.append(path)
+        ancestry = np.zeros((len(tokens), len(tokens)), dtype=bool)
+        for node, parent in enumerate(parents):  # parents precede children
+            ancestry[node, node] = True
+            if parent >= 0:
+                ancestry[node] |= ancestry[parent]
+        return cls(tokens, depths, ancestry, paths)
 
 
 def candidates_for(colors: Sequence[str]) -> list[str]:

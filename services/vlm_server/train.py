@@ -8,10 +8,12 @@ after the propose or reflect prompt; the prompt tokens are not supervised.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import random
 import re
+import shutil
 import subprocess
 import time
 from collections import Counter
@@ -57,6 +59,12 @@ class TrainConfig:
     threads: int = 2
     max_examples: int = 0
     spec: dict = field(default_factory=dict)
+    checkpoint_every: int = 200  # steps between resume points (a rerun continues from the last)
+
+    def fingerprint(self) -> str:
+        """What a resume point must agree on (threads and checkpoint spacing may change)."""
+        fields = {k: v for k, v in asdict(self).items() if k not in ("threads", "checkpoint_every")}
+        return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]
 
 
 @dataclass
@@ -149,6 +157,7 @@ def build_model(config: TrainConfig):
 
 def train(config: TrainConfig, progress: bool = True) -> dict:
     torch.set_num_threads(config.threads)
+    torch.set_flush_denormal(True)  # denormal activations made elementwise ops ~3x slower on CPU
     torch.manual_seed(config.seed)
     started = time.time()
     examples = load_examples(config.data)
@@ -171,16 +180,17 @@ def train(config: TrainConfig, progress: bool = True) -> dict:
         return 0.5 * (1 + math.cos(math.pi * (step - warmup) / max(1, total - warmup)))
 
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_at)
-    rng = random.Random(config.seed)
-    order: list[Example] = []
-    losses = []
-    bar = tqdm(range(total), desc="train-vlm", unit="step", disable=not progress)
+    out = Path(config.out)
+    resume = out / RESUME_DIR
+    first_step, losses, elapsed = _load_progress(resume, config, model, optimizer, scheduler)
+    batches = _batches(train_set, config.batch_size, config.seed)
+    for _ in range(first_step):  # replay the data order up to the resume point
+        next(batches)
+    session_started = time.time()
+    bar = tqdm(range(first_step, total), desc="train-vlm", unit="step", disable=not progress,
+               initial=first_step, total=total)
     for step in bar:
-        if not order:
-            order = train_set[:]
-            rng.shuffle(order)
-        batch, order = order[: config.batch_size], order[config.batch_size :]
-        loss = model(**collate(processor, batch)).loss
+        loss = model(**collate(processor, next(batches))).loss
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
         optimizer.step()
@@ -189,8 +199,11 @@ def train(config: TrainConfig, progress: bool = True) -> dict:
         losses.append(float(loss.detach()))
         if step % 10 == 0:
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}", lr=f"{scheduler.get_last_lr()[0]:.2e}")
+        if config.checkpoint_every and (step + 1) % config.checkpoint_every == 0 and step + 1 < total:
+            _save_progress(resume, config, model, optimizer, scheduler, step + 1, losses,
+                           elapsed + time.time() - session_started)
     bar.close()
-    train_seconds = time.time() - started
+    train_seconds = elapsed + time.time() - session_started
 
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -216,7 +229,70 @@ def train(config: TrainConfig, progress: bool = True) -> dict:
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     (out / "training_record.json").write_text(json.dumps(record, indent=2) + "\n")
+    shutil.rmtree(resume, ignore_errors=True)
     return record
+
+
+RESUME_DIR = "resume"
+
+
+def _batches(train_set: list[Example], batch_size: int, seed: int):
+    """Endless shuffled batches, the same sequence for the same seed (so a resumed
+    run sees exactly the data the interrupted one would have)."""
+    rng = random.Random(seed)
+    order: list[Example] = []
+    while True:
+        if not order:
+            order = train_set[:]
+            rng.shuffle(order)
+        batch, order = order[:batch_size], order[batch_size:]
+        yield batch
+
+
+def _save_progress(resume: Path, config: TrainConfig, model, optimizer, scheduler, step: int,
+                   losses: list[float], elapsed: float) -> None:
+    """Weights and optimizer moments as safetensors, the rest as JSON; written
+    beside and then renamed, so a crash mid-write leaves the previous point."""
+    from safetensors.torch import save_file
+
+    tmp = resume.with_name(resume.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    tensors = {f"model.{k}": v.detach().contiguous() for k, v in model.state_dict().items()}
+    opt = optimizer.state_dict()
+    for index, state in opt["state"].items():
+        for name, value in state.items():
+            tensors[f"opt.{index}.{name}"] = value if torch.is_tensor(value) else torch.tensor(value)
+    save_file(tensors, str(tmp / "state.safetensors"))
+    meta = {"fingerprint": config.fingerprint(), "step": step, "losses": losses, "elapsed_s": elapsed,
+            "param_groups": opt["param_groups"], "scheduler": scheduler.state_dict()}
+    (tmp / "progress.json").write_text(json.dumps(meta))
+    shutil.rmtree(resume, ignore_errors=True)
+    tmp.rename(resume)
+
+
+def _load_progress(resume: Path, config: TrainConfig, model, optimizer, scheduler) -> tuple[int, list[float], float]:
+    """(first step, losses so far, seconds trained so far); (0, [], 0) when there is
+    no resume point. A point written for another configuration is refused."""
+    meta_file = resume / "progress.json"
+    if not meta_file.exists():
+        return 0, [], 0.0
+    from safetensors.torch import load_file
+
+    meta = json.loads(meta_file.read_text())
+    if meta["fingerprint"] != config.fingerprint():
+        raise ValueError(f"{resume} holds a resume point of another training configuration "
+                         f"({meta['fingerprint']}, expected {config.fingerprint()}): delete it or change --out")
+    tensors = load_file(str(resume / "state.safetensors"))
+    model.load_state_dict({k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")})
+    state: dict[int, dict] = {}
+    for key, value in tensors.items():
+        if key.startswith("opt."):
+            _, index, name = key.split(".", 2)
+            state.setdefault(int(index), {})[name] = value
+    optimizer.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+    scheduler.load_state_dict(meta["scheduler"])
+    return int(meta["step"]), list(meta["losses"]), float(meta["elapsed_s"])
 
 
 def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: int = 8,

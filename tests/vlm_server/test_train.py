@@ -115,3 +115,54 @@ def test_lora_fine_tune_saves_an_adapter_that_loads_over_its_base(trained, tmp_p
     images = [np.asarray(Image.open(p).convert("RGB")) for p in example.images]
     ranked = adapted.score([ScoreRequest(example.prompt, images, candidates_for(COLORS))])[0]
     assert {a for a, _ in ranked} == set(candidates_for(COLORS))
+
+
+def test_an_interrupted_run_resumes_to_the_same_weights(trained, tmp_path, monkeypatch):
+    from safetensors.torch import load_file
+
+    from services.vlm_server import train as train_module
+
+    data, _, _ = trained
+
+    def config(out):
+        return TrainConfig(data=[str(data)], out=str(out), epochs=4, batch_size=2, spec=SPEC, threads=1,
+                           eval_examples=2, checkpoint_every=3)
+
+    train(config(tmp_path / "straight"), progress=False)
+
+    calls = {"n": 0}
+    real_collate = train_module.collate
+
+    def crash_at_step_eight(processor, batch):
+        calls["n"] += 1
+        if calls["n"] == 8:
+            raise KeyboardInterrupt("killed")
+        return real_collate(processor, batch)
+
+    monkeypatch.setattr(train_module, "collate", crash_at_step_eight)
+    with pytest.raises(KeyboardInterrupt):
+        train(config(tmp_path / "resumed"), progress=False)
+    assert json.loads((tmp_path / "resumed" / "resume" / "progress.json").read_text())["step"] == 6
+    monkeypatch.setattr(train_module, "collate", real_collate)
+    record = train(config(tmp_path / "resumed"), progress=False)
+
+    assert record["steps"] == 12 and not (tmp_path / "resumed" / "resume").exists()
+    straight = load_file(str(tmp_path / "straight" / "model.safetensors"))
+    resumed = load_file(str(tmp_path / "resumed" / "model.safetensors"))
+    assert straight.keys() == resumed.keys()
+    for key in straight:
+        assert torch.equal(straight[key], resumed[key]), key
+
+    with pytest.raises(ValueError, match="another training configuration"):
+        (tmp_path / "other").mkdir()
+        train_module._save_progress(tmp_path / "other" / "resume", config(tmp_path / "x"), *_trainer(), 1, [], 0.0)
+        train(TrainConfig(data=[str(data)], out=str(tmp_path / "other"), epochs=1, batch_size=2, spec=SPEC,
+                          threads=1, eval_examples=2), progress=False)
+
+
+def _trainer():
+    from services.vlm_server.model import TinyLlavaSpec, build_tiny_model, build_tokenizer
+
+    model = build_tiny_model(TinyLlavaSpec(**SPEC), build_tokenizer())
+    optimizer = torch.optim.AdamW(model.parameters())
+    return model, optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: 1.0)

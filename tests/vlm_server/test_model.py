@@ -1,0 +1,99 @@
+"""Constrained scoring: the batched path (shared-prefix cache, one prefix tree of
+candidates per request) gives the same log-probabilities as scoring every candidate
+by a plain forward pass over prompt + candidate."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from services.vlm_server import prompts
+from services.vlm_server.model import (
+    CandidateTrie,
+    ScoreRequest,
+    TinyLlavaSpec,
+    VLMPolicy,
+    _to_pil,
+    build_processor,
+    build_tiny_model,
+    build_tokenizer,
+    candidates_for,
+)
+
+SPEC = TinyLlavaSpec(image_size=32, vision_hidden=32, vision_layers=1, text_hidden=32, text_layers=2, text_heads=2)
+
+
+@pytest.fixture(scope="module")
+def policy() -> VLMPolicy:
+    torch.set_num_threads(1)
+    tok = build_tokenizer()
+    model = build_tiny_model(SPEC, tok, seed=3)
+    with torch.no_grad():  # an untrained model is nearly uniform; spread its outputs
+        for param in model.parameters():
+            param.mul_(4.0)
+    return VLMPolicy(model, build_processor(tok, SPEC), "test")
+
+
+def requests() -> list[ScoreRequest]:
+    rng = np.random.default_rng(0)
+
+    def image() -> np.ndarray:
+        return rng.integers(0, 255, (48, 48, 3), dtype=np.uint8)
+
+    colors_a, colors_b = ["red", "blue"], ["green", "yellow", "pink"]
+    return [
+        ScoreRequest(prompts.propose_prompt([], colors_a), [image(), image()], candidates_for(colors_a)),
+        ScoreRequest(prompts.propose_prompt(["pick up red", "insert red", "pick up blue"], colors_b),
+                     [image(), image()], candidates_for(colors_b)),
+        ScoreRequest(prompts.reflect_prompt(["pick up green"], ["insert green", "pick up pink"], colors_b),
+                     [image(), image(), image()], candidates_for(colors_b)),
+    ]
+
+
+@torch.inference_mode()
+def reference_scores(policy: VLMPolicy, request: ScoreRequest) -> dict[str, float]:
+    """Each candidate teacher-forced after its prompt, one full forward pass each."""
+    tok = policy.tokenizer
+    scores = {}
+    for text in request.candidates:
+        inputs = policy.processor(text=[request.prompt], images=[[_to_pil(im) for im in request.images]],
+                                  return_tensors="pt")
+        cand = tok(text, add_special_tokens=False)["input_ids"] + [tok.eos_token_id]
+        ids = torch.cat([inputs["input_ids"], torch.tensor([cand])], dim=1)
+        logits = policy.model(input_ids=ids, pixel_values=inputs["pixel_values"]).logits
+        logprobs = torch.log_softmax(logits[0].float(), dim=-1)
+        start = inputs["input_ids"].shape[1]
+        scores[text] = float(sum(logprobs[start - 1 + k, token] for k, token in enumerate(cand)))
+    return scores
+
+
+def test_batched_scores_equal_one_forward_pass_per_candidate(policy):
+    batch = requests()
+    ranked = policy.score(batch)
+    for request, got in zip(batch, ranked):
+        want = reference_scores(policy, request)
+        assert sorted(text for text, _ in got) == sorted(request.candidates)
+        for text, value in got:
+            assert value == pytest.approx(want[text], abs=1e-4), text
+        values = [value for _, value in got]
+        assert values == sorted(values, reverse=True)
+    assert len(policy._prefix_cache) == 1  # propose and reflect share the preamble
+
+
+def test_scores_do_not_depend_on_the_batch_or_the_cached_prefix(policy):
+    batch = requests()
+    together = policy.score(batch)
+    policy._prefix_cache.clear()
+    alone = [policy.score([request])[0] for request in batch]
+    for a, b in zip(together, alone):
+        assert dict(a) == pytest.approx(dict(b), abs=1e-4)
+
+
+def test_candidate_trie_shares_prefixes_and_feeds_all_but_the_last_token():
+    trie = CandidateTrie.build([[5, 6, 7, 1], [5, 6, 8, 1], [9, 7, 1], [3, 1]])
+    assert trie.tokens == [5, 6, 7, 8, 9, 7, 3]
+    assert trie.depths == [0, 1, 2, 2, 0, 1, 0]
+    assert trie.paths == [[0, 1, 2], [0, 1, 3], [4, 5], [6]]
+    assert trie.ancestry[3].tolist() == [True, True, False, True, False, False, False]
+    assert trie.ancestry[5].tolist() == [False, False, False, False, True, True, False]
