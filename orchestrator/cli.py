@@ -7,38 +7,45 @@ import json
 import sys
 from pathlib import Path
 
-SERVICES = ("sim-worker", "vlm-server")
+
+
+# service name -> (settings class in services.common.settings, app module, its app factory)
+SERVICE_APPS = {
+    "sim-worker": ("SimWorkerSettings", "services.sim_worker.app", "create_sim_app"),
+    "vlm-server": ("VLMServerSettings", "services.vlm_server.app", "create_vlm_app"),
+    "orchestrator": ("OrchestratorSettings", "orchestrator.api", "create_orchestrator_app"),
+}
+SERVICES = tuple(SERVICE_APPS)
 
 
 def _serve(args: argparse.Namespace) -> int:
+    import importlib
+
+    from services.common import settings as settings_module
     from services.common.http import configure_logging, run_server
 
-    if args.service == "sim-worker":
-        from services.common.settings import SimWorkerSettings, load_settings
-
-        overrides = {k: v for k, v in (("host", args.host), ("port", args.port), ("workers", args.workers)) if v}
-        settings = load_settings(SimWorkerSettings, **overrides)
-        configure_logging(settings.log_level)
-        target = "services.sim_worker.app:app_from_env"
-        if settings.workers > 1:
-            run_server(target, settings, factory=True)
-        else:
-            from services.sim_worker.app import create_sim_app
-
-            run_server(create_sim_app(settings), settings)
-    elif args.service == "vlm-server":
-        from services.common.settings import VLMServerSettings, load_settings
-
-        overrides = {k: v for k, v in (("host", args.host), ("port", args.port), ("workers", args.workers)) if v}
-        settings = load_settings(VLMServerSettings, **overrides)
-        configure_logging(settings.log_level)
-        if settings.workers > 1:
-            run_server("services.vlm_server.app:app_from_env", settings, factory=True)
-        else:
-            from services.vlm_server.app import create_vlm_app
-
-            run_server(create_vlm_app(settings), settings)
+    settings_name, module, factory = SERVICE_APPS[args.service]
+    overrides = {k: v for k, v in (("host", args.host), ("port", args.port), ("workers", args.workers)) if v}
+    settings = settings_module.load_settings(getattr(settings_module, settings_name), **overrides)
+    configure_logging(settings.log_level)
+    if settings.workers > 1:  # each worker process builds its app from the environment
+        run_server(f"{module}:app_from_env", settings, factory=True)
+    else:
+        run_server(getattr(importlib.import_module(module), factory)(settings), settings)
     return 0
+
+
+def _up(args: argparse.Namespace) -> int:
+    from orchestrator.up import DEFAULT_LOG_DIR, Stack, run_up
+
+    try:
+        stack = Stack(sim_workers=args.sim_workers, host=args.host, port_base=args.port_base,
+                      redis_url=args.redis_url, vlm=not args.no_vlm, dynamics=args.dynamics,
+                      orchestrator_workers=args.workers, vlm_checkpoint=args.checkpoint,
+                      log_dir=Path(args.log_dir) if args.log_dir else DEFAULT_LOG_DIR, ready_timeout=args.timeout)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
+    return run_up(stack)
 
 
 def _modes(values: list[str]) -> list[str]:
@@ -52,9 +59,9 @@ def _modes(values: list[str]) -> list[str]:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from orchestrator.clients import HttpSimClient
+    from orchestrator.clients import HttpPolicyClient, HttpSimClient
     from orchestrator.evaluate import evaluate, markdown_table
-    from orchestrator.planners import create_planner
+    from orchestrator.planners import PLANNERS, create_planner
     from orchestrator.processes import start_service
     from services.sim_worker.assembly.tasksets import EVAL_INIT_SEEDS, task_set
 
@@ -68,44 +75,83 @@ def _eval(args: argparse.Namespace) -> int:
     if not 1 <= args.seeds <= len(EVAL_INIT_SEEDS):
         raise SystemExit(f"--seeds must be 1..{len(EVAL_INIT_SEEDS)}, got {args.seeds}")
     init_seeds = list(EVAL_INIT_SEEDS[: args.seeds])
+    needs = set().union(*(PLANNERS[m].needs for m in modes))
     out = Path(args.out)
-    started, local_sims = [], []
+    started, closers = [], []
     try:
+        # every episode runs in the simulator, whatever plans it
         if args.in_process:
             from services.sim_worker.simulator import Simulator
 
             shared = Simulator()
-            local_sims.append(shared)
+            closers.append(shared.close)
             make_sim = lambda: shared  # noqa: E731
         else:
             urls = list(args.sim_url or [])
             if not urls:
                 count = args.sim_workers or args.concurrency
                 print(f"starting {count} local sim worker(s) ...", file=sys.stderr)
-                started = [start_service("sim-worker", log_dir=out / "logs") for _ in range(count)]
+                started += [start_service("sim-worker", log_dir=out / "logs") for _ in range(count)]
                 urls = [p.url for p in started]
             make_sim = lambda: HttpSimClient(urls)  # noqa: E731
+        make_policy = lambda: None  # noqa: E731
+        vlm_urls = list(args.vlm_url or [])
+        if "policy" in needs or ("zero_shot" in needs and not args.zero_shot_url):
+            if args.in_process and "policy" in needs:
+                import torch
+
+                from services.vlm_server.service import LocalPolicy
+
+                torch.set_num_threads(args.torch_threads)
+                local_policy = LocalPolicy.load(args.checkpoint or _default_checkpoint())
+                make_policy = lambda: local_policy  # noqa: E731
+            if not vlm_urls and (not args.in_process or "zero_shot" in needs):
+                env = {"REFLECTVLM_VLM_TORCH_THREADS": str(args.torch_threads)}
+                if args.checkpoint:
+                    env["REFLECTVLM_VLM_CHECKPOINT"] = args.checkpoint
+                print("starting a local VLM server ...", file=sys.stderr)
+                vlm = start_service("vlm-server", log_dir=out / "logs", extra_env=env, timeout=300)
+                started.append(vlm)
+                vlm_urls = [vlm.url]
+            if vlm_urls and not (args.in_process and "policy" in needs):
+                make_policy = lambda: HttpPolicyClient(vlm_urls)  # noqa: E731
+        zero_shot = None
+        if "zero_shot" in needs:
+            from orchestrator.planners.zero_shot import ZeroShotSettings
+            from services.common.settings import load_settings
+
+            base_url = args.zero_shot_url or f"{vlm_urls[0]}/v1"
+            zero_shot = load_settings(ZeroShotSettings, base_url=base_url)
 
         def make_planner(mode: str):
-            return create_planner(mode, sim=make_sim(), seed=0)
+            return create_planner(mode, sim=make_sim(), policy=make_policy(), horizon=args.horizon,
+                                  iterations=args.mcts_iterations, zero_shot=zero_shot, seed=0)
 
         summary = evaluate(modes, seeds, init_seeds, make_planner, make_sim, out, concurrency=args.concurrency,
-                           max_steps=args.max_steps, progress=not args.quiet)
+                           max_steps=args.max_steps, progress=not args.quiet, filmstrips=args.filmstrips)
     finally:
-        for proc in started:
+        for proc in reversed(started):
             proc.stop()
-        for sim in local_sims:
-            sim.close()
+        for close in closers:
+            close()
     print(markdown_table(summary))
     for mode, m in summary["modes"].items():
         print(f"\n{mode}: steps per episode {json.dumps(m['steps_histogram'])}; "
               f"pieces per board {json.dumps(m['pieces_histogram'])}")
-        for case in m["unsolved"]:
+        for case in m["unsolved"][:10]:
             print(f"  unsolved: task {case['task']} init_seed {case['init_seed']} after {case['steps']} steps")
+        if len(m["unsolved"]) > 10:
+            print(f"  ... and {len(m['unsolved']) - 10} more unsolved (summary.json lists them)")
         for case in m["failures"]:
             print(f"  failed: task {case['task']} init_seed {case['init_seed']}: {case['reason']}")
     print(f"\nwrote {out / 'results.jsonl'}, {out / 'summary.json'}, {out / 'results.md'}")
     return 0
+
+
+def _default_checkpoint() -> str:
+    from services.common.settings import VLMServerSettings, load_settings
+
+    return load_settings(VLMServerSettings).checkpoint
 
 
 def _collect(args: argparse.Namespace) -> int:
@@ -179,6 +225,21 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--workers", type=int, help="uvicorn worker processes")
     serve.set_defaults(func=_serve)
 
+    up = sub.add_parser("up", help="start Redis (if none answers), sim workers, the VLM server and the API")
+    up.add_argument("--sim-workers", type=int, default=1, help="sim worker processes")
+    up.add_argument("--workers", type=int, default=1, help="uvicorn worker processes of the orchestrator API")
+    up.add_argument("--host", default="127.0.0.1", help="address every service binds")
+    up.add_argument("--port-base", type=int, help="orchestrator B, sim B+1, VLM B+2, dynamics B+3, more sims B+4.. "
+                                                  "(default: the services' settings, 8000-8003)")
+    up.add_argument("--redis-url",
+                    help="Redis to use, started here if none answers (default: REFLECTVLM_ORCH_REDIS_URL)")
+    up.add_argument("--checkpoint", help="VLM checkpoint directory (default: REFLECTVLM_VLM_CHECKPOINT)")
+    up.add_argument("--no-vlm", action="store_true", help="no VLM server (expert and random modes only)")
+    up.add_argument("--dynamics", action="store_true", help="also start the dynamics server (reflect-diffusion)")
+    up.add_argument("--log-dir", help="where each child's log goes (default: runs/up/logs in the repository)")
+    up.add_argument("--timeout", type=float, default=180.0, help="seconds to wait for every /readyz")
+    up.set_defaults(func=_up)
+
     ev = sub.add_parser("eval", help="batch evaluation of one or more modes")
     ev.add_argument("--mode", action="append", required=True, help="planner mode(s); repeat or comma-separate")
     ev.add_argument("--tasks", default="eval100", help="task set: eval100, eval<N>, train, seeds:<a>-<b>")
@@ -188,7 +249,15 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--out", required=True, help="output directory (a rerun skips finished episodes)")
     ev.add_argument("--sim-url", action="append", help="sim worker URL(s); default: start local workers")
     ev.add_argument("--sim-workers", type=int, default=0, help="local sim workers to start (default: concurrency)")
-    ev.add_argument("--in-process", action="store_true", help="run the simulator in this process, no HTTP")
+    ev.add_argument("--in-process", action="store_true",
+                    help="run the simulator and the VLM in this process, no HTTP")
+    ev.add_argument("--vlm-url", action="append", help="VLM server URL(s); default: start a local one when needed")
+    ev.add_argument("--checkpoint", help="VLM checkpoint directory (default: the VLM server settings' checkpoint)")
+    ev.add_argument("--zero-shot-url", help="OpenAI-compatible base URL for mode zero-shot (default: our VLM server)")
+    ev.add_argument("--horizon", type=int, default=5, help="reflection horizon H")
+    ev.add_argument("--mcts-iterations", type=int, default=50)
+    ev.add_argument("--torch-threads", type=int, default=1, help="torch threads of the VLM (in process or started)")
+    ev.add_argument("--filmstrips", type=int, default=3, help="keep frames and draw filmstrips for the first N tasks")
     ev.add_argument("--max-steps", type=int, default=50)
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     ev.set_defaults(func=_eval)

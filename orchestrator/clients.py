@@ -16,6 +16,9 @@ from services.common.http import REQUEST_ID_HEADER, get_request_id
 from services.common.schemas import (
     DescribeResponse,
     ExpertResponse,
+    PolicyResponse,
+    ProposeRequest,
+    ReflectRequest,
     ResetResponse,
     RolloutResponse,
     StepResponse,
@@ -44,6 +47,15 @@ class SimClient(Protocol):
     def expert(self, task: TaskSpec, state: str) -> ExpertResponse: ...
 
     def describe(self, task: TaskSpec) -> DescribeResponse: ...
+
+
+class PolicyClient(Protocol):
+    """The VLM role (vlm_server, DESIGN.md 3.2). Met by :class:`HttpPolicyClient`
+    and by ``services.vlm_server.service.LocalPolicy`` (a checkpoint in process)."""
+
+    def propose(self, request: ProposeRequest) -> PolicyResponse: ...
+
+    def reflect(self, request: ReflectRequest) -> PolicyResponse: ...
 
 
 class ServiceError(RuntimeError):
@@ -143,6 +155,22 @@ class HttpSimClient:
 
     def describe(self, task) -> DescribeResponse:
         return self._client.post("/v1/describe", {"task": task.model_dump()}, DescribeResponse)
+
+    def close(self) -> None:
+        self._client.close()
+
+
+class HttpPolicyClient:
+    """The VLM role over HTTP."""
+
+    def __init__(self, base_urls: str | Sequence[str], **kwargs):
+        self._client = HttpJsonClient(base_urls, **kwargs)
+
+    def propose(self, request: ProposeRequest) -> PolicyResponse:
+        return self._client.post("/v1/propose", request.model_dump(exclude_none=True), PolicyResponse)
+
+    def reflect(self, request: ReflectRequest) -> PolicyResponse:
+        return self._client.post("/v1/reflect", request.model_dump(exclude_none=True), PolicyResponse)
 
     def close(self) -> None:
         self._client.close()

@@ -16,12 +16,14 @@ from tqdm import tqdm
 
 from services.common.schemas import TaskSpec
 
-from .episode import MAX_STEPS, EpisodeRecord, run_episode
+from .episode import MAX_STEPS, DirectoryFrames, EpisodeRecord, run_episode
 from .planners.base import Planner
 
 RESULTS = "results.jsonl"
 SUMMARY = "summary.json"
 TABLE = "results.md"
+FRAMES = "frames"
+FILMSTRIPS = "filmstrips"
 
 
 @dataclass(frozen=True)
@@ -60,9 +62,13 @@ def evaluate(
     concurrency: int = 1,
     max_steps: int = MAX_STEPS,
     progress: bool = True,
+    filmstrips: int = 0,
 ) -> dict:
     """Run every (mode, task, init seed) not already completed in ``out_dir``; write
-    each episode to results.jsonl as it ends, then summary.json and results.md."""
+    each episode to results.jsonl as it ends, then summary.json and results.md.
+    The episodes of the first ``filmstrips`` tasks keep their frames
+    (``frames/<mode>/<task>_<init>/``) and get a filmstrip
+    (``filmstrips/<mode>/<task>_<init>.png``)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     done = {k for k, row in load_results(out_dir).items() if row.get("status") == "completed"}
     todo = [
@@ -74,6 +80,7 @@ def evaluate(
     ]
     write_lock = threading.Lock()
     local = threading.local()
+    filmed = set(list(task_seeds)[: max(0, filmstrips)])
 
     def worker_clients():
         if not hasattr(local, "sim"):
@@ -85,12 +92,20 @@ def evaluate(
         clients = worker_clients()
         planner = clients.planners.get(key.mode) or clients.planners.setdefault(key.mode, make_planner(key.mode))
         task = TaskSpec(seed=key.task_seed)
+        name = f"{key.task_seed}_{key.init_seed}"
+        frames = DirectoryFrames(out_dir / FRAMES / key.mode / name) if key.task_seed in filmed else None
         try:
-            row = run_episode(clients.sim, planner, task, key.init_seed, max_steps=max_steps).to_json()
+            row = run_episode(clients.sim, planner, task, key.init_seed, max_steps=max_steps, frames=frames).to_json()
         except Exception as exc:  # a dead service fails this episode, not the batch
             failed = EpisodeRecord(key.mode, task.model_dump(), key.init_seed, status="failed",
                                    reason=f"{type(exc).__name__}: {exc}")
             row = failed.to_json()
+        if frames is not None and row["status"] == "completed":
+            from .filmstrip import render_filmstrip
+
+            strip = out_dir / FILMSTRIPS / key.mode / f"{name}.png"
+            strip.parent.mkdir(parents=True, exist_ok=True)
+            strip.write_bytes(render_filmstrip(row, frames))
         with write_lock, open(out_dir / RESULTS, "a") as f:
             f.write(json.dumps(row) + "\n")
             f.flush()

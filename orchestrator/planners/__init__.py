@@ -1,6 +1,6 @@
 """Planners, registered by name: the name is the episode ``mode``."""
 
 from .base import PLANNERS, Observation, Planner, PlannerDecision, create_planner, register
-from . import baselines  # noqa: F401  (registers expert and random)
+from . import baselines, mcts, vlm, zero_shot  # noqa: F401  (register their planners)
 
 __all__ = ["PLANNERS", "Observation", "Planner", "PlannerDecision", "create_planner", "register"]

@@ -33,10 +33,12 @@ class PlannerDecision:
     future_image: ImagePayload | None = None
     timings: dict[str, float] = field(default_factory=dict)  # seconds by component
     model_versions: dict[str, str] = field(default_factory=dict)
+    invalid: str | None = None  # the planner produced no legal action (e.g. an unparsable answer): why
 
 
 class Planner(ABC):
     mode: str = ""
+    needs: frozenset[str] = frozenset()  # the services it calls: "sim", "policy", "dynamics", "zero_shot"
 
     @abstractmethod
     def act(self, obs: Observation) -> PlannerDecision: ...

@@ -15,6 +15,8 @@ from .base import Observation, Planner, PlannerDecision, register
 class ExpertPlanner(Planner):
     """The oracle (Algorithm 3) through the simulator's /v1/expert: full state."""
 
+    needs = frozenset({"sim"})
+
     def __init__(self, sim: SimClient, **_: object):
         self.sim = sim
 

@@ -170,6 +170,18 @@ def decode_image(
     return png_bytes_to_image(png, max_pixels=max_pixels)
 
 
+def payload_to_png_bytes(payload: ImagePayload) -> bytes:
+    """The PNG bytes a payload carries (validated as :func:`decode_image` does)."""
+    decode_image(payload)
+    return base64.b64decode(payload.data)
+
+
+def png_bytes_to_payload(png: bytes) -> ImagePayload:
+    """Wrap PNG bytes as a payload (size read from the PNG header)."""
+    width, height = png_size(png)
+    return ImagePayload(format="png", data=base64.b64encode(png).decode("ascii"), width=width, height=height)
+
+
 DATA_URL_PREFIX = "data:image/png;base64,"
 
 
@@ -194,6 +206,8 @@ def data_url_to_payload(url: str) -> ImagePayload:
 
 
 __all__ = [
+    "payload_to_png_bytes",
+    "png_bytes_to_payload",
     "ACCEPTED_MODES",
     "DEFAULT_MAX_PIXELS",
     "PNG_COMPRESS_LEVEL",

@@ -169,6 +169,11 @@ class ExpertResponse(ResponseModel):
     acceptable: list[str] = Field(default_factory=list, description="every action the expert would accept now")
     piece_status: dict[str, str]
     task_status: str
+    steps_to_goal: int | None = Field(
+        None,
+        description="steps the expert takes from here to the goal if every primitive succeeds (abstract rollout of "
+        "Algorithm 3 over the piece facts; null beyond 50)",
+    )
 
 
 class DescribeRequest(RequestModel):

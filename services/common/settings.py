@@ -8,12 +8,13 @@ checks the table stays complete.
 
 from __future__ import annotations
 
+import json
 import os
-from typing import Any, Literal, TypeVar
+from typing import Annotated, Any, Literal, TypeVar
 
 import pydantic_settings
 from pydantic import Field, SecretStr, ValidationError, field_validator, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from .schemas import MAX_IMAGE_SIDE, MIN_IMAGE_SIDE
 
@@ -178,7 +179,9 @@ class VLMServerSettings(ServiceSettings):
     )
     max_batch_size: int = Field(16, ge=1, le=1024, description="score requests run together in one forward pass")
     max_wait_ms: float = Field(
-        5.0, ge=0, le=10_000, description="how long the first request of a batch waits for others (milliseconds)"
+        0.0, ge=0, le=10_000,
+        description="how long the first request of a batch waits for others (milliseconds); 0 = greedy: a batch "
+        "starts at once with what is queued, and requests arriving meanwhile form the next one",
     )
     max_queue: int = Field(256, ge=1, description="score requests waiting at most; more are answered 503 + Retry-After")
     torch_threads: int = Field(2, ge=1, le=256, description="torch intra-op threads for the model")
@@ -193,3 +196,122 @@ class VLMServerSettings(ServiceSettings):
 
 
 __all__ += ["REPO_ROOT", "VLMServerSettings"]
+
+
+
+def _url_list(value: Any) -> Any:
+    """A list of URLs from the environment: JSON (``["http://a", "http://b"]``) or comma-separated."""
+    if isinstance(value, str):
+        text = value.strip()
+        if text.startswith("["):
+            try:
+                return json.loads(text)
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"a JSON list of URLs or comma-separated URLs ({exc})") from exc
+        return [part.strip() for part in text.split(",") if part.strip()]
+    return value
+
+
+def _http_url(value: str, what: str) -> str:
+    value = value.strip().rstrip("/")
+    if not value.startswith(("http://", "https://")):
+        raise ValueError(f"{what} must start with http:// or https://, got {value!r}")
+    return value
+
+
+class OrchestratorSettings(ServiceSettings):
+    """Settings of the orchestrator API (``REFLECTVLM_ORCH_*``): where Redis and the
+    other services are, how many episodes run at once, how long records live."""
+
+    model_config = SettingsConfigDict(env_prefix="REFLECTVLM_ORCH_", extra="ignore", case_sensitive=False)
+
+    port: int = Field(8000, ge=0, le=65535, description="TCP port to listen on")
+    redis_url: str = Field(
+        "redis://127.0.0.1:6379/0", min_length=1, description="Redis holding episode and evaluation records"
+    )
+    redis_prefix: str = Field(
+        "reflectvlm", min_length=1, pattern=r"^[A-Za-z0-9_.\-]+$",
+        description="first part of every Redis key (reflectvlm:episode:<id>); give tests their own",
+    )
+    redis_timeout_s: float = Field(
+        2.0, gt=0, le=60, description="socket timeout of Redis calls (seconds); a Redis that does not answer is a 503"
+    )
+    sim_urls: Annotated[list[str], NoDecode] = Field(
+        default_factory=lambda: ["http://127.0.0.1:8001"],
+        min_length=1,
+        description="sim_worker replicas (comma-separated or a JSON list), used round robin with retries",
+    )
+    vlm_url: str = Field("http://127.0.0.1:8002", description="the vlm_server (propose, reflect, mcts modes)")
+    dynamics_url: str | None = Field(
+        None, description="the dynamics_server (reflect-diffusion mode); unset: that mode is unavailable"
+    )
+    zero_shot_url: str | None = Field(
+        None,
+        description="OpenAI-compatible base URL for the zero-shot mode (unset: REFLECTVLM_ZERO_SHOT_BASE_URL "
+        "when that is set, else the vlm_server's <vlm_url>/v1)",
+    )
+    zero_shot_model: str | None = Field(
+        None, description="model name sent to the zero-shot endpoint (unset: REFLECTVLM_ZERO_SHOT_MODEL or its default)"
+    )
+    service_timeout_s: float = Field(60.0, gt=0, le=3600, description="timeout of one call to a service (seconds)")
+    service_retries: int = Field(4, ge=0, le=20, description="retries of a call on a connection error or 503")
+    service_auth_token: SecretStr | None = Field(
+        None, description="bearer token sent to the sim, VLM and dynamics services (when they require one)"
+    )
+    episode_workers: int = Field(2, ge=1, le=256, description="episodes this replica runs at once")
+    max_pending_episodes: int = Field(
+        256, ge=1, description="episodes waiting for a worker at most; more are answered 503 + Retry-After"
+    )
+    evaluation_workers: int = Field(1, ge=1, le=64, description="evaluations this replica runs at once")
+    max_steps_limit: int = Field(500, ge=1, description="largest max_steps a request may ask for")
+    record_ttl_s: int = Field(
+        7 * 24 * 3600, ge=1, description="how long episode and evaluation records stay in Redis (seconds)"
+    )
+    frame_ttl_s: int = Field(24 * 3600, ge=1, description="how long an episode's frames stay in Redis (seconds)")
+    runs_dir: str = Field(
+        "runs/api",
+        min_length=1,
+        description="where evaluations write their run directories (relative: to the repo root)",
+    )
+
+    @field_validator("sim_urls", mode="before")
+    @classmethod
+    def _split_urls(cls, value: Any) -> Any:
+        return _url_list(value)
+
+    @field_validator("sim_urls")
+    @classmethod
+    def _check_sim_urls(cls, value: list[str]) -> list[str]:
+        return [_http_url(v, "every sim URL") for v in value]
+
+    @field_validator("vlm_url")
+    @classmethod
+    def _check_vlm_url(cls, value: str) -> str:
+        return _http_url(value, "the vlm_server URL")
+
+    @field_validator("dynamics_url", "zero_shot_url", "zero_shot_model", "service_auth_token", mode="before")
+    @classmethod
+    def _empty_is_none(cls, value: Any) -> Any:
+        return None if isinstance(value, str) and not value.strip() else value
+
+    @field_validator("dynamics_url", "zero_shot_url")
+    @classmethod
+    def _check_optional_url(cls, value: str | None) -> str | None:
+        return None if value is None else _http_url(value, "a service URL")
+
+    @field_validator("redis_url")
+    @classmethod
+    def _check_redis_url(cls, value: str) -> str:
+        if not value.startswith(("redis://", "rediss://", "unix://")):
+            raise ValueError(f"a redis://host:port/db URL, got {value!r}")
+        return value
+
+    def runs_path(self) -> Path:
+        path = Path(self.runs_dir).expanduser()
+        return path if path.is_absolute() else REPO_ROOT / path
+
+    def zero_shot_base_url(self) -> str:
+        return self.zero_shot_url or f"{self.vlm_url}/v1"
+
+
+__all__ += ["OrchestratorSettings"]

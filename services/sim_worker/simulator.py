@@ -202,6 +202,7 @@ class Simulator:
             acceptable=decision.acceptable,
             piece_status=decision.piece_status,
             task_status=decision.task_status,
+            steps_to_goal=env.expert_steps_to_goal(),
         )
 
     def _describe(self, task: TaskSpec) -> DescribeResponse:

@@ -14,6 +14,7 @@ and back. No HTTP here: errors are :class:`ActionError` / :class:`ImageError` /
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -202,8 +203,33 @@ def load_policy(path: str | Path, warm_up: bool = True) -> VLMPolicy:
     return policy
 
 
+class LocalPolicy:
+    """The VLM role in process: the same validation, prompts and scoring as the
+    routes, without HTTP or batching (meets ``orchestrator.clients.PolicyClient``)."""
+
+    def __init__(self, policy: VLMPolicy, max_side: int = 1024) -> None:
+        self.policy = policy
+        self.max_side = max_side
+
+    @classmethod
+    def load(cls, path: str | Path, max_side: int = 1024) -> LocalPolicy:
+        return cls(load_policy(path), max_side)
+
+    def _answer(self, score_request: ScoreRequest, top_k: int | None) -> PolicyResponse:
+        started = time.perf_counter()
+        ranked = self.policy.score([score_request])[0]
+        return policy_response(ranked, top_k, self.policy.model_version, time.perf_counter() - started)
+
+    def propose(self, request: ProposeRequest) -> PolicyResponse:
+        return self._answer(propose_score_request(request, self.max_side), request.top_k)
+
+    def reflect(self, request: ReflectRequest) -> PolicyResponse:
+        return self._answer(reflect_score_request(request, self.max_side), request.top_k)
+
+
 __all__ = [
     "DEFAULT_CHAT_TOKENS",
+    "LocalPolicy",
     "ChatInputError",
     "ChatInputs",
     "PolicySlot",

@@ -48,3 +48,54 @@ def test_cli_eval_through_local_sim_worker_processes(tmp_path, capsys):
     assert "| expert | 2 |" in printed
     summary = json.loads((out / "summary.json").read_text())
     assert summary["modes"]["expert"]["success_rate"] == 100.0
+
+
+def test_a_vlm_server_that_dies_mid_evaluation_fails_the_rest_with_a_reason_and_a_rerun_completes(tmp_path):
+    """A real VLM server process is killed as the second episode starts: that
+    episode and those after it are recorded as failed with the reason, the
+    evaluation finishes; a rerun against a new server completes only those."""
+    from orchestrator.clients import HttpPolicyClient
+    from orchestrator.processes import start_service
+    from services.vlm_server.model import TinyLlavaSpec, VLMPolicy, build_processor, build_tiny_model, build_tokenizer
+
+    spec = TinyLlavaSpec(image_size=32, vision_hidden=32, vision_layers=1, text_hidden=32, text_layers=1)
+    tok = build_tokenizer()
+    checkpoint = tmp_path / "tiny"
+    VLMPolicy(build_tiny_model(spec, tok), build_processor(tok, spec), "tiny").save(checkpoint)
+    env = {"REFLECTVLM_VLM_CHECKPOINT": str(checkpoint), "REFLECTVLM_VLM_TORCH_THREADS": "1"}
+    sim = Simulator(cache_size=4)
+    tasks = [3, 5, 6, 7]
+    out = tmp_path / "run"
+
+    server = start_service("vlm-server", extra_env=env, timeout=120)
+    episodes_started = {"n": 0}
+
+    class DiesAtTheSecondEpisode(HttpPolicyClient):
+        def propose(self, request):
+            if not request.history:  # the first step of an episode
+                episodes_started["n"] += 1
+                if episodes_started["n"] == 2:
+                    server.stop()
+            return super().propose(request)
+
+    def make_planner(mode):
+        return create_planner(mode, sim=sim, policy=DiesAtTheSecondEpisode(server.url, retries=1, backoff=0.01))
+
+    try:
+        summary = evaluate(["propose"], tasks, [0], make_planner, lambda: sim, out, max_steps=3, progress=False)
+    finally:
+        server.stop()
+    propose = summary["modes"]["propose"]
+    assert propose["completed"] == 1 and propose["failed"] == 3
+    assert all("gave up after 2 attempts" in f["reason"] for f in propose["failures"])
+
+    server = start_service("vlm-server", extra_env=env, timeout=120)
+    try:
+        again = evaluate(["propose"], tasks, [0],
+                         lambda mode: create_planner(mode, sim=sim, policy=HttpPolicyClient(server.url)),
+                         lambda: sim, out, max_steps=3, progress=False)
+    finally:
+        server.stop()
+        sim.close()
+    assert again["episodes_run_now"] == 3
+    assert again["modes"]["propose"]["completed"] == 4 and again["modes"]["propose"]["failed"] == 0

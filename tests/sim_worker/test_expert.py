@@ -56,3 +56,34 @@ def test_piece_in_hand():
 
 def test_done_when_all_in():
     assert decide(COLORS, facts(at_goal={0, 1, 2, 3}), PRED, SUCC, None).action == "done"
+
+
+def test_abstract_steps_to_goal_match_expert_rollouts_in_the_simulator():
+    """The MCTS value's S without physics equals the steps the expert really takes,
+    from states a random policy left behind (BAD_B boards, lying pieces, a piece in hand)."""
+    import random
+
+    from services.common.actions import legal_actions
+    from services.common.schemas import TaskSpec
+    from services.sim_worker.simulator import Simulator
+
+    sim = Simulator(cache_size=2)
+    try:
+        checked = 0
+        for seed in (1000005, 1000008):
+            task = TaskSpec(seed=seed)
+            reset = sim.reset(task, 0)
+            rng = random.Random(seed)
+            state = reset.state
+            for _ in range(5):
+                state = sim.step(task, state, rng.choice(legal_actions(reset.colors)), (16, 16)).state
+                predicted = sim.expert(task, state).steps_to_goal
+                walk, steps, success = state, 0, False
+                while not success and steps < 50:
+                    result = sim.step(task, walk, sim.expert(task, walk).action, (16, 16))
+                    walk, success, steps = result.state, result.success, steps + 1
+                assert success and predicted == steps, (seed, predicted, steps)
+                checked += 1
+        assert checked == 10
+    finally:
+        sim.close()

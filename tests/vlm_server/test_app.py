@@ -464,7 +464,7 @@ def test_settings_defaults_env_and_paths(monkeypatch) -> None:
             monkeypatch.delenv(key)
     s = load_settings(VLMServerSettings)
     assert (s.port, s.checkpoint, s.max_batch_size, s.max_wait_ms, s.max_queue, s.torch_threads,
-            s.image_max_side) == (8002, "models/vlm-default", 16, 5.0, 256, 2, 1024)
+            s.image_max_side) == (8002, "models/vlm-default", 16, 0.0, 256, 2, 1024)
     assert s.checkpoint_path() == Path(__file__).resolve().parents[2] / "models" / "vlm-default"
     assert s.checkpoint_path("/abs/dir") == Path("/abs/dir")
     monkeypatch.setenv("REFLECTVLM_VLM_MAX_BATCH_SIZE", "4")

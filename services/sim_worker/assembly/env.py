@@ -296,6 +296,10 @@ class AssemblyEnv:
     def expert(self) -> expert_mod.ExpertDecision:
         return expert_mod.decide(self.colors, self.facts(), self._predecessors, self._successors, self.held_index)
 
+    def expert_steps_to_goal(self, limit: int = 50) -> int | None:
+        return expert_mod.steps_to_goal(self.colors, self.facts(), self._predecessors, self._successors,
+                                        self.held_index, limit)
+
     @property
     def held_index(self) -> int | None:
         return None if self.state.held < 0 else self.state.held

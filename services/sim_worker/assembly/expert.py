@@ -107,3 +107,44 @@ def decide(
         ]
     acceptable = [f"pick up {c}" for c in canonical_order([colors[i] for i in candidates])]
     return ExpertDecision(acceptable[0], acceptable, by_color, overall)
+
+
+@dataclass
+class _AbstractFacts:
+    at_goal: bool
+    upright: bool
+    held: bool
+    misplaced: bool
+
+
+def steps_to_goal(
+    colors: Sequence[str],
+    facts: Sequence[Facts],
+    predecessors: Sequence[frozenset[int]],
+    successors: Sequence[frozenset[int]],
+    held: int | None,
+    limit: int = 50,
+) -> int | None:
+    """How many steps Algorithm 3 takes from here until every piece is DONE, when
+    every primitive does what it is meant to: an abstract rollout over the facts, no
+    physics (``tests/sim_worker/test_expert.py`` checks it against rollouts in the
+    simulator). ``None`` when it would take more than ``limit`` steps."""
+    state = [_AbstractFacts(f.at_goal, f.upright, f.held, f.misplaced) for f in facts]
+    for steps in range(limit + 1):
+        decision = decide(colors, state, predecessors, successors, held)
+        if decision.task_status == "DONE":
+            return steps
+        verb, _, color = decision.action.rpartition(" ")
+        i = list(colors).index(color)
+        piece = state[i]
+        if verb == "pick up":
+            piece.held, piece.at_goal, piece.misplaced, held = True, False, False, i
+        elif verb == "put down":
+            piece.held, held = False, None
+        elif verb == "reorient":
+            piece.upright = True
+        elif verb == "insert":
+            piece.held, piece.at_goal, held = False, True, None
+        else:  # pragma: no cover - decide() only emits the four verbs while not DONE
+            raise AssertionError(f"unexpected expert action {decision.action!r}")
+    return None

@@ -1,0 +1,515 @@
+"""The orchestrator's REST API (DESIGN.md 3.4): episodes and batch evaluations.
+
+* ``POST /v1/episodes`` ``{task, init_seed, mode, horizon=5, max_steps=50}`` ->
+  ``{episode_id}``; the episode runs in this replica's bounded thread pool and its
+  record is rewritten in Redis after every step.
+* ``GET /v1/episodes/{id}`` -> the record (status ``running``, ``completed`` or
+  ``failed`` with a reason; steps with the executed action, the proposal reflection
+  revised, the plan, timings; success; model versions). Any replica answers for any
+  episode: records live only in Redis.
+* ``GET /v1/episodes/{id}/filmstrip.png``: the episode drawn from its frames in Redis.
+* ``POST /v1/evaluations`` ``{modes, tasks, limit, seeds, max_steps, concurrency}`` ->
+  ``{evaluation_id}``; ``GET /v1/evaluations/{id}`` -> status and summary.
+
+Routes only translate: :class:`Services` builds planners from the configured
+clients, :class:`EpisodeRunner` and :class:`EvaluationRunner` run the work and
+write it to the :class:`~orchestrator.store.EpisodeStore`. Redis down is a 503 with
+the reason; a full queue is a 503 with ``Retry-After``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextvars
+import inspect
+import logging
+import os
+import socket
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse, Response
+from prometheus_client import Counter, Gauge
+from pydantic import Field
+
+from services.common.http import ClientError, NotReady, create_app, get_request_id
+from services.common.schemas import RequestModel, ResponseModel, TaskSpec
+from services.common.settings import OrchestratorSettings, env_var, load_settings
+
+from .clients import HttpPolicyClient, HttpSimClient, PolicyClient, ServiceError, SimClient
+from .episode import MAX_STEPS, run_episode
+from .planners import PLANNERS, Planner, create_planner
+from .store import EpisodeStore, StoreUnavailable, new_id, now
+
+VERSION = "0.1.0"
+logger = logging.getLogger("reflectvlm.orchestrator")
+REPLICA = f"{socket.gethostname()}:{os.getpid()}"
+
+
+# --- wire models --------------------------------------------------------------
+
+
+class EpisodeRequest(RequestModel):
+    task: TaskSpec
+    init_seed: int = Field(0, ge=0, description="seed of the initial table layout")
+    mode: str = Field(description="planner mode (a registered name: expert, random, propose, reflect-sim, mcts, ...)")
+    horizon: int = Field(5, ge=1, le=50, description="reflection horizon H (reflect-* modes)")
+    max_steps: int = Field(MAX_STEPS, ge=1, description="step limit of the episode")
+    mcts_iterations: int | None = Field(None, ge=1, le=10_000, description="search iterations per step (mcts)")
+    seed: int = Field(0, ge=0, description="planner seed (random)")
+
+
+class EpisodeCreated(ResponseModel):
+    episode_id: str
+    status: str
+
+
+class EvaluationRequest(RequestModel):
+    modes: list[str] = Field(min_length=1, description="planner modes to compare")
+    tasks: str = Field("eval100", description="task set: eval100, eval<N>, train, seeds:<a>-<b>")
+    limit: int = Field(0, ge=0, description="only the first N tasks of the set (0: all)")
+    seeds: int = Field(1, ge=1, description="seed runs (init_seed 0..N-1)")
+    max_steps: int = Field(MAX_STEPS, ge=1)
+    concurrency: int = Field(2, ge=1, le=64, description="episodes in parallel")
+    horizon: int = Field(5, ge=1, le=50)
+    mcts_iterations: int | None = Field(None, ge=1, le=10_000)
+    filmstrips: int = Field(0, ge=0, description="draw filmstrips for the first N tasks (in the run directory)")
+
+
+class EvaluationCreated(ResponseModel):
+    evaluation_id: str
+    status: str
+    run_dir: str
+
+
+class Busy(Exception):
+    """Answered 503 with ``Retry-After``: this replica's queue is full."""
+
+
+class Cancelled(RuntimeError):
+    """The replica is shutting down: the work in progress stops and is recorded failed."""
+
+
+# --- helpers (no HTTP) --------------------------------------------------------
+
+
+class _StopGuard:
+    """A client whose every call first checks that the replica is not shutting down,
+    so a long episode (MCTS, a big evaluation) stops at its next service call."""
+
+    def __init__(self, target: Any, stopping: threading.Event) -> None:
+        self._target = target
+        self._stopping = stopping
+
+    def __getattr__(self, name: str) -> Any:
+        attr = getattr(self._target, name)
+        if not callable(attr):
+            return attr
+
+        def guarded(*args: Any, **kwargs: Any) -> Any:
+            if self._stopping.is_set():
+                raise Cancelled("the orchestrator replica shut down while this was running")
+            return attr(*args, **kwargs)
+
+        return guarded
+
+
+class Services:
+    """The role clients of this replica (shared by its episodes) and the planners
+    built from them."""
+
+    def __init__(self, settings: OrchestratorSettings, sim: SimClient | None = None,
+                 policy: PolicyClient | None = None, dynamics: Any | None = None) -> None:
+        self.settings = settings
+        token = settings.service_auth_token.get_secret_value() if settings.service_auth_token else None
+        self._client_options = {"timeout": settings.service_timeout_s, "retries": settings.service_retries,
+                                "token": token}
+        self._owned: list[Any] = []
+        self.sim = sim if sim is not None else self._own(HttpSimClient(settings.sim_urls, **self._client_options))
+        self.policy = policy if policy is not None else self._own(
+            HttpPolicyClient(settings.vlm_url, **self._client_options))
+        self.dynamics = dynamics if dynamics is not None else self._dynamics_client()
+        self._zero_shot: Any | None = None
+        self.stopping = threading.Event()
+
+    def _own(self, client: Any) -> Any:
+        self._owned.append(client)
+        return client
+
+    def _dynamics_client(self) -> Any | None:
+        if not self.settings.dynamics_url:
+            return None
+        from . import clients
+
+        cls = getattr(clients, "HttpDynamicsClient", None)
+        return None if cls is None else self._own(cls(self.settings.dynamics_url, **self._client_options))
+
+    def zero_shot(self) -> Any:
+        """The zero-shot endpoint settings: ``REFLECTVLM_ZERO_SHOT_*``, with this
+        orchestrator's ``zero_shot_url`` / ``zero_shot_model`` on top when set; with no
+        URL anywhere, the vlm_server this orchestrator uses (``<vlm_url>/v1``)."""
+        if self._zero_shot is None:
+            from .planners.zero_shot import ZeroShotSettings
+
+            overrides: dict[str, Any] = {}
+            if self.settings.zero_shot_url or env_var(ZeroShotSettings, "base_url") not in {
+                k.upper() for k in os.environ
+            }:
+                overrides["base_url"] = self.settings.zero_shot_base_url()
+            if self.settings.zero_shot_model:
+                overrides["model"] = self.settings.zero_shot_model
+            self._zero_shot = load_settings(ZeroShotSettings, **overrides)
+        return self._zero_shot
+
+    def check_mode(self, mode: str) -> None:
+        """422 for an unknown mode, or one whose services this replica lacks."""
+        cls = PLANNERS.get(mode)
+        if cls is None:
+            valid = sorted(PLANNERS)
+            raise ClientError(422, f"unknown mode {mode!r}; registered modes: {', '.join(valid)}",
+                              {"got": mode, "valid": valid})
+        if "dynamics" in getattr(cls, "needs", ()) and self.dynamics is None:
+            raise ClientError(422, f"mode {mode!r} needs the dynamics server, and this orchestrator has none "
+                                   "(set REFLECTVLM_ORCH_DYNAMICS_URL)")
+
+    def planner(self, mode: str, horizon: int = 5, mcts_iterations: int | None = None, seed: int = 0,
+                sim: Any | None = None) -> Planner:
+        guard = self.stopping
+        deps: dict[str, Any] = {
+            "sim": _StopGuard(sim if sim is not None else self.sim, guard),
+            "policy": _StopGuard(self.policy, guard),
+            "horizon": horizon,
+            "seed": seed,
+        }
+        if self.dynamics is not None:
+            deps["dynamics"] = _StopGuard(self.dynamics, guard)
+        needs = getattr(PLANNERS.get(mode), "needs", frozenset())
+        if "zero_shot" in needs or mode == "zero-shot":
+            deps["zero_shot"] = self.zero_shot()
+        if mcts_iterations is not None:
+            deps["iterations"] = mcts_iterations
+        return create_planner(mode, **deps)
+
+    def close(self) -> None:
+        for client in self._owned:
+            client.close()
+
+
+_EXPECTED_FAILURES = (Cancelled, StoreUnavailable, ServiceError)  # logged without a traceback
+
+
+def _reason(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}"
+
+
+class EpisodeRunner:
+    """Runs episodes in a bounded thread pool, storing the record after every step."""
+
+    def __init__(self, store: EpisodeStore, services: Services, workers: int, max_pending: int,
+                 on_finish: Any | None = None) -> None:
+        self.store = store
+        self.services = services
+        self.max_pending = max_pending
+        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="episode")
+        self._lock = threading.Lock()
+        self.pending = 0
+        self.running = 0
+        self._on_finish = on_finish or (lambda mode, status: None)
+
+    def submit(self, req: EpisodeRequest) -> dict:
+        self.services.check_mode(req.mode)
+        if req.max_steps > self.services.settings.max_steps_limit:
+            raise ClientError(422, f"max_steps must be at most {self.services.settings.max_steps_limit}, "
+                                   f"got {req.max_steps}")
+        with self._lock:
+            if self.pending >= self.max_pending:
+                raise Busy(f"{self.pending} episodes are waiting on this replica (at most {self.max_pending}); "
+                           "retry later")
+            self.pending += 1
+        try:
+            episode_id = new_id()
+            doc = {
+                "episode_id": episode_id,
+                "status": "running",
+                "mode": req.mode,
+                "task": req.task.model_dump(),
+                "init_seed": req.init_seed,
+                "request": req.model_dump(exclude={"task", "init_seed", "mode"}),
+                "success": False,
+                "steps": [],
+                "num_steps": 0,
+                "reason": None,
+                "model_versions": {},
+                "created_at": now(),
+                "started_at": None,
+                "finished_at": None,
+                "updated_at": now(),
+                "replica": REPLICA,
+                "request_id": get_request_id(),
+            }
+            self.store.save_episode(episode_id, doc)  # Redis down: a 503 before anything is queued
+            ctx = contextvars.copy_context()  # the POST's request id follows into the service calls
+            self._pool.submit(ctx.run, self._run, episode_id, req, doc)
+        except BaseException:
+            with self._lock:
+                self.pending -= 1
+            raise
+        return doc
+
+    def _run(self, episode_id: str, req: EpisodeRequest, doc: dict) -> None:
+        with self._lock:
+            self.pending -= 1
+            self.running += 1
+        last: dict = {}
+        planner = None
+        try:
+            if self.services.stopping.is_set():
+                raise Cancelled("the orchestrator replica shut down before the episode started")
+            doc["started_at"] = now()
+            self.store.save_episode(episode_id, doc)
+            planner = self.services.planner(req.mode, req.horizon, req.mcts_iterations, req.seed)
+
+            def on_step(record: Any) -> None:
+                last.update(record.to_json())
+                self.store.save_episode(episode_id, {**doc, **last, "status": "running", "updated_at": now()})
+                if self.services.stopping.is_set():
+                    raise Cancelled("the orchestrator replica shut down mid-episode")
+
+            record = run_episode(self.services.sim, planner, req.task, req.init_seed, max_steps=req.max_steps,
+                                 frames=self.store.frames(episode_id), on_step=on_step)
+            final = {**doc, **record.to_json(), "status": "completed"}
+        except Exception as exc:  # the planner or a service failed: recorded, never dropped
+            logger.warning("episode %s failed: %s", episode_id, _reason(exc),
+                           exc_info=not isinstance(exc, _EXPECTED_FAILURES))
+            final = {**doc, **last, "status": "failed", "reason": _reason(exc)}
+        finally:
+            close = getattr(planner, "close", None)  # planners with a connection of their own (zero-shot)
+            if close is not None:
+                try:
+                    close()
+                except Exception:
+                    logger.warning("closing the %s planner failed", req.mode, exc_info=True)
+        final.update(finished_at=now(), updated_at=now())
+        try:
+            self.store.save_episode(episode_id, final)
+        except StoreUnavailable as exc:
+            logger.error("episode %s ended %s but could not be stored: %s", episode_id, final["status"], exc)
+        finally:
+            with self._lock:
+                self.running -= 1
+            self._on_finish(req.mode, final["status"])
+
+    def shutdown(self) -> None:
+        """Stop taking work; queued episodes are recorded failed, running ones stop at their next call."""
+        self.services.stopping.set()
+        self._pool.shutdown(wait=True)
+
+
+class EvaluationRunner:
+    """Runs :func:`orchestrator.evaluate.evaluate` in the background into a run
+    directory under ``runs_dir``; status and summary go to the store."""
+
+    def __init__(self, store: EpisodeStore, services: Services, workers: int, runs_dir: Path) -> None:
+        self.store = store
+        self.services = services
+        self.runs_dir = runs_dir
+        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="evaluation")
+
+    def submit(self, req: EvaluationRequest) -> dict:
+        from services.sim_worker.assembly.tasksets import EVAL_INIT_SEEDS, task_set
+
+        for mode in req.modes:
+            self.services.check_mode(mode)
+        try:
+            task_seeds = task_set(req.tasks)
+        except ValueError as exc:
+            raise ClientError(422, str(exc), {"got": req.tasks}) from exc
+        if req.limit:
+            task_seeds = task_seeds[: req.limit]
+        if req.seeds > len(EVAL_INIT_SEEDS):
+            raise ClientError(422, f"seeds must be 1..{len(EVAL_INIT_SEEDS)}, got {req.seeds}")
+        limit = self.services.settings.max_steps_limit
+        if req.max_steps > limit:
+            raise ClientError(422, f"max_steps must be at most {limit}, got {req.max_steps}")
+        init_seeds = list(EVAL_INIT_SEEDS[: req.seeds])
+        evaluation_id = new_id()
+        run_dir = self.runs_dir / "evaluations" / evaluation_id
+        doc = {
+            "evaluation_id": evaluation_id,
+            "status": "running",
+            "request": req.model_dump(),
+            "task_seeds": task_seeds,
+            "init_seeds": init_seeds,
+            "episodes_total": len(task_seeds) * len(init_seeds) * len(req.modes),
+            "run_dir": str(run_dir),
+            "summary": None,
+            "reason": None,
+            "created_at": now(),
+            "started_at": None,
+            "finished_at": None,
+            "replica": REPLICA,
+            "request_id": get_request_id(),
+        }
+        self.store.save_evaluation(evaluation_id, doc)
+        ctx = contextvars.copy_context()
+        self._pool.submit(ctx.run, self._run, evaluation_id, req, doc, task_seeds, init_seeds, run_dir)
+        return doc
+
+    def _make_sim(self) -> Any:
+        """The simulator for an evaluation worker thread: the replica's shared client
+        (thread-safe; HTTP round robin over the sim replicas), guarded for shutdown."""
+        return _StopGuard(self.services.sim, self.services.stopping)
+
+    def _run(self, evaluation_id: str, req: EvaluationRequest, doc: dict, task_seeds: list[int],
+             init_seeds: list[int], run_dir: Path) -> None:
+        from .evaluate import evaluate
+
+        try:
+            if self.services.stopping.is_set():
+                raise Cancelled("the orchestrator replica shut down before the evaluation started")
+            doc["started_at"] = now()
+            self.store.save_evaluation(evaluation_id, doc)
+            options: dict[str, Any] = {"concurrency": req.concurrency, "max_steps": req.max_steps,
+                                       "progress": False}
+            if "filmstrips" in inspect.signature(evaluate).parameters:
+                options["filmstrips"] = req.filmstrips
+            summary = evaluate(
+                req.modes, task_seeds, init_seeds,
+                lambda mode: self.services.planner(mode, req.horizon, req.mcts_iterations, sim=self._make_sim()),
+                self._make_sim, run_dir, **options,
+            )
+            if self.services.stopping.is_set():
+                raise Cancelled("the orchestrator replica shut down during the evaluation "
+                                f"(finished episodes are in {run_dir})")
+            final = {**doc, "status": "completed", "summary": summary}
+        except Exception as exc:
+            logger.warning("evaluation %s failed: %s", evaluation_id, _reason(exc),
+                           exc_info=not isinstance(exc, _EXPECTED_FAILURES))
+            final = {**doc, "status": "failed", "reason": _reason(exc)}
+        final["finished_at"] = now()
+        try:
+            self.store.save_evaluation(evaluation_id, final)
+        except StoreUnavailable as exc:
+            logger.error("evaluation %s ended %s but could not be stored: %s", evaluation_id, final["status"], exc)
+
+    def shutdown(self) -> None:
+        self.services.stopping.set()
+        self._pool.shutdown(wait=True)
+
+
+# --- the app ------------------------------------------------------------------
+
+
+def create_orchestrator_app(
+    settings: OrchestratorSettings | None = None,
+    *,
+    store: EpisodeStore | None = None,
+    sim: SimClient | None = None,
+    policy: PolicyClient | None = None,
+) -> FastAPI:
+    """The orchestrator app. ``sim`` and ``policy`` replace the HTTP clients built
+    from ``settings`` (e.g. an in-process ``Simulator`` in tests)."""
+    settings = settings or load_settings(OrchestratorSettings)
+    store = store or EpisodeStore.from_settings(settings)
+    services = Services(settings, sim=sim, policy=policy)
+
+    @asynccontextmanager
+    async def lifespan(_app: FastAPI):
+        yield
+        await asyncio.to_thread(episodes.shutdown)
+        await asyncio.to_thread(evaluations.shutdown)
+        services.close()
+        store.close()
+
+    def ready() -> bool:
+        try:
+            store.ping()
+        except StoreUnavailable as exc:
+            raise NotReady(str(exc)) from exc
+        return True
+
+    app = create_app("ReflectVLM orchestrator", VERSION, settings=settings, ready_check=ready, lifespan=lifespan)
+    registry = app.state.registry
+    finished = Counter("reflectvlm_orch_episodes_total", "episodes finished, by mode and status",
+                       ["mode", "status"], registry=registry)
+    Gauge("reflectvlm_orch_episodes_running", "episodes running on this replica",
+          registry=registry).set_function(lambda: episodes.running)
+    Gauge("reflectvlm_orch_episodes_queued", "episodes waiting for a worker on this replica",
+          registry=registry).set_function(lambda: episodes.pending)
+
+    episodes = EpisodeRunner(store, services, settings.episode_workers, settings.max_pending_episodes,
+                             on_finish=lambda mode, status: finished.labels(mode, status).inc())
+    evaluations = EvaluationRunner(store, services, settings.evaluation_workers, settings.runs_path())
+
+    @app.exception_handler(StoreUnavailable)
+    async def _store_unavailable(_request: Request, exc: StoreUnavailable) -> JSONResponse:
+        return JSONResponse({"error": str(exc)}, status_code=503, headers={"Retry-After": "1"})
+
+    @app.exception_handler(Busy)
+    async def _busy(_request: Request, exc: Busy) -> JSONResponse:
+        return JSONResponse({"error": str(exc)}, status_code=503, headers={"Retry-After": "5"})
+
+    def found(doc: dict | None, what: str, ident: str) -> dict:
+        if doc is None:
+            raise ClientError(404, f"no {what} {ident!r} (unknown, or its record expired)")
+        return doc
+
+    @app.post("/v1/episodes", response_model=EpisodeCreated, status_code=202, tags=["episodes"])
+    def create_episode(req: EpisodeRequest) -> EpisodeCreated:
+        """Start an episode in the background; poll ``GET /v1/episodes/{id}``."""
+        doc = episodes.submit(req)
+        return EpisodeCreated(episode_id=doc["episode_id"], status=doc["status"])
+
+    @app.get("/v1/episodes/{episode_id}", tags=["episodes"])
+    def get_episode(episode_id: str) -> JSONResponse:
+        """The episode record, as stored after its latest step."""
+        return JSONResponse(found(store.get_episode(episode_id), "episode", episode_id))
+
+    @app.get("/v1/episodes/{episode_id}/filmstrip.png", tags=["episodes"],
+             responses={200: {"content": {"image/png": {}}}})
+    def get_filmstrip(episode_id: str) -> Response:
+        """The episode drawn as a filmstrip (goal, frames, actions, imagined futures)."""
+        record = found(store.get_episode(episode_id), "episode", episode_id)
+        frames = store.frames(episode_id)
+        if frames.get("goal") is None:
+            raise ClientError(404, f"episode {episode_id!r} has no frames (not started yet, or they expired)")
+        from .filmstrip import render_filmstrip
+
+        return Response(render_filmstrip(record, frames), media_type="image/png")
+
+    @app.post("/v1/evaluations", response_model=EvaluationCreated, status_code=202, tags=["evaluations"])
+    def create_evaluation(req: EvaluationRequest) -> EvaluationCreated:
+        """Start a batch evaluation in the background; poll ``GET /v1/evaluations/{id}``."""
+        doc = evaluations.submit(req)
+        return EvaluationCreated(evaluation_id=doc["evaluation_id"], status=doc["status"], run_dir=doc["run_dir"])
+
+    @app.get("/v1/evaluations/{evaluation_id}", tags=["evaluations"])
+    def get_evaluation(evaluation_id: str) -> JSONResponse:
+        """The evaluation's status and, when completed, its summary."""
+        return JSONResponse(found(store.get_evaluation(evaluation_id), "evaluation", evaluation_id))
+
+    app.state.store = store
+    app.state.services = services
+    app.state.episodes = episodes
+    app.state.evaluations = evaluations
+    return app
+
+
+def app_from_env() -> FastAPI:
+    """Factory for ``uvicorn --factory`` (several worker processes)."""
+    return create_orchestrator_app()
+
+
+__all__ = [
+    "EpisodeRequest",
+    "EpisodeRunner",
+    "EvaluationRequest",
+    "EvaluationRunner",
+    "Services",
+    "app_from_env",
+    "create_orchestrator_app",
+]

@@ -1,0 +1,153 @@
+"""Planners that ask the VLM: ``propose`` (no reflection at test time) and the
+reflective planner of the paper's Algorithm 2, whose imagination is pluggable:
+``reflect-sim`` imagines with the simulator (a fork of the current state);
+``reflect-diffusion`` (the dynamics issue) registers one that imagines with the
+diffusion dynamics model.
+
+Algorithm 2: starting from the current image, propose an action on each imagined
+image and imagine the image after it, H times; then reflect on the last imagined
+image with the plan, and execute the reflected action.
+"""
+
+from __future__ import annotations
+
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Any
+
+from services.common.actions import DONE
+from services.common.schemas import ImagePayload, PolicyResponse, ProposeRequest, ReflectRequest
+
+from ..clients import PolicyClient, SimClient
+from .base import Observation, Planner, PlannerDecision, register
+
+DEFAULT_HORIZON = 5  # the paper's H
+
+
+def propose_request(obs: Observation, image: ImagePayload, history: list[str], top_k: int | None = None
+                    ) -> ProposeRequest:
+    return ProposeRequest(goal_image=obs.goal_image, image=image, history=history, colors=obs.colors, top_k=top_k)
+
+
+class Timer:
+    """Seconds by component, accumulated over one decision."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    def add(self, component: str, started: float) -> None:
+        self.seconds[component] = self.seconds.get(component, 0.0) + time.perf_counter() - started
+
+
+@register("propose")
+class ProposePlanner(Planner):
+    """The VLM's proposal, executed as is."""
+
+    needs = frozenset({"policy"})
+
+    def __init__(self, policy: PolicyClient, **_: Any):
+        self.policy = policy
+
+    def act(self, obs: Observation) -> PlannerDecision:
+        started = time.perf_counter()
+        answer = self.policy.propose(propose_request(obs, obs.image, obs.history))
+        return PlannerDecision(action=answer.action, timings={"vlm": time.perf_counter() - started},
+                               model_versions={"vlm": answer.model_version})
+
+
+@dataclass
+class Imagined:
+    """Where the imagination stands after some imagined actions."""
+
+    image: ImagePayload
+    handle: Any  # what the imagination needs to go on (a simulator state token, or nothing)
+    success: bool = False  # the imagination says the goal is reached
+
+
+class Imagination(ABC):
+    """Imagines the next image after an action (simulator fork or dynamics model)."""
+
+    component = "imagination"
+
+    @abstractmethod
+    def start(self, obs: Observation) -> Imagined: ...
+
+    @abstractmethod
+    def advance(self, obs: Observation, now: Imagined, action: str) -> Imagined: ...
+
+    def model_versions(self) -> dict[str, str]:
+        return {}
+
+
+class SimImagination(Imagination):
+    """The simulator as a perfect dynamics model: step a fork of the current state."""
+
+    def __init__(self, sim: SimClient):
+        self.sim = sim
+
+    def start(self, obs: Observation) -> Imagined:
+        return Imagined(obs.image, obs.state)
+
+    def advance(self, obs: Observation, now: Imagined, action: str) -> Imagined:
+        result = self.sim.step(obs.task, now.handle, action)
+        return Imagined(result.image, result.state, result.success)
+
+
+class ReflectivePlanner(Planner):
+    """Algorithm 2 over any :class:`Imagination`."""
+
+    def __init__(self, policy: PolicyClient, imagination: Imagination, horizon: int = DEFAULT_HORIZON):
+        if horizon < 1:
+            raise ValueError(f"the reflection horizon must be at least 1, got {horizon}")
+        self.policy = policy
+        self.imagination = imagination
+        self.horizon = horizon
+
+    def act(self, obs: Observation) -> PlannerDecision:
+        timer = Timer()
+        versions: dict[str, str] = {}
+        started = time.perf_counter()
+        now = self.imagination.start(obs)
+        timer.add(self.imagination.component, started)
+        plan: list[str] = []
+        for _ in range(self.horizon):
+            started = time.perf_counter()
+            answer = self.policy.propose(propose_request(obs, now.image, obs.history + plan))
+            timer.add("vlm", started)
+            versions["vlm"] = answer.model_version
+            plan.append(answer.action)
+            if answer.action == DONE:
+                break
+            started = time.perf_counter()
+            now = self.imagination.advance(obs, now, answer.action)
+            timer.add(self.imagination.component, started)
+            if now.success:
+                break
+        started = time.perf_counter()
+        revised = self.reflect(obs, now.image, plan)
+        timer.add("vlm", started)
+        versions["vlm"] = revised.model_version
+        versions.update(self.imagination.model_versions())
+        return PlannerDecision(
+            action=revised.action,
+            proposed=plan[0] if revised.action != plan[0] else None,
+            plan=plan,
+            future_image=now.image,
+            timings=timer.seconds,
+            model_versions=versions,
+        )
+
+    def reflect(self, obs: Observation, future: ImagePayload, plan: list[str]) -> PolicyResponse:
+        return self.policy.reflect(ReflectRequest(goal_image=obs.goal_image, image=obs.image, future_image=future,
+                                                  history=obs.history, plan=plan, colors=obs.colors))
+
+
+@register("reflect-sim")
+class ReflectSimPlanner(ReflectivePlanner):
+    """Reflection on the future the simulator shows for the VLM's own plan."""
+
+    needs = frozenset({"policy", "sim"})
+
+    def __init__(self, policy: PolicyClient, sim: SimClient, horizon: int = DEFAULT_HORIZON, **_: Any):
+        super().__init__(policy, SimImagination(sim), horizon)

@@ -1,0 +1,163 @@
+"""The VLM planners against the real simulator: propose, reflect-sim (Algorithm 2)
+and MCTS. The policy role is a scripted ``PolicyClient`` here (what the planners do
+with answers is under test, not the model); tests/test_end_to_end.py runs them
+against the real VLM server."""
+
+from __future__ import annotations
+
+import pytest
+
+from orchestrator.episode import run_episode
+from orchestrator.planners import create_planner
+from orchestrator.planners.base import Observation
+from orchestrator.planners.mcts import Edge, Node, SearchTree
+from services.common.actions import legal_actions
+from services.common.schemas import ActionCandidate, PolicyResponse, ProposeRequest, ReflectRequest, TaskSpec
+from services.sim_worker.simulator import Simulator
+
+TASK = TaskSpec(seed=1000005)
+
+
+class ScriptedPolicy:
+    """Proposes ``choose(request)`` first, then every other legal action; reflects
+    with ``revise(request)`` (default: keep the plan's first action)."""
+
+    def __init__(self, choose, revise=None):
+        self.choose, self.revise = choose, revise
+        self.proposals: list[ProposeRequest] = []
+        self.reflections: list[ReflectRequest] = []
+
+    def _answer(self, best: str, colors: list[str], top_k: int | None) -> PolicyResponse:
+        ranked = [best] + [a for a in legal_actions(colors) if a != best]
+        ranked = ranked[:top_k] if top_k else ranked
+        return PolicyResponse(action=best, model_version="scripted",
+                              candidates=[ActionCandidate(action=a, logprob=-float(i)) for i, a in enumerate(ranked)],
+                              latency_ms=0.0)
+
+    def propose(self, request: ProposeRequest) -> PolicyResponse:
+        self.proposals.append(request)
+        return self._answer(self.choose(request), request.colors, request.top_k)
+
+    def reflect(self, request: ReflectRequest) -> PolicyResponse:
+        self.reflections.append(request)
+        best = self.revise(request) if self.revise else request.plan[0]
+        return self._answer(best, request.colors, request.top_k)
+
+
+@pytest.fixture(scope="module")
+def sim():
+    simulator = Simulator(cache_size=2)
+    yield simulator
+    simulator.close()
+
+
+def observation(sim, reset, state=None, image=None, history=()):
+    return Observation(TASK, 0, state or reset.state, reset.goal_image, image or reset.image, list(history),
+                       reset.colors, len(history))
+
+
+def expert_choice(sim):
+    """A policy that knows the expert's answer (through the state behind each image)."""
+    by_image: dict[str, str] = {}
+
+    def remember(state: str, image) -> None:
+        by_image[image.data] = sim.expert(TASK, state).action
+
+    return by_image, remember
+
+
+def test_propose_executes_the_policy_answer_and_records_its_version(sim):
+    policy = ScriptedPolicy(lambda req: "pick up " + req.colors[0])
+    planner = create_planner("propose", policy=policy, sim=sim)
+    reset = sim.reset(TASK, 0)
+    decision = planner.act(observation(sim, reset))
+    assert decision.action == f"pick up {reset.colors[0]}"
+    assert decision.model_versions == {"vlm": "scripted"} and decision.proposed is None and "vlm" in decision.timings
+
+
+def test_reflect_sim_imagines_h_steps_on_a_fork_and_reflects_on_the_last_image(sim):
+    reset = sim.reset(TASK, 0)
+    expert_plan, state = [], reset.state
+    for _ in range(3):
+        action = sim.expert(TASK, state).action
+        expert_plan.append(action)
+        state = sim.step(TASK, state, action).state
+    future = sim.rollout(TASK, reset.state, expert_plan).image
+    policy = ScriptedPolicy(lambda req: expert_plan[len(policy.proposals) - 1],
+                            revise=lambda req: "put down " + req.colors[0])
+    planner = create_planner("reflect-sim", policy=policy, sim=sim, horizon=3)
+    decision = planner.act(observation(sim, reset))
+
+    assert decision.plan == expert_plan
+    assert [p.history for p in policy.proposals] == [[], expert_plan[:1], expert_plan[:2]]
+    assert policy.proposals[0].image == reset.image and policy.proposals[1].image != reset.image
+    (reflection,) = policy.reflections
+    assert reflection.image == reset.image and reflection.future_image == future == decision.future_image
+    assert reflection.plan == expert_plan
+    # reflection changed the action: the first proposal is kept beside it
+    assert decision.action == "put down " + reset.colors[0] and decision.proposed == expert_plan[0]
+    assert {"vlm", "imagination"} <= decision.timings.keys()
+    # imagination forks: the real episode state is untouched
+    assert sim.expert(TASK, reset.state).action == expert_plan[0]
+
+
+def test_reflect_sim_stops_imagining_at_done():
+    policy = ScriptedPolicy(lambda req: "done")
+    sim = Simulator(cache_size=1)
+    try:
+        reset = sim.reset(TASK, 0)
+        decision = create_planner("reflect-sim", policy=policy, sim=sim, horizon=5).act(observation(sim, reset))
+    finally:
+        sim.close()
+    assert decision.plan == ["done"] and len(policy.proposals) == 1 and decision.action == "done"
+
+
+def test_search_tree_bookkeeping():
+    tree = SearchTree(c_explore=0.5, root=Node("s", None, [], edges=[Edge("a"), Edge("b"), Edge("c")]))
+    assert tree.select(tree.root).action == "a"  # all unvisited: the VLM's first candidate
+    tree.backup([tree.root.edges[0]], 0.2)
+    assert tree.select(tree.root).action == "b"  # U of an unvisited edge beats a visited one's Q + U
+    tree.backup([tree.root.edges[1]], 0.9)
+    tree.backup([tree.root.edges[2]], 0.5)
+    a, b, c = tree.root.edges
+    assert (a.n, a.q, b.q, c.q) == (1, 0.2, 0.9, 0.5)
+    assert tree.best_action() == "b"
+    # every edge visited once: equal U, so the largest Q wins
+    assert tree.select(tree.root).action == "b"
+
+
+def test_mcts_finds_the_expert_action_the_vlm_ranks_low(sim):
+    """The VLM ranks a wrong action first; the expert value makes the search pick
+    the right one anyway (and every root candidate gets visits)."""
+    reset = sim.reset(TASK, 0)
+    right = sim.expert(TASK, reset.state).action
+    wrong = next(a for a in legal_actions(reset.colors) if a.startswith("insert"))
+    policy = ScriptedPolicy(lambda req: wrong)
+    planner = create_planner("mcts", policy=policy, sim=sim, iterations=12)
+    top5 = ([wrong] + [a for a in legal_actions(reset.colors) if a != wrong])[:5]
+    assert right in top5[1:]  # the search has the right action to find, but not first
+    decision = planner.act(observation(sim, reset))
+    assert decision.action == right
+    assert policy.proposals[0].top_k == 5
+    assert {"vlm", "search"} <= decision.timings.keys()
+
+
+def test_mcts_rejects_an_unknown_value_estimator(sim):
+    with pytest.raises(ValueError, match="registered: expert, rollout"):
+        create_planner("mcts", policy=ScriptedPolicy(lambda r: "done"), sim=sim, value="oracle")
+
+
+def test_episode_records_proposals_plans_and_imagined_frames(sim, tmp_path):
+    from orchestrator.episode import DirectoryFrames
+
+    policy = ScriptedPolicy(lambda req: "pick up " + req.colors[-1], revise=lambda req: "pick up " + req.colors[0])
+    planner = create_planner("reflect-sim", policy=policy, sim=sim, horizon=2)
+    frames = DirectoryFrames(tmp_path)
+    record = run_episode(sim, planner, TASK, 0, max_steps=2, frames=frames)
+    first = record.steps[0]
+    assert first.action == "pick up " + record.colors[0] and first.proposed == "pick up " + record.colors[-1]
+    assert len(first.plan) == 2 and first.imagined
+    assert {"sim", "vlm", "imagination"} <= first.timings.keys()
+    names = sorted(p.stem for p in tmp_path.glob("*.png"))
+    assert names == ["future_000", "future_001", "goal", "obs_000", "obs_001", "obs_002"]
+    assert record.to_json()["time_s"]["imagination"] > 0
