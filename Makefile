@@ -17,7 +17,7 @@ BENCH ?=
 .PHONY: help setup system-deps test run bench clean distclean
 
 help:
-	@echo "make run    set up, then batch-evaluate the expert on eval100 (results table in runs/expert-eval100)"
+	@echo "make run    set up, start the services, evaluate the shipped VLM (propose, reflect-sim) on 20 eval100 tasks"
 	@echo "make test   set up, then run the tests"
 	@echo "make setup  Debian packages ($(APT_PACKAGES)) and $(VENV) with the project installed"
 	@echo "make bench  set up, then run the benchmarks in bench/ (BENCH='name ...' picks some)"
@@ -38,9 +38,11 @@ test: setup
 	@scripts/ensure_redis.sh
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
+# The main job: start 2 sim workers and the VLM server (shipped model) as local
+# services, evaluate propose and reflect-sim on the first 20 tasks of eval100, print the table.
 run: setup
-	@scripts/ensure_redis.sh
-	$(VENV)/bin/reflectvlm eval --mode expert --tasks eval100 --seeds 1 --concurrency 2 --out runs/expert-eval100
+	$(VENV)/bin/reflectvlm eval --mode propose,reflect-sim --tasks eval100 --limit 20 --seeds 1 --concurrency 2 \
+		--out runs/main-eval100
 
 bench: setup
 	@scripts/run_bench.sh $(PY) $(BENCH)

@@ -41,6 +41,7 @@ from services.common.schemas import RequestModel, ResponseModel, TaskSpec
 from services.common.settings import OrchestratorSettings, env_var, load_settings
 
 from .clients import HttpPolicyClient, HttpSimClient, PolicyClient, ServiceError, SimClient
+from .dagger import DaggerRunner, DaggerRunRequest  # the DAgger routes (end of create_orchestrator_app)
 from .episode import MAX_STEPS, run_episode
 from .planners import PLANNERS, Planner, create_planner
 from .store import EpisodeStore, StoreUnavailable, new_id, now
@@ -491,6 +492,18 @@ def create_orchestrator_app(
     def get_evaluation(evaluation_id: str) -> JSONResponse:
         """The evaluation's status and, when completed, its summary."""
         return JSONResponse(found(store.get_evaluation(evaluation_id), "evaluation", evaluation_id))
+
+    dagger_runs = DaggerRunner(settings.runs_path() / "dagger")
+
+    @app.post("/v1/dagger/runs", status_code=202, tags=["dagger"])
+    def create_dagger_run(req: DaggerRunRequest) -> JSONResponse:
+        """Start (or resume) a DAgger run as a `reflectvlm dagger` process; poll ``GET /v1/dagger/runs/{id}``."""
+        return JSONResponse(dagger_runs.submit(req), status_code=202)
+
+    @app.get("/v1/dagger/runs/{run_id}", tags=["dagger"])
+    def get_dagger_run(run_id: str) -> JSONResponse:
+        """The run's status, its iterations' finished phases and its table."""
+        return JSONResponse(found(dagger_runs.get(run_id), "DAgger run", run_id))
 
     app.state.store = store
     app.state.services = services

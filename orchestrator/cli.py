@@ -13,6 +13,7 @@ from pathlib import Path
 SERVICE_APPS = {
     "sim-worker": ("SimWorkerSettings", "services.sim_worker.app", "create_sim_app"),
     "vlm-server": ("VLMServerSettings", "services.vlm_server.app", "create_vlm_app"),
+    "dynamics-server": ("DynamicsServerSettings", "services.dynamics_server.app", "create_dynamics_app"),
     "orchestrator": ("OrchestratorSettings", "orchestrator.api", "create_orchestrator_app"),
 }
 SERVICES = tuple(SERVICE_APPS)
@@ -115,6 +116,26 @@ def _eval(args: argparse.Namespace) -> int:
                 vlm_urls = [vlm.url]
             if vlm_urls and not (args.in_process and "policy" in needs):
                 make_policy = lambda: HttpPolicyClient(vlm_urls)  # noqa: E731
+        make_dynamics = lambda: None  # noqa: E731
+        if "dynamics" in needs:
+            if args.in_process:
+                from services.dynamics_server.service import LocalDynamics
+
+                local_dynamics = LocalDynamics.load(args.dynamics_checkpoint or _default_dynamics_checkpoint())
+                make_dynamics = lambda: local_dynamics  # noqa: E731
+            else:
+                from orchestrator.clients import HttpDynamicsClient
+
+                dyn_urls = list(args.dynamics_url or [])
+                if not dyn_urls:
+                    env = {"REFLECTVLM_DYN_TORCH_THREADS": str(args.torch_threads)}
+                    if args.dynamics_checkpoint:
+                        env["REFLECTVLM_DYN_CHECKPOINT"] = args.dynamics_checkpoint
+                    print("starting a local dynamics server ...", file=sys.stderr)
+                    dyn = start_service("dynamics-server", log_dir=out / "logs", extra_env=env, timeout=300)
+                    started.append(dyn)
+                    dyn_urls = [dyn.url]
+                make_dynamics = lambda: HttpDynamicsClient(dyn_urls)  # noqa: E731
         zero_shot = None
         if "zero_shot" in needs:
             from orchestrator.planners.zero_shot import ZeroShotSettings
@@ -124,8 +145,8 @@ def _eval(args: argparse.Namespace) -> int:
             zero_shot = load_settings(ZeroShotSettings, base_url=base_url)
 
         def make_planner(mode: str):
-            return create_planner(mode, sim=make_sim(), policy=make_policy(), horizon=args.horizon,
-                                  iterations=args.mcts_iterations, zero_shot=zero_shot, seed=0)
+            return create_planner(mode, sim=make_sim(), policy=make_policy(), dynamics=make_dynamics(),
+                                  horizon=args.horizon, iterations=args.mcts_iterations, zero_shot=zero_shot, seed=0)
 
         summary = evaluate(modes, seeds, init_seeds, make_planner, make_sim, out, concurrency=args.concurrency,
                            max_steps=args.max_steps, progress=not args.quiet, filmstrips=args.filmstrips)
@@ -151,7 +172,13 @@ def _eval(args: argparse.Namespace) -> int:
 def _default_checkpoint() -> str:
     from services.common.settings import VLMServerSettings, load_settings
 
-    return load_settings(VLMServerSettings).checkpoint
+    return str(load_settings(VLMServerSettings).checkpoint_path())
+
+
+def _default_dynamics_checkpoint() -> str:
+    from services.common.settings import DynamicsServerSettings, load_settings
+
+    return str(load_settings(DynamicsServerSettings).checkpoint_path())
 
 
 def _collect(args: argparse.Namespace) -> int:
@@ -214,6 +241,106 @@ def _eval_vlm(args: argparse.Namespace) -> int:
     return 0
 
 
+def _collect_transitions(args: argparse.Namespace) -> int:
+    from orchestrator.transitions import MANIFEST_FILE, TransitionRequest, collect_transitions, parse_p
+    from services.dynamics_server.data import INDEX_FILE
+
+    try:
+        request = TransitionRequest(out_dir=Path(args.out), tasks=args.tasks, inits=args.inits, p=parse_p(args.p),
+                                    workers=args.workers, image_size=args.image_size, max_steps=args.max_steps,
+                                    limit=args.limit, held_out_from=args.held_out_from,
+                                    sim_urls=tuple(args.sim_url or ()))
+        manifest = collect_transitions(request, progress=not args.quiet)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
+    run = manifest["run"]
+    print(f"collected {manifest['episodes_new']} new episode(s), {run['steps_new']} steps in {run['wall_s']:.1f} s "
+          f"({run['steps_per_s']:.2f} steps/s); skipped {manifest['episodes_skipped']} already complete")
+    print(f"dataset: {manifest['transitions']} transitions ({manifest['by_split']['train']} train, "
+          f"{manifest['by_split']['held_out']} held out) from {manifest['episodes']} episodes on "
+          f"{manifest['boards']} boards; by p {json.dumps(manifest['by_p'])}")
+    for case in run["failures"]:
+        print(f"  failed: task {case['task']} init_seed {case['init_seed']} p {case['p']}: {case['reason']}")
+    out = Path(args.out)
+    print(f"wrote {out / INDEX_FILE}, {out / MANIFEST_FILE}")
+    return 1 if run["failures"] else 0
+
+
+def _dyn_spec(values: list[str]) -> dict:
+    """--spec key=value pairs for TinyDynamicsSpec (integers, or comma-separated integers)."""
+    spec: dict = {}
+    for item in values or []:
+        key, sep, value = item.partition("=")
+        parts = value.split(",")
+        if not sep or not all(p.strip().isdigit() for p in parts):
+            raise SystemExit(f"--spec expects key=integer or key=a,b,c (e.g. image_size=112, "
+                             f"unet_channels=32,64,64), got {item!r}")
+        spec[key] = int(parts[0]) if len(parts) == 1 else [int(p) for p in parts]
+    return spec
+
+
+def _train_dynamics(args: argparse.Namespace) -> int:
+    from services.dynamics_server.train import DynamicsTrainConfig, train
+
+    try:
+        config = DynamicsTrainConfig(
+            data=args.data, out=args.out, init=args.init, phase=args.phase, vae_steps=args.vae_steps,
+            unet_steps=args.unet_steps, decoder_steps=args.decoder_steps, batch_size=args.batch_size,
+            vae_batch_size=args.vae_batch_size, decoder_batch_size=args.decoder_batch_size, lr=args.lr,
+            vae_lr=args.vae_lr, decoder_lr=args.decoder_lr, decoder_loss=args.decoder_loss,
+            uncond_prob=args.uncond_prob, held_out_from=args.held_out_from, eval_states=args.eval_states,
+            max_transitions=args.max_transitions, seed=args.seed, threads=args.threads, spec=_dyn_spec(args.spec),
+            num_inference_steps=args.num_inference_steps, guidance_scale=args.guidance_scale,
+            image_guidance_scale=args.image_guidance_scale, checkpoint_every=args.checkpoint_every,
+        )
+        record = train(config, progress=not args.quiet)
+    except (ValueError, FileNotFoundError) as exc:
+        raise SystemExit(str(exc)) from exc
+    print(json.dumps({k: record[k] for k in ("phases", "held_out_imagined", "train_seconds", "model_version")},
+                     indent=2))
+    return 0
+
+
+def _eval_dynamics(args: argparse.Namespace) -> int:
+    import torch
+
+    from services.dynamics_server.data import load_transitions, split_by_board
+    from services.dynamics_server.evaluate import evaluate_checkpoint, write_examples
+    from services.dynamics_server.model import DynamicsModel, ModelLoadError
+
+    torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)
+    try:
+        transitions = load_transitions(args.data)
+        model = DynamicsModel.load(args.checkpoint)
+    except (FileNotFoundError, ValueError, ModelLoadError) as exc:
+        raise SystemExit(str(exc)) from exc
+    _, held_out = split_by_board(transitions, args.held_out_from)
+    if not held_out:
+        raise SystemExit(f"no held-out transitions (task seed >= {args.held_out_from}) in {args.data}")
+    result = evaluate_checkpoint(model, held_out, args.states, chain=args.chain,
+                                 num_inference_steps=args.num_inference_steps, seed=args.seed,
+                                 threshold=args.threshold, progress=not args.quiet, keep=args.pictures)
+    examples = result.pop("examples", [])
+    if args.picture and examples:
+        path = write_examples(args.picture, examples, title=f"{model.model_version}: current | action | imagined "
+                                                            f"| true ({result['num_inference_steps']} steps)")
+        result["picture"] = str(path)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    print(json.dumps(result, indent=2))
+    rows = [("one step, imagined", result["imagined"]),
+            ("one step, nothing changes", result["baseline_nothing_changes"])]
+    for step in (result.get("chain") or {}).get("by_step", []):
+        rows.append((f"chain step {step['step']}, imagined", step["imagined"]))
+        rows.append((f"chain step {step['step']}, first frame", step["baseline_first_frame"]))
+    print("\n| | states | PSNR | SSIM | changed PSNR | changed SSIM |\n|---|---|---|---|---|---|")
+    for name, m in rows:
+        print(f"| {name} | {m['states']} | {m['psnr']} | {m['ssim']} | {m['changed_psnr']} | {m['changed_ssim']} |")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="reflectvlm", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -253,6 +380,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="run the simulator and the VLM in this process, no HTTP")
     ev.add_argument("--vlm-url", action="append", help="VLM server URL(s); default: start a local one when needed")
     ev.add_argument("--checkpoint", help="VLM checkpoint directory (default: the VLM server settings' checkpoint)")
+    ev.add_argument("--dynamics-url", action="append",
+                    help="dynamics server URL(s) for reflect-diffusion; default: start a local one when needed")
+    ev.add_argument("--dynamics-checkpoint", help="dynamics checkpoint directory (default: the server settings')")
     ev.add_argument("--zero-shot-url", help="OpenAI-compatible base URL for mode zero-shot (default: our VLM server)")
     ev.add_argument("--horizon", type=int, default=5, help="reflection horizon H")
     ev.add_argument("--mcts-iterations", type=int, default=50)
@@ -305,6 +435,75 @@ def build_parser() -> argparse.ArgumentParser:
     ev_vlm.add_argument("--threads", type=int, default=2)
     ev_vlm.add_argument("--quiet", action="store_true")
     ev_vlm.set_defaults(func=_eval_vlm)
+
+    ct = sub.add_parser("collect-transitions",
+                        help="roll out sub-optimal (noised expert) policies: (I_t, a_t, I_t+1) for the dynamics model")
+    ct.add_argument("--tasks", default="seeds:0-99", help="task set: train, eval<N>, seeds:<a>-<b>")
+    ct.add_argument("--inits", type=int, default=1, help="init seeds 0..N-1 per task and p")
+    ct.add_argument("--p", default="0.2,0.5,0.7,0.9,1.0",
+                    help="probabilities of replacing the expert's action by a random one (one episode each)")
+    ct.add_argument("--workers", type=int, default=2, help="worker processes, one simulator each")
+    ct.add_argument("--out", required=True, help="output directory (a rerun skips finished episodes)")
+    ct.add_argument("--image-size", type=int, default=224, help="square frame side in pixels")
+    ct.add_argument("--max-steps", type=int, default=50)
+    ct.add_argument("--limit", type=int, default=0, help="only the first N tasks of the set")
+    ct.add_argument("--held-out-from", type=int, default=900, help="task seeds >= this are marked held out")
+    ct.add_argument("--sim-url", action="append", help="sim worker URL(s); default: a simulator in each worker")
+    ct.add_argument("--quiet", action="store_true", help="no progress bar")
+    ct.set_defaults(func=_collect_transitions)
+
+    td = sub.add_parser("train-dynamics", help="train the diffusion dynamics model on collected transitions")
+    td.add_argument("--data", action="append", required=True, help="collect-transitions output dir(s)")
+    td.add_argument("--out", required=True, help="pipeline directory to write (save_pretrained, fp16)")
+    td.add_argument("--init", help="start from this pipeline directory (default: build the embedded model; then "
+                                   "the VAE is pre-trained first)")
+    td.add_argument("--phase", default="both", choices=("unet", "decoder", "both", "vae"),
+                    help="the paper's phases: unet (noise prediction), decoder (reconstruction), or both")
+    td.add_argument("--vae-steps", type=int, default=800, help="VAE pre-training steps (embedded default only)")
+    td.add_argument("--unet-steps", type=int, default=1500)
+    td.add_argument("--decoder-steps", type=int, default=300)
+    td.add_argument("--batch-size", type=int, default=16, help="UNet phase batch")
+    td.add_argument("--vae-batch-size", type=int, default=8)
+    td.add_argument("--decoder-batch-size", type=int, default=8)
+    td.add_argument("--lr", type=float, default=5e-4, help="UNet (and text encoder) learning rate")
+    td.add_argument("--vae-lr", type=float, default=1e-3)
+    td.add_argument("--decoder-lr", type=float, default=1e-4)
+    td.add_argument("--decoder-loss", choices=("l1", "mse"), default="l1")
+    td.add_argument("--uncond-prob", type=float, default=0.05,
+                    help="condition dropout for classifier-free guidance (action, both, image: this each)")
+    td.add_argument("--held-out-from", type=int, default=900, help="task seeds >= this are held out")
+    td.add_argument("--eval-states", type=int, default=32, help="held-out transitions imagined at the end")
+    td.add_argument("--max-transitions", type=int, default=0, help="subsample the training set (0: all)")
+    td.add_argument("--spec", action="append", help="embedded model size, key=value (TinyDynamicsSpec fields)")
+    td.add_argument("--num-inference-steps", type=int, default=20, help="sampling default written to the model")
+    td.add_argument("--guidance-scale", type=float, default=3.0, help="action guidance default written to the model")
+    td.add_argument("--image-guidance-scale", type=float, default=1.5, help="image guidance default")
+    td.add_argument("--seed", type=int, default=0)
+    td.add_argument("--threads", type=int, default=2, help="torch threads")
+    td.add_argument("--checkpoint-every", type=int, default=200,
+                    help="steps between resume points in OUT/resume (a rerun with the same arguments continues)")
+    td.add_argument("--quiet", action="store_true")
+    td.set_defaults(func=_train_dynamics)
+
+    ed = sub.add_parser("eval-dynamics", help="PSNR/SSIM of imagined vs simulated next frames on held-out boards")
+    ed.add_argument("--checkpoint", required=True, help="pipeline directory")
+    ed.add_argument("--data", action="append", required=True, help="collect-transitions output dir(s)")
+    ed.add_argument("--states", type=int, default=200, help="held-out transitions (and chains) to imagine")
+    ed.add_argument("--chain", type=int, default=0, help="also imagine runs of this many consecutive steps (e.g. 5)")
+    ed.add_argument("--num-inference-steps", type=int, help="denoising steps (default: the model's)")
+    ed.add_argument("--threshold", type=float, default=16, help="a pixel changes when a channel moves by more")
+    ed.add_argument("--held-out-from", type=int, default=900)
+    ed.add_argument("--seed", type=int, default=0)
+    ed.add_argument("--picture", help="write a PNG of examples (current | action | imagined | true) here")
+    ed.add_argument("--pictures", type=int, default=8, help="rows in the picture")
+    ed.add_argument("--out", help="also write the JSON result here")
+    ed.add_argument("--threads", type=int, default=2)
+    ed.add_argument("--quiet", action="store_true")
+    ed.set_defaults(func=_eval_dynamics)
+
+    from orchestrator.dagger_cli import add_dagger_commands  # worker, dagger, dagger-table
+
+    add_dagger_commands(sub)
     return parser
 
 

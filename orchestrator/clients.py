@@ -174,3 +174,28 @@ class HttpPolicyClient:
 
     def close(self) -> None:
         self._client.close()
+
+
+# --- the dynamics role ------------------------------------------------------
+
+from services.common.schemas import ImagineRequest, ImagineResponse  # noqa: E402
+
+
+class DynamicsClient(Protocol):
+    """The diffusion dynamics role (dynamics_server, DESIGN.md 3.3). Met by
+    :class:`HttpDynamicsClient` and by ``services.dynamics_server.service.LocalDynamics``."""
+
+    def imagine(self, request: ImagineRequest) -> ImagineResponse: ...
+
+
+class HttpDynamicsClient:
+    """The dynamics role over HTTP."""
+
+    def __init__(self, base_urls: str | Sequence[str], **kwargs):
+        self._client = HttpJsonClient(base_urls, **kwargs)
+
+    def imagine(self, request: ImagineRequest) -> ImagineResponse:
+        return self._client.post("/v1/imagine", request.model_dump(exclude_none=True), ImagineResponse)
+
+    def close(self) -> None:
+        self._client.close()

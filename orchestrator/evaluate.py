@@ -89,12 +89,12 @@ def evaluate(
         return local
 
     def run(key: EpisodeKey) -> dict:
-        clients = worker_clients()
-        planner = clients.planners.get(key.mode) or clients.planners.setdefault(key.mode, make_planner(key.mode))
         task = TaskSpec(seed=key.task_seed)
         name = f"{key.task_seed}_{key.init_seed}"
         frames = DirectoryFrames(out_dir / FRAMES / key.mode / name) if key.task_seed in filmed else None
         try:
+            clients = worker_clients()
+            planner = clients.planners.get(key.mode) or clients.planners.setdefault(key.mode, make_planner(key.mode))
             row = run_episode(clients.sim, planner, task, key.init_seed, max_steps=max_steps, frames=frames).to_json()
         except Exception as exc:  # a dead service fails this episode, not the batch
             failed = EpisodeRecord(key.mode, task.model_dump(), key.init_seed, status="failed",

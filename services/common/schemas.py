@@ -483,3 +483,67 @@ __all__ += [
     "ReloadResponse",
     "check_colors",
 ]
+
+
+# --- dynamics_server --------------------------------------------------------
+
+MAX_INFERENCE_STEPS = 1000  # the schema's bound; the server's own limit is a setting (100 by default)
+MAX_IMAGINE_ACTIONS = MAX_PLAN_ACTIONS  # the schema's bound; the server's own limit is a setting (10)
+MAX_GUIDANCE_SCALE = 100.0
+
+
+class ImagineRequest(RequestModel):
+    """``POST /v1/imagine``: one step of the diffusion dynamics model, I_t, a_t ->
+    I_{t+1}; with ``actions``, the steps chain (each imagined image is the input of
+    the next)."""
+
+    image: ImagePayload = Field(description="the current observation I_t (square)")
+    action: ActionText | None = Field(None, description="one action, e.g. 'pick up red' (or give actions)")
+    actions: list[ActionText] | None = Field(
+        None, min_length=1, max_length=MAX_IMAGINE_ACTIONS,
+        description="actions to imagine one after the other (or give action)",
+    )
+    num_inference_steps: int | None = Field(
+        None, ge=1, le=MAX_INFERENCE_STEPS, description="denoising steps per imagined image (default: the model's)"
+    )
+    seed: int | None = Field(
+        None, ge=0, le=2**63 - 1, description="seed of the sampling noise (default 0); step k of a chain uses seed + k"
+    )
+    guidance_scale: float | None = Field(
+        None, ge=0, le=MAX_GUIDANCE_SCALE, description="action (text) guidance (default: the model's)"
+    )
+    image_guidance_scale: float | None = Field(
+        None, ge=0, le=MAX_GUIDANCE_SCALE, description="image guidance (default: the model's)"
+    )
+
+    @model_validator(mode="after")
+    def _one_of_action_or_actions(self) -> ImagineRequest:
+        if (self.action is None) == (self.actions is None):
+            raise ValueError("give exactly one of 'action' (one step) or 'actions' (a chain of steps)")
+        return self
+
+    def action_list(self) -> list[str]:
+        return [self.action] if self.action is not None else list(self.actions or [])
+
+
+class ImagineResponse(ResponseModel):
+    """Answer of ``/v1/imagine``."""
+
+    image: ImagePayload = Field(description="the imagined image after the (last) action, the input's size")
+    frames: list[ImagePayload] | None = Field(
+        None, description="with 'actions': every imagined image in order (the last is 'image')"
+    )
+    actions: list[str] = Field(description="the actions imagined, canonical spelling")
+    seed: int
+    num_inference_steps: int
+    latency_ms: float = Field(description="time spent in the server, queueing and batching included")
+    model_version: str
+
+
+__all__ += [
+    "MAX_GUIDANCE_SCALE",
+    "MAX_IMAGINE_ACTIONS",
+    "MAX_INFERENCE_STEPS",
+    "ImagineRequest",
+    "ImagineResponse",
+]

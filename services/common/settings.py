@@ -315,3 +315,165 @@ class OrchestratorSettings(ServiceSettings):
 
 
 __all__ += ["OrchestratorSettings"]
+
+
+class DynamicsServerSettings(ServiceSettings):
+    """Settings of the dynamics_server service (``REFLECTVLM_DYN_*``)."""
+
+    model_config = SettingsConfigDict(env_prefix="REFLECTVLM_DYN_", extra="ignore", case_sensitive=False)
+
+    port: int = Field(8003, ge=0, le=65535, description="TCP port to listen on")
+    checkpoint: str = Field(
+        "models/dynamics-default",
+        min_length=1,
+        description="the dynamics model to serve: a local diffusers InstructPix2Pix directory (relative paths: to "
+        "the repo root)",
+    )
+    max_batch_size: int = Field(8, ge=1, le=256, description="imagined images sampled together in one pipeline call")
+    max_wait_ms: float = Field(
+        0.0, ge=0, le=10_000,
+        description="how long the first image of a batch waits for others (milliseconds); 0 = greedy",
+    )
+    max_queue: int = Field(64, ge=1, description="imagine steps waiting at most; more are answered 503 + Retry-After")
+    torch_threads: int = Field(2, ge=1, le=256, description="torch intra-op threads for the model")
+    image_max_side: int = Field(
+        1024, ge=MIN_IMAGE_SIDE, le=4096, description="largest side of the (square) image a request may send"
+    )
+    max_actions: int = Field(10, ge=1, le=50, description="most actions one request may chain")
+    max_inference_steps: int = Field(100, ge=1, le=1000, description="most denoising steps a request may ask for")
+    default_inference_steps: int | None = Field(
+        None, ge=1, le=1000, description="denoising steps when a request gives none (unset: the checkpoint's own)"
+    )
+    device: Literal["auto", "cpu", "cuda"] = Field("cpu", description="where the model runs: cpu, cuda or auto")
+
+    @field_validator("default_inference_steps", mode="before")
+    @classmethod
+    def _empty_is_none(cls, value: Any) -> Any:
+        return None if isinstance(value, str) and not value.strip() else value
+
+    @model_validator(mode="after")
+    def _default_fits(self) -> DynamicsServerSettings:
+        if self.default_inference_steps is not None and self.default_inference_steps > self.max_inference_steps:
+            raise ValueError(f"default_inference_steps ({self.default_inference_steps}) must be <= "
+                             f"max_inference_steps ({self.max_inference_steps})")
+        return self
+
+    def checkpoint_path(self, checkpoint: str | None = None) -> Path:
+        """``checkpoint`` (default: this setting) as a path; relative resolves against the repo root."""
+        path = Path(checkpoint if checkpoint is not None else self.checkpoint).expanduser()
+        return path if path.is_absolute() else REPO_ROOT / path
+
+
+__all__ += ["DynamicsServerSettings"]
+
+
+class WorkerSettings(BaseSettings):
+    """Settings of the DAgger job queue and its workers (``REFLECTVLM_WORKER_*``): read
+    by ``reflectvlm worker`` (what it pulls and how it runs an episode) and by whoever
+    enqueues (``reflectvlm dagger``, the orchestrator API: retries, time limit, TTLs)."""
+
+    model_config = SettingsConfigDict(env_prefix="REFLECTVLM_WORKER_", extra="ignore", case_sensitive=False)
+
+    redis_url: str = Field("redis://127.0.0.1:6379/0", min_length=1, description="Redis holding the job queue")
+    queue: str = Field(
+        "reflectvlm-dagger", min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.\-]+$",
+        description="name of the RQ queue rollout jobs go through",
+    )
+    redis_timeout_s: float = Field(
+        5.0, gt=0, le=300, description="connect and socket timeout of Redis calls made to enqueue and query (seconds)"
+    )
+    job_timeout_s: int = Field(1800, ge=1, description="time limit of one rollout job (seconds); past it the job fails")
+    job_retries: int = Field(
+        3, ge=1, le=100, description="times a failed or abandoned job is delivered again before it is kept as failed"
+    )
+    retry_backoff_s: int = Field(
+        5, ge=0, le=3600, description="delay before the first retry (seconds); doubles with each further retry"
+    )
+    result_ttl_s: int = Field(
+        7 * 24 * 3600, ge=1, description="how long a finished job's status and result stay queryable"
+    )
+    failure_ttl_s: int = Field(30 * 24 * 3600, ge=1, description="how long a failed job stays, with its error")
+    heartbeat_ttl_s: int = Field(
+        30, ge=1, le=3600,
+        description="a running job whose worker has not sent a heartbeat for this long is abandoned and redelivered",
+    )
+    maintenance_interval_s: float = Field(
+        5.0, gt=0, le=600, description="how often a worker looks for abandoned jobs and retries that are due (seconds)"
+    )
+    reconnect_max_s: float = Field(
+        30.0, gt=0, le=3600, description="longest wait between attempts to reach Redis (the wait doubles up to it)"
+    )
+    redis_give_up_s: float = Field(
+        0.0, ge=0, description="a worker that cannot reach Redis for this long exits with status 3 (0: never)"
+    )
+    worker_ttl_s: int = Field(
+        60, ge=20, le=3600, description="an idle worker's registration expires after this long without a heartbeat"
+    )
+    sim_urls: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="sim_worker replicas a worker steps episodes on (comma-separated or a JSON list); "
+        "empty: a simulator in the worker process",
+    )
+    vlm_url: str | None = Field(
+        None, description="the vlm_server a worker asks for learner actions; unset: the job's checkpoint in process"
+    )
+    service_timeout_s: float = Field(60.0, gt=0, le=3600, description="timeout of one call to a service (seconds)")
+    service_retries: int = Field(4, ge=0, le=20, description="retries of a service call on a connection error or 503")
+    torch_threads: int = Field(1, ge=1, le=256, description="torch threads of the in-process VLM")
+    sim_cache_size: int = Field(4, ge=1, description="compiled scenes the in-process simulator keeps")
+    log_level: LogLevel = Field("info", description="critical, error, warning, info or debug")
+    step_delay_s: float = Field(
+        0.0, ge=0, le=60, description="sleep after every episode step (seconds; for tests that need a slow job)"
+    )
+
+    @field_validator("log_level", mode="before")
+    @classmethod
+    def _lower_log_level(cls, value: Any) -> Any:
+        return value.strip().lower() if isinstance(value, str) else value
+
+    @field_validator("sim_urls", mode="before")
+    @classmethod
+    def _split_urls(cls, value: Any) -> Any:
+        return _url_list(value)
+
+    @field_validator("sim_urls")
+    @classmethod
+    def _check_sim_urls(cls, value: list[str]) -> list[str]:
+        return [_http_url(v, "every sim URL") for v in value]
+
+    @field_validator("vlm_url", mode="before")
+    @classmethod
+    def _empty_is_none(cls, value: Any) -> Any:
+        return None if isinstance(value, str) and not value.strip() else value
+
+    @field_validator("vlm_url")
+    @classmethod
+    def _check_vlm_url(cls, value: str | None) -> str | None:
+        return None if value is None else _http_url(value, "the vlm_server URL")
+
+    @field_validator("redis_url")
+    @classmethod
+    def _check_redis_url(cls, value: str) -> str:
+        if not value.startswith(("redis://", "rediss://", "unix://")):
+            raise ValueError(f"a redis://host:port/db URL, got {value!r}")
+        return value
+
+    def retry_intervals(self) -> list[int]:
+        """Seconds before each retry: the backoff, doubled each time."""
+        return [self.retry_backoff_s * 2**i for i in range(self.job_retries)]
+
+    def to_env(self) -> dict[str, str]:
+        """These settings as ``REFLECTVLM_WORKER_*`` variables (for child worker processes)."""
+        env = {}
+        for name in type(self).model_fields:
+            value = getattr(self, name)
+            if value is None:
+                env[env_var(type(self), name)] = ""
+            elif isinstance(value, list):
+                env[env_var(type(self), name)] = json.dumps(value)
+            else:
+                env[env_var(type(self), name)] = str(value)
+        return env
+
+
+__all__ += ["WorkerSettings"]

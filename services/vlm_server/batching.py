@@ -13,6 +13,11 @@ The policy is read per batch through a callable, so a checkpoint swapped in by
 ``/admin/reload`` serves the next batch, and every result says which model scored
 it. A batch that raises is retried request by request, so one bad request fails
 alone and the loop keeps running. Knows nothing about HTTP.
+
+The batcher is generic over what a batch runs: ``run(model, requests)`` (default
+``model.score(requests)``) returns one answer per request, and ``name`` /
+``metrics_prefix`` say whose queue it is (the dynamics server batches
+``/v1/imagine`` steps with the same class).
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
@@ -53,9 +58,9 @@ class BatcherError(RuntimeError):
 class QueueFull(BatcherError):
     """The bounded queue is full: try again after ``retry_after`` seconds."""
 
-    def __init__(self, depth: int, limit: int, retry_after: int) -> None:
+    def __init__(self, depth: int, limit: int, retry_after: int, name: str = "VLM") -> None:
         super().__init__(
-            f"the VLM request queue is full ({depth} waiting, at most {limit}): retry after {retry_after}s"
+            f"the {name} request queue is full ({depth} waiting, at most {limit}): retry after {retry_after}s"
         )
         self.depth = depth
         self.limit = limit
@@ -72,10 +77,19 @@ class NoPolicy(BatcherError):
 
 @dataclass(frozen=True)
 class ScoreResult:
-    ranked: Ranked  # every candidate, best first
+    ranked: Ranked  # every candidate, best first (with a custom ``run``: its answer for this request)
     model_version: str
     batch_size: int  # how many requests shared the forward pass
     queued_s: float  # time from submit until its batch started
+
+    @property
+    def value(self) -> Any:
+        """The batch function's answer for this request (``ranked`` for the VLM)."""
+        return self.ranked
+
+
+def _score(policy: Scorer, requests: Sequence[Any]) -> list[Any]:
+    return policy.score(requests)
 
 
 @dataclass
@@ -109,7 +123,9 @@ class BatcherMetrics:
 class Batcher:
     """Collects concurrent :class:`ScoreRequest`s into batched ``score`` calls.
 
-    ``policy`` returns the policy to use now (``None`` when none is loaded). Use as
+    ``policy`` returns the policy to use now (``None`` when none is loaded). ``run``
+    replaces ``policy.score`` (any ``(model, requests) -> answers`` callable); ``name``
+    goes into messages and ``metrics_prefix`` names the metrics. Use as
     ``await batcher.start()`` ... ``await batcher.stop()`` inside a running loop
     (an app's lifespan), or ``async with batcher:``.
     """
@@ -122,6 +138,9 @@ class Batcher:
         max_wait_ms: float = 5.0,
         max_queue: int = 256,
         registry: CollectorRegistry | None = None,
+        run: Callable[[Any, Sequence[Any]], list[Any]] | None = None,
+        name: str = "VLM",
+        metrics_prefix: str = "reflectvlm_vlm",
     ) -> None:
         if max_batch_size < 1 or max_queue < 1 or max_wait_ms < 0:
             raise ValueError(
@@ -132,7 +151,9 @@ class Batcher:
         self.max_batch_size = max_batch_size
         self.max_wait_s = max_wait_ms / 1000.0
         self.max_queue = max_queue
-        self.metrics = BatcherMetrics(registry)
+        self._call = run or _score
+        self.name = name
+        self.metrics = BatcherMetrics(registry, metrics_prefix)
         self._queue: asyncio.Queue[_Item] | None = None
         self._task: asyncio.Task | None = None
         self._last_batch_s = 0.05
@@ -147,7 +168,7 @@ class Batcher:
         if self.running:
             return
         self._queue = asyncio.Queue(maxsize=self.max_queue)
-        self._task = asyncio.create_task(self._loop(), name="vlm-batcher")
+        self._task = asyncio.create_task(self._loop(), name=f"{name_slug(self.name)}-batcher")
 
     async def stop(self) -> None:
         task, self._task = self._task, None
@@ -159,7 +180,7 @@ class Batcher:
         while queue is not None and not queue.empty():
             item = queue.get_nowait()
             if not item.future.done():
-                item.future.set_exception(BatcherStopped("the VLM server is shutting down"))
+                item.future.set_exception(BatcherStopped(f"the {self.name} server is shutting down"))
         self.metrics.queue_depth.set(0)
 
     async def __aenter__(self) -> Batcher:
@@ -179,13 +200,14 @@ class Batcher:
         once when the queue is full, :class:`BatcherStopped` when not running, and
         whatever the policy raised for this request."""
         if not self.running or self._queue is None:
-            raise BatcherStopped("the VLM batcher is not running (the server is starting or stopping)")
+            raise BatcherStopped(
+                f"the {self.name} batcher is not running (the server is starting or stopping)")
         future = asyncio.get_running_loop().create_future()
         try:
             self._queue.put_nowait(_Item(request, future))
         except asyncio.QueueFull:
             self.metrics.rejected.inc()
-            raise QueueFull(self._queue.qsize(), self.max_queue, self.retry_after()) from None
+            raise QueueFull(self._queue.qsize(), self.max_queue, self.retry_after(), self.name) from None
         self.metrics.queue_depth.set(self._queue.qsize())
         return await future
 
@@ -226,7 +248,7 @@ class Batcher:
             except asyncio.CancelledError:
                 for item in batch:
                     if not item.future.done():
-                        item.future.set_exception(BatcherStopped("the VLM server is shutting down"))
+                        item.future.set_exception(BatcherStopped(f"the {self.name} server is shutting down"))
                 raise
             except Exception:  # never let the loop die; _run resolves every future itself
                 logger.exception("unexpected error in the batching loop")
@@ -239,7 +261,7 @@ class Batcher:
         if policy is None:
             for item in batch:
                 if not item.future.done():
-                    item.future.set_exception(NoPolicy("no VLM checkpoint is loaded"))
+                    item.future.set_exception(NoPolicy(f"no {self.name} checkpoint is loaded"))
             return
         started = time.perf_counter()
         for item in batch:
@@ -247,9 +269,9 @@ class Batcher:
         self.metrics.batch_size.observe(len(batch))
         requests = [item.request for item in batch]
         try:
-            ranked = await asyncio.to_thread(policy.score, requests)
+            ranked = await asyncio.to_thread(self._call, policy, requests)
             if len(ranked) != len(requests):
-                raise RuntimeError(f"policy.score returned {len(ranked)} results for {len(requests)} requests")
+                raise RuntimeError(f"the batch returned {len(ranked)} results for {len(requests)} requests")
             outcomes: list[Ranked | BaseException] = list(ranked)
         except Exception as exc:
             self.metrics.batch_errors.inc()
@@ -260,7 +282,7 @@ class Batcher:
                 outcomes = []
                 for request in requests:
                     try:
-                        outcomes.append((await asyncio.to_thread(policy.score, [request]))[0])
+                        outcomes.append((await asyncio.to_thread(self._call, policy, [request]))[0])
                     except Exception as single:
                         outcomes.append(single)
         elapsed = time.perf_counter() - started
@@ -276,6 +298,10 @@ class Batcher:
                 item.future.set_result(
                     ScoreResult(outcome, policy.model_version, len(batch), started - item.enqueued)
                 )
+
+
+def name_slug(name: str) -> str:
+    return "".join(c if c.isalnum() else "-" for c in name.lower())
 
 
 __all__ = [

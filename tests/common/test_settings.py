@@ -101,6 +101,11 @@ def test_env_var_names() -> None:
 
 
 def test_readme_documents_every_env_var() -> None:
+    from orchestrator.planners.zero_shot import ZeroShotSettings
+    from services.common.settings import OrchestratorSettings, VLMServerSettings
+    from services.common.settings import WorkerSettings
+
     documented = set(re.findall(r"`(REFLECTVLM_[A-Z0-9_]+)`", README.read_text()))
-    missing = set(env_vars(SimWorkerSettings)) - documented
-    assert not missing, f"README.md's Configuration table lacks {sorted(missing)}"
+    for cls in (SimWorkerSettings, VLMServerSettings, OrchestratorSettings, ZeroShotSettings, WorkerSettings):
+        missing = set(env_vars(cls)) - documented
+        assert not missing, f"README.md's Configuration table lacks {sorted(missing)}"

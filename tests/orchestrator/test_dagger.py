@@ -1,0 +1,272 @@
+"""The DAgger loop end to end (real Redis, a real worker process, the real simulator,
+a tiny VLM): checkpoint, record, evaluation and table; a crash between phases
+resumes without enqueueing again; the variant table; the CLI's Redis-down error."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import pytest
+
+from orchestrator.dagger import (
+    PHASES,
+    DaggerConfig,
+    DaggerError,
+    DaggerHooks,
+    DaggerInterrupted,
+    DaggerState,
+    run_dagger,
+    sample_jobs,
+    variant_name,
+    variant_table,
+)
+from orchestrator.jobs import JobQueue
+from tests.helpers import free_port
+from tests.orchestrator.dagger_helpers import (
+    REDIS_DB_URL,
+    REPO,
+    cleanup_redis,
+    needs_redis,
+    settings_for,
+    tiny_checkpoint,
+    token,
+)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    import torch
+
+    torch.set_num_threads(1)
+    return tiny_checkpoint(tmp_path_factory.mktemp("vlm") / "tiny")
+
+
+@pytest.fixture
+def tok():
+    value = token()
+    yield value
+    cleanup_redis(value)
+
+
+def small_config(out_dir, checkpoint, **overrides) -> DaggerConfig:
+    options = dict(out_dir=str(out_dir), iterations=1, trajectories=2, workers=1, p=0.5, horizon=2,
+                   init=str(checkpoint), tasks="seeds:3-8", init_seeds=2, max_steps=3, image_size=64, epochs=1.0,
+                   batch_size=4, lr=1e-3, eval_examples=4, eval_tasks=1, eval_max_steps=2, poll_s=0.2,
+                   rollout_timeout_s=240)
+    options.update(overrides)
+    return DaggerConfig(**options)
+
+
+def test_jobs_are_distinct_training_boards_and_the_same_every_time(tmp_path, checkpoint):
+    config = small_config(tmp_path / "run", checkpoint, trajectories=4)
+    jobs = sample_jobs(config, 1, checkpoint, "v")
+    assert len({(j.task_seed, j.init_seed) for j in jobs}) == 4 and all(3 <= j.task_seed <= 8 for j in jobs)
+    assert sample_jobs(config, 1, checkpoint, "v") == jobs
+    assert sample_jobs(config, 2, checkpoint, "v") != jobs
+    with pytest.raises(ValueError, match="held out"):
+        small_config(tmp_path / "x", checkpoint, tasks="seeds:890-910")
+
+
+@needs_redis
+def test_the_loop_trains_evaluates_and_resumes_after_a_crash_without_enqueueing_again(tmp_path, checkpoint, tok,
+                                                                                     monkeypatch):
+    settings = settings_for(tok, heartbeat_ttl_s=5)
+    config = small_config(tmp_path / "runs" / f"loop-{tok}", checkpoint)
+
+    def crash(iteration, phase):
+        if phase == "enqueue":
+            raise DaggerInterrupted("simulated crash after the enqueue phase")
+
+    with pytest.raises(DaggerInterrupted):
+        run_dagger(config, settings, hooks=DaggerHooks(after_phase=crash), progress=False)
+    state = json.loads((tmp_path / "runs" / f"loop-{tok}" / "state.json").read_text())
+    assert list(state["iterations"]["1"]["phases"]) == ["enqueue"] and state["status"] == "failed"
+    queue = JobQueue(settings)
+    job_ids = [f"dagger-{config.run_key.replace('.', '_')}-i1-t{j['task_seed']}-s{j['init_seed']}"
+               for j in state["iterations"]["1"]["phases"]["enqueue"]["jobs"]]
+    before = {i: queue.status(i) for i in job_ids}
+    assert all(s.status == "queued" for s in before.values())
+
+    enqueued = []
+    original = JobQueue.enqueue
+    monkeypatch.setattr(JobQueue, "enqueue", lambda self, jobs, replace=(): enqueued.extend(jobs) or original(
+        self, jobs, replace))
+    started = time.monotonic()
+    summary = run_dagger(config, settings, progress=False)
+    took = time.monotonic() - started
+    assert enqueued == []  # resumed at the rollouts phase: nothing enqueued again
+    after = {i: queue.status(i) for i in job_ids}
+    assert all(after[i].enqueued_at == before[i].enqueued_at for i in job_ids)
+    assert all(after[i].status == "finished" for i in job_ids)
+
+    run = tmp_path / "runs" / f"loop-{tok}"
+    state = DaggerState(run / "state.json", json.loads((run / "state.json").read_text()))
+    assert state.data["status"] == "completed" and list(state.iteration(1)["phases"]) == list(PHASES)
+    record = json.loads((run / "iter_1" / "checkpoint" / "training_record.json").read_text())
+    assert record["data"]["kinds"] == {"propose": record["data"]["train_examples"] // 2,
+                                       "reflect": record["data"]["train_examples"] // 2}
+    from services.vlm_server.model import VLMPolicy
+
+    assert VLMPolicy.load(run / "iter_1" / "checkpoint").model_version.startswith("checkpoint@")
+    evaluation = json.loads((run / "iter_1" / "eval" / "summary.json").read_text())
+    assert set(evaluation["modes"]) == {"propose", "reflect-sim"}
+    iteration = json.loads((run / "iter_1" / "summary.json").read_text())
+    assert set(iteration["variants"]) == {"w/o reflect@test", "reflect w/ sim"}
+    assert iteration["rollouts"]["complete"] == 2 and iteration["dataset"]["episodes"] == 2
+    table = (run / "table.md").read_text()
+    assert "| variant | iter 1 |" in table and "| w/o reflect@test |" in table and "| reflect w/ sim |" in table
+    assert summary["table"] == table.strip()
+    assert (run / "iter_1" / "rollouts").is_dir() and not list((run / "iter_1" / "rollouts").glob(".staging-*"))
+
+    again = time.monotonic()
+    assert run_dagger(config, settings, progress=False)["table"] == summary["table"]  # all phases done: skipped
+    assert time.monotonic() - again < took / 2
+    with pytest.raises(DaggerError, match="other settings.*changed: p"):
+        run_dagger(small_config(run, checkpoint, p=0.3), settings, progress=False)
+
+
+def test_variant_names_and_a_table_from_two_runs():
+    assert variant_name(False, "propose") == "w/o reflect"
+    assert variant_name(True, "propose") == "w/o reflect@test"
+    assert variant_name(True, "reflect-sim") == "reflect w/ sim"
+
+    def iteration(run, k, reflect, rates):
+        return {"run": run, "iteration": k, "variants": {
+            variant_name(reflect, mode): {"success_rate": rate, "success_std": 1.5, "seeds": seeds}
+            for mode, (rate, seeds) in rates.items()}}
+
+    table = variant_table([
+        iteration("with", 1, True, {"propose": (64.4, 1), "reflect-sim": (66.8, 1)}),
+        iteration("with", 2, True, {"propose": (76.0, 1), "reflect-sim": (75.4, 1)}),
+        iteration("without", 1, False, {"propose": (58.2, 5)}),
+    ])
+    lines = table.splitlines()
+    assert lines[0] == "| variant | iter 1 | iter 2 |"
+    assert lines[2] == "| w/o reflect | 58.2 ± 1.5 | - |"
+    assert lines[3] == "| w/o reflect@test | 64.4 | 76.0 |"
+    assert lines[4] == "| reflect w/ sim | 66.8 | 75.4 |"
+
+
+def test_cli_dagger_with_redis_down_says_so_and_exits_2(tmp_path, checkpoint):
+    port = free_port()
+    env = {"REFLECTVLM_WORKER_REDIS_TIMEOUT_S": "0.5", "PATH": "/usr/bin:/bin", "MUJOCO_GL": "egl"}
+    done = subprocess.run(
+        [sys.executable, "-m", "orchestrator.cli", "dagger", "--out", str(tmp_path / "run"), "--init", str(checkpoint),
+         "--trajectories", "1", "--workers", "0", "--redis-url", f"redis://127.0.0.1:{port}/0", "--quiet"],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done.stderr
+    assert f"cannot reach Redis at redis://127.0.0.1:{port}/0" in done.stderr
+    assert "rerun the same command" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_reload_vlm_serves_the_new_checkpoint_and_a_worker_refuses_another_version(tmp_path, checkpoint):
+    import shutil
+
+    from orchestrator.clients import HttpPolicyClient
+    from orchestrator.dagger import reload_vlm, served_version
+    from orchestrator.jobs import RolloutJob
+    from orchestrator.rollouts import PolicyVersionMismatch, execute_rollout
+    from services.common.settings import VLMServerSettings
+    from services.sim_worker.simulator import Simulator
+    from services.vlm_server.app import create_vlm_app
+    from services.vlm_server.model import checkpoint_version
+    from tests.helpers import serve_app, wait_for_http
+
+    newer = tmp_path / "newer"
+    shutil.copytree(checkpoint, newer)
+    old_version, new_version = checkpoint_version(checkpoint), checkpoint_version(newer)
+    settings = VLMServerSettings(port=0, checkpoint=str(checkpoint), auth_token=None, torch_threads=1)
+    sim = Simulator(cache_size=1)
+    with serve_app(create_vlm_app(settings)) as url:
+        wait_for_http(f"{url}/readyz", timeout=60)
+        assert served_version(url) == old_version
+        answer = reload_vlm(url, newer, new_version)
+        assert answer["reloaded"] and answer["model_version"] == new_version == served_version(url)
+        assert reload_vlm(url, newer, new_version)["reloaded"] is False  # already served: no reload
+        job = RolloutJob(run="v", iteration=1, task_seed=3, init_seed=0, checkpoint=str(checkpoint),
+                         out_dir=str(tmp_path / "rollouts"), p=1.0, max_steps=2, image_size=64,
+                         model_version=old_version)
+        with pytest.raises(PolicyVersionMismatch, match="reload the vlm_server"):
+            execute_rollout(job, sim, HttpPolicyClient(url))
+        with pytest.raises(DaggerError, match="refused to load"):
+            reload_vlm(url, tmp_path / "no-such-checkpoint")
+    sim.close()
+    assert not list((tmp_path / "rollouts").iterdir())  # the failed attempt left nothing
+    with pytest.raises(DaggerError, match="does not answer"):
+        reload_vlm(f"http://127.0.0.1:{free_port()}", newer)
+
+
+@needs_redis
+def test_api_starts_a_dagger_run_as_a_process_and_reports_it(tmp_path, checkpoint, tok, monkeypatch, live_server):
+    import httpx
+
+    from orchestrator.api import create_orchestrator_app
+    from services.common.settings import OrchestratorSettings
+
+    for key, value in settings_for(tok, heartbeat_ttl_s=5).to_env().items():  # what the run's processes read
+        monkeypatch.setenv(key, value)
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    settings = OrchestratorSettings(port=0, redis_url=REDIS_DB_URL, redis_prefix=f"test-{tok}",
+                                    runs_dir=str(tmp_path / "runs"))
+    base = live_server(create_orchestrator_app(settings))
+    body = {"name": f"api-{tok}", "trajectories": 1, "init": str(checkpoint), "tasks": "seeds:3-8",
+            "init_seeds": 1, "max_steps": 2, "image_size": 64, "batch_size": 4, "lr": 1e-3, "eval_tasks": 1,
+            "eval_max_steps": 1, "eval_modes": ["propose"]}
+    bad = httpx.post(f"{base}/v1/dagger/runs", json={**body, "init": str(tmp_path / "nope")})
+    assert bad.status_code == 422 and "is not a checkpoint directory" in bad.json()["error"]
+    assert httpx.get(f"{base}/v1/dagger/runs/nothing-here").status_code == 404
+    resp = httpx.post(f"{base}/v1/dagger/runs", json=body, timeout=10)
+    assert resp.status_code == 202, resp.text
+    run_id = resp.json()["run_id"]
+    assert httpx.post(f"{base}/v1/dagger/runs", json=body, timeout=10).status_code == 409  # running
+    deadline = time.monotonic() + 180
+    while True:
+        doc = httpx.get(f"{base}/v1/dagger/runs/{run_id}", timeout=10).json()
+        if doc["status"] not in ("starting", "running"):
+            break
+        assert time.monotonic() < deadline, doc
+        time.sleep(0.5)
+    assert doc["status"] == "completed", doc
+    assert doc["iterations"]["1"]["phases"] == list(PHASES)
+    assert "| w/o reflect@test |" in doc["table"]
+
+
+@needs_redis
+def test_two_lora_iterations_without_reflect_data(tmp_path, checkpoint, tok):
+    """--lora --no-reflect-data over two iterations: the expert data and the samples
+    lose their reflect examples; iteration 2 trains a new adapter over iteration 1's
+    merged; the table has the "w/o reflect" row for both iterations."""
+    expert = make_expert_data(tmp_path, checkpoint)
+    config = small_config(tmp_path / "runs" / f"lora-{tok}", checkpoint, iterations=2, trajectories=1, lora=True,
+                          lora_rank=4, reflect_data=False, data=(str(expert),), max_steps=2, eval_max_steps=1)
+    summary = run_dagger(config, settings_for(tok, heartbeat_ttl_s=5), progress=False)
+    run = tmp_path / "runs" / f"lora-{tok}"
+    kept = json.loads((run / "expert_data" / "0" / "llava.json").read_text())
+    assert kept and {e["kind"] for e in kept} == {"propose"}
+    for k in (1, 2):
+        iteration = json.loads((run / f"iter_{k}" / "summary.json").read_text())
+        assert set(iteration["variants"]) == {"w/o reflect"}
+        assert set(iteration["training"]["kinds"]) == {"propose"}
+        assert (run / f"iter_{k}" / "checkpoint" / "adapter_config.json").exists()
+    assert (run / "iter_2" / "init_merged" / "model.safetensors").exists()
+    assert summary["iterations"][1]["policy"] == str(run / "iter_1" / "checkpoint")
+    assert summary["table"].splitlines()[2].startswith("| w/o reflect | ")
+
+
+def make_expert_data(tmp_path, checkpoint):
+    """A one-episode expert dataset in collect's layout (a job directory is one)."""
+    from orchestrator.jobs import RolloutJob
+    from orchestrator.rollouts import execute_rollout, job_path
+    from services.sim_worker.simulator import Simulator
+
+    job = RolloutJob(run="expert", iteration=1, task_seed=4, init_seed=0, checkpoint=str(checkpoint),
+                     out_dir=str(tmp_path / "expert"), p=0.0, horizon=2, max_steps=3, image_size=64)
+    sim = Simulator(cache_size=1)
+    try:
+        execute_rollout(job, sim, None)
+    finally:
+        sim.close()
+    return job_path(job)
