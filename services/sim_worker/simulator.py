@@ -8,6 +8,7 @@ return the same wire models.
 
 from __future__ import annotations
 
+import threading
 import time
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
@@ -57,7 +58,12 @@ class Simulator:
         self.cache_hits = 0
         self.cache_misses = 0
         self.warmed = False
-        self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mujoco")
+        self._sim_thread_id: int | None = None
+        self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mujoco",
+                                          initializer=self._remember_sim_thread)
+
+    def _remember_sim_thread(self) -> None:
+        self._sim_thread_id = threading.get_ident()
 
     def _on_sim_thread(self, fn, *args):
         return self._thread.submit(fn, *args).result()
@@ -70,7 +76,8 @@ class Simulator:
 
     def close(self) -> None:
         """Free the renderers on the thread that owns their GL context."""
-        if self._thread is None:
+        thread, self._thread = self._thread, None
+        if thread is None:
             return
 
         def close_all() -> None:
@@ -78,9 +85,12 @@ class Simulator:
                 env.close()
             self._envs.clear()
 
-        self._thread.submit(close_all).result()
-        self._thread.shutdown()
-        self._thread = None
+        if threading.get_ident() == self._sim_thread_id:  # dropped on its own thread: it cannot wait for itself
+            close_all()
+            thread.shutdown(wait=False)
+            return
+        thread.submit(close_all).result()
+        thread.shutdown()
 
     def __del__(self) -> None:
         try:

@@ -225,11 +225,14 @@ def test_episode_loop_spends_invalid_steps(tmp_path, live_server) -> None:
     from services.sim_worker.simulator import Simulator
 
     sim = Simulator()
-    colors = sim.reset(TaskSpec(seed=3), 0, (64, 64)).colors
-    app, seen = recording_app(["I am not sure.", f"pick up {colors[0]}"])
-    planner = ZeroShotPlanner(settings(f"{live_server(app)}/v1"))
-    record = run_episode(sim, planner, TaskSpec(seed=3), 0, max_steps=2, image_size=(64, 64),
-                         frames=DirectoryFrames(tmp_path))
+    try:
+        colors = sim.reset(TaskSpec(seed=3), 0, (64, 64)).colors
+        app, seen = recording_app(["I am not sure.", f"pick up {colors[0]}"])
+        planner = ZeroShotPlanner(settings(f"{live_server(app)}/v1"))
+        record = run_episode(sim, planner, TaskSpec(seed=3), 0, max_steps=2, image_size=(64, 64),
+                             frames=DirectoryFrames(tmp_path))
+    finally:
+        sim.close()
     first, second = record.steps
     assert not first.executed and first.reason.startswith("unparsable answer") and first.action == "I am not sure."
     assert second.action == f"pick up {colors[0]}" and second.executed
