@@ -5,7 +5,7 @@ SHELL := /bin/bash
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.reflectvlm-installed
-APT_PACKAGES := redis-server libegl1 libgl1-mesa-dri libegl-mesa0
+APT_PACKAGES := redis-server libegl1 libgl1-mesa-dri libegl-mesa0 docker-compose
 # Headless MuJoCo rendering (EGL; Mesa's software renderer where there is no GPU).
 MUJOCO_GL ?= egl
 export MUJOCO_GL
