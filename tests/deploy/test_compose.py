@@ -125,7 +125,7 @@ def test_ports_agree_with_the_settings(name) -> None:
     assert url is not None, f"{name}: no health check URL in {svc.healthcheck_test}"
     assert url_target(url) == ("127.0.0.1", default), f"{name}: health check {url} misses port {default}"
     for port in svc.ports:
-        assert port.target == default, f"{name}: publishes container port {port.target}, the service listens on {default}"
+        assert port.target == default, f"{name}: publishes container port {port.target}, it listens on {default}"
     for exposed in svc.spec.get("expose") or []:
         assert int(str(exposed).split("/")[0]) == default
 
@@ -161,7 +161,7 @@ def test_depends_on_what_it_calls_being_healthy(name) -> None:
     svc = SERVICES[name]
     depends = svc.spec.get("depends_on") or {}
     called = set()
-    for key, value in svc.environment.items():
+    for value in svc.environment.values():
         for url in (u.strip() for u in value.split(",")):
             host, _ = url_target(url) if "://" in url else ("", 0)
             if host in SERVICES and host != name:

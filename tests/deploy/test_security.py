@@ -134,8 +134,9 @@ def deployment(checkpoints, request_log, tmp_path_factory):
             wait_for_http(f"{dep.urls[name]}/readyz", timeout=120)
 
         start("sim_worker", create_sim_app(SimWorkerSettings(auth_token=SERVICE_TOKEN, **common)), SERVICE_TOKEN)
-        start("vlm_server", create_vlm_app(VLMServerSettings(auth_token=SERVICE_TOKEN, checkpoint=str(checkpoints["vlm_default"]),
-                                                             torch_threads=1, **common)), SERVICE_TOKEN)
+        start("vlm_server", create_vlm_app(VLMServerSettings(
+            auth_token=SERVICE_TOKEN, checkpoint=str(checkpoints["vlm_default"]), torch_threads=1, **common)),
+            SERVICE_TOKEN)
         start("dynamics_server", create_dynamics_app(DynamicsServerSettings(
             auth_token=SERVICE_TOKEN, checkpoint=str(checkpoints["dyn"]), torch_threads=1, **common)), SERVICE_TOKEN)
         orch = OrchestratorSettings(
