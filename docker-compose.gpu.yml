@@ -17,7 +17,7 @@ x-gpu: &gpu
       reservations:
         devices:
           - driver: nvidia
-            count: ${REFLECTVLM_DEPLOY_GPUS:-1}
+            count: 1  # or all; not interpolated: docker-compose v1 takes only an integer or "all" here
             capabilities: [gpu]
 
 services:

@@ -120,6 +120,15 @@ def _json_body(status: int, body: dict[str, Any], request_id: str) -> tuple[dict
     return start, {"type": "http.response.body", "body": payload}
 
 
+class _BodyTooLarge(StarletteHTTPException):
+    """Raised from ``receive``: an HTTPException, so a route reading its body answers
+    413 through the app's handler (FastAPI would turn other errors into a 400)."""
+
+    def __init__(self, limit: int) -> None:
+        super().__init__(413, f"request body too large: more than {limit} bytes sent, at most {limit} allowed")
+        self.limit = limit
+
+
 class RequestContextMiddleware:
     """Pure ASGI middleware: request id (header in, header out, contextvar),
     metrics, body-size and bearer-token checks, and the last-resort 500."""
@@ -130,6 +139,22 @@ class RequestContextMiddleware:
         self.max_body_bytes = getattr(settings, "max_body_bytes", None)
         token = getattr(settings, "auth_token", None)
         self.auth_token = token.get_secret_value() if token is not None else None
+
+    def _limited(self, receive: Callable[[], Awaitable[Any]]) -> Callable[[], Awaitable[Any]]:
+        """``receive`` that counts body bytes, so a body without Content-Length is bounded too."""
+        if self.max_body_bytes is None:
+            return receive
+        limit, seen = self.max_body_bytes, [0]
+
+        async def counted() -> Any:
+            message = await receive()
+            if message.get("type") == "http.request":
+                seen[0] += len(message.get("body", b""))
+                if seen[0] > limit:
+                    raise _BodyTooLarge(limit)
+            return message
+
+        return counted
 
     async def __call__(
         self, scope: dict[str, Any], receive: Callable[[], Awaitable[Any]], send: Callable[[Any], Awaitable[None]]
@@ -184,7 +209,10 @@ class RequestContextMiddleware:
                         401, {"error": "missing or wrong bearer token: expected 'Authorization: Bearer <token>'"}
                     )
                     return
-            await self.app(scope, receive, send_with_id)
+            await self.app(scope, self._limited(receive), send_with_id)
+        except _BodyTooLarge as exc:  # a chunked body (no Content-Length) that grew past the limit
+            if not state["started"]:
+                await reply(413, {"error": exc.detail})
         except Exception:
             logger.error(
                 "unhandled error in %s %s",

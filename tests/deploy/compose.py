@@ -167,8 +167,15 @@ class ComposeService:
         return str(self.spec.get("image", "")).split("/")[-1].startswith("redis")
 
     @property
+    def is_app(self) -> bool:
+        """Runs one of this project's commands (``reflectvlm ...``)."""
+        return bool(self.command) and self.command[0] == "reflectvlm"
+
+    @property
     def settings_class(self) -> type[BaseSettings] | None:
         if self.cli_service is not None:
+            if self.cli_service not in SERVICE_APPS:
+                return None  # not a service `reflectvlm serve` knows (test_compose says so)
             return getattr(settings_module, SERVICE_APPS[self.cli_service][0])
         if self.is_worker:
             return WorkerSettings

@@ -32,13 +32,21 @@ from tests.deploy.compose import (  # noqa: E402
 )
 
 SERVICES = services()
-APP_SERVICES = [name for name, s in SERVICES.items() if s.settings_class is not None]
-HTTP_SERVICES = [name for name, s in SERVICES.items() if s.cli_service is not None]
+APP_SERVICES = [name for name, s in SERVICES.items() if s.is_app]  # `reflectvlm ...` containers
+HTTP_SERVICES = [name for name, s in SERVICES.items() if s.cli_service is not None]  # `reflectvlm serve ...`
 # Settings that wire the services together or say where to listen: fixed in the
 # compose file (not from the shell), checked against the compose services below.
 WIRING_FIELDS = {"host", "port", "redis_url", "sim_urls", "vlm_url", "dynamics_url"}
 # Wiring that may also stay empty/overridable (an optional service)
 OPTIONAL_WIRING = {"REFLECTVLM_WORKER_VLM_URL", "REFLECTVLM_ORCH_ZERO_SHOT_URL"}
+
+
+def _settings_class(svc):
+    cls = svc.settings_class
+    if cls is None:
+        pytest.fail(f"{svc.name}: `{' '.join(svc.command)}` runs no service reflectvlm knows "
+                    f"(reflectvlm serve {' | '.join(SERVICE_APPS)}, or reflectvlm worker)")
+    return cls
 
 
 @pytest.fixture(autouse=True)
@@ -116,7 +124,7 @@ def test_command_is_a_real_reflectvlm_invocation(name) -> None:
 @pytest.mark.parametrize("name", HTTP_SERVICES)
 def test_ports_agree_with_the_settings(name) -> None:
     svc = SERVICES[name]
-    cls = svc.settings_class
+    cls = _settings_class(svc)
     default = cls.model_fields["port"].default
     env_port = svc.environment.get(env_var(cls, "port"))
     assert env_port == str(default), f"{name}: {env_var(cls, 'port')} is {env_port!r}, the code's default is {default}"
@@ -142,8 +150,8 @@ def test_health_check_is_readyz_and_the_app_has_it(name) -> None:
     path = urlsplit(svc.healthcheck_url()).path
     assert path == "/readyz", f"{name}: the health check must ask /readyz (ready: model loaded), got {path}"
     # the app as `reflectvlm serve` builds it (no lifespan runs: nothing loads)
-    settings_name, module, factory = SERVICE_APPS[svc.cli_service]
-    settings = settings_from_env(svc.settings_class, svc.environment)
+    settings = settings_from_env(_settings_class(svc), svc.environment)
+    _settings_name, module, factory = SERVICE_APPS[svc.cli_service]
     app = getattr(importlib.import_module(module), factory)(settings)
     routes = {getattr(r, "path", None) for r in app.routes}
     assert path in routes, f"{name}: {module}.{factory} has no route {path}"
@@ -190,7 +198,7 @@ def test_every_env_var_is_a_real_setting(name) -> None:
 @pytest.mark.parametrize("name", APP_SERVICES)
 def test_every_setting_of_the_service_is_passed(name) -> None:
     svc = SERVICES[name]
-    cls = svc.settings_class
+    cls = _settings_class(svc)
     missing = {var: cls.model_fields[field].default for field in cls.model_fields
                if (var := env_var(cls, field)) not in svc.environment}
     assert not missing, (f"{name}: add these settings of {cls.__name__} to its environment as "
@@ -222,8 +230,9 @@ def test_defaults_in_the_compose_file_are_the_code_defaults(name) -> None:
 @pytest.mark.parametrize("name", HTTP_SERVICES)
 def test_binds_all_interfaces_only_inside_its_container_by_explicit_env(name) -> None:
     svc = SERVICES[name]
-    cls = svc.settings_class
-    assert svc.raw_environment.get(env_var(cls, "host")) == "0.0.0.0"
+    cls = _settings_class(svc)
+    host = svc.raw_environment.get(env_var(cls, "host"))
+    assert host == "0.0.0.0", f"{name}: {env_var(cls, 'host')} is {host!r}; write out 0.0.0.0 (only in containers)"
     assert cls.model_fields["host"].default == "127.0.0.1"  # everywhere else: loopback
     for port in svc.ports:  # published on the host's loopback unless REFLECTVLM_DEPLOY_BIND says otherwise
         assert port.host_ip == "127.0.0.1", f"{name}: publishes {port} beyond loopback by default"
@@ -304,6 +313,8 @@ def test_gpu_override_reserves_a_gpu_for_the_model_servers() -> None:
         assert svc["build"]["dockerfile"] == "docker/Dockerfile.gpu"
         devices = svc["deploy"]["resources"]["reservations"]["devices"]
         assert any(d.get("driver") == "nvidia" and "gpu" in d.get("capabilities", []) for d in devices), name
+        for d in devices:  # docker-compose v1 refuses anything else at `up` (config -q does not check it)
+            assert isinstance(d.get("count", "all"), int) or d["count"] == "all", f"{name}: count {d['count']!r}"
     dyn_env = override["dynamics_server"]["environment"]
     assert dyn_env["REFLECTVLM_DYN_DEVICE"] == "cuda"
     cls = SERVICES["dynamics_server"].settings_class

@@ -231,9 +231,6 @@ def test_oversized_body_is_413(deployment, name) -> None:
     assert small.status_code == 422  # under the limit: on to validation
 
 
-@pytest.mark.xfail(strict=True, reason="services/common/http.py RequestContextMiddleware checks only the "
-                                       "Content-Length header: a chunked body (no Content-Length) of any size "
-                                       "reaches the app")
 def test_oversized_chunked_body_is_413(deployment) -> None:
     def chunks():
         for _ in range(MAX_BODY // 65536 + 2):
@@ -243,6 +240,7 @@ def test_oversized_chunked_body_is_413(deployment) -> None:
     resp = httpx.post(f"{deployment.urls['sim_worker']}/v1/describe", content=chunks(),
                       headers={"content-type": "application/json", **deployment.headers("sim_worker")}, timeout=30)
     assert resp.status_code == 413, resp.status_code
+    assert f"at most {MAX_BODY}" in resp.json()["error"]
 
 
 # ------------------------------------------------------------------- metrics
