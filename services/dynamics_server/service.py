@@ -13,7 +13,6 @@ checkpoint that cannot load a :class:`ModelLoadError`.
 
 from __future__ import annotations
 
-import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -24,6 +23,8 @@ import numpy as np
 from services.common.actions import DONE, ActionError, normalize_action
 from services.common.images import ImageError, decode_image, encode_image
 from services.common.schemas import MIN_IMAGE_SIDE, ImagePayload, ImagineRequest, ImagineResponse
+
+from services.common.slot import ModelSlot
 
 from .model import DynamicsModel, ModelLoadError
 
@@ -177,28 +178,6 @@ def load_model(path: str | Path, device: str | None = "cpu", warm_up: bool = Tru
             raise ModelLoadError(
                 f"checkpoint {path} loaded but failed to imagine: {type(exc).__name__}: {exc}") from exc
     return model
-
-
-class ModelSlot:
-    """The model being served. ``current`` is read per batch; :meth:`swap` replaces
-    it atomically (a batch already running finishes on the old one)."""
-
-    def __init__(self, model: DynamicsModel | None = None) -> None:
-        self._model = model
-        self._lock = threading.Lock()
-        self.error: str | None = None  # why the last load failed, while none is loaded
-        self.warmed = False
-        self.reload_lock = threading.Lock()  # one reload at a time
-
-    @property
-    def current(self) -> DynamicsModel | None:
-        return self._model
-
-    def swap(self, model: DynamicsModel) -> DynamicsModel | None:
-        with self._lock:
-            old, self._model = self._model, model
-            self.error = None
-            return old
 
 
 class LocalDynamics:

@@ -13,7 +13,6 @@ and back. No HTTP here: errors are :class:`ActionError` / :class:`ImageError` /
 
 from __future__ import annotations
 
-import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -34,6 +33,8 @@ from services.common.schemas import (
 )
 
 from . import prompts
+from services.common.slot import ModelSlot
+
 from .model import ModelLoadError, ScoreRequest, VLMPolicy, candidates_for
 
 DEFAULT_CHAT_TOKENS = 16
@@ -164,26 +165,7 @@ def count_tokens(policy: VLMPolicy, text: str) -> int:
 # --------------------------------------------------------------------------- the slot
 
 
-class PolicySlot:
-    """The policy being served. ``current`` is read per batch; :meth:`swap` replaces
-    it atomically (a batch already running finishes on the old one)."""
-
-    def __init__(self, policy: VLMPolicy | None = None) -> None:
-        self._policy = policy
-        self._lock = threading.Lock()
-        self.error: str | None = None  # why the last load failed, while none is loaded
-        self.warmed = False
-        self.reload_lock = threading.Lock()  # one reload at a time
-
-    @property
-    def current(self) -> VLMPolicy | None:
-        return self._policy
-
-    def swap(self, policy: VLMPolicy) -> VLMPolicy | None:
-        with self._lock:
-            old, self._policy = self._policy, policy
-            self.error = None
-            return old
+PolicySlot = ModelSlot  # the served VLMPolicy (services/common/slot.py)
 
 
 def load_policy(path: str | Path, warm_up: bool = True) -> VLMPolicy:
