@@ -43,6 +43,14 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from services.common.resume import (
+    OPTIMIZER_PREFIX,
+    optimizer_tensors,
+    read_resume_point,
+    restore_optimizer,
+    write_resume_point,
+)
+
 from .data import FrameStore, Transition, load_transitions, split_by_board
 from .model import DynamicsModel, SamplingConfig, TinyDynamicsSpec
 
@@ -315,55 +323,34 @@ def _module_tensors(pipeline) -> dict[str, torch.Tensor]:
 def _save_progress(resume: Path, config: DynamicsTrainConfig, pipeline, phase: str, step: int, optimizer,
                    scheduler, state: dict) -> None:
     """Weights of every component and the phase's optimizer moments as safetensors,
-    the rest as JSON; written beside and renamed, so a crash leaves the last point."""
-    from safetensors.torch import save_file
-
-    tmp = resume.with_name(resume.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
+    the rest as JSON (services/common/resume.py)."""
     tensors = _module_tensors(pipeline)
     meta = {"fingerprint": config.fingerprint(), "phase": phase, "step": step, **state,
             "scaling_factor": float(pipeline.vae.config.scaling_factor)}
     if optimizer is not None:
-        opt = optimizer.state_dict()
-        for index, st in opt["state"].items():
-            for name, value in st.items():
-                tensors[f"opt.{index}.{name}"] = value if torch.is_tensor(value) else torch.tensor(value)
-        meta["param_groups"] = opt["param_groups"]
+        moments, meta["param_groups"] = optimizer_tensors(optimizer)
+        tensors.update(moments)
         meta["scheduler"] = scheduler.state_dict()
-    save_file(tensors, str(tmp / "state.safetensors"))
-    (tmp / "progress.json").write_text(json.dumps(meta))
-    shutil.rmtree(resume, ignore_errors=True)
-    tmp.rename(resume)
+    write_resume_point(resume, tensors, meta)
 
 
 def _load_progress(resume: Path, config: DynamicsTrainConfig, pipeline) -> tuple[dict | None, dict]:
     """(progress JSON or None, optimizer tensors). A point written for another
     configuration is refused."""
-    meta_file = resume / "progress.json"
-    if not meta_file.exists():
+    point = read_resume_point(resume, config.fingerprint())
+    if point is None:
         return None, {}
-    from safetensors.torch import load_file
-
-    meta = json.loads(meta_file.read_text())
-    if meta["fingerprint"] != config.fingerprint():
-        raise ValueError(f"{resume} holds a resume point of another training configuration "
-                         f"({meta['fingerprint']}, expected {config.fingerprint()}): delete it or change --out")
-    tensors = load_file(str(resume / "state.safetensors"))
+    meta, tensors = point
     for name in ("vae", "unet", "text_encoder"):
         prefix = f"{name}."
         getattr(pipeline, name).load_state_dict({k[len(prefix):]: v for k, v in tensors.items()
                                                  if k.startswith(prefix)})
     pipeline.vae.register_to_config(scaling_factor=float(meta["scaling_factor"]))
-    return meta, {k: v for k, v in tensors.items() if k.startswith("opt.")}
+    return meta, {k: v for k, v in tensors.items() if k.startswith(OPTIMIZER_PREFIX)}
 
 
 def _restore_optimizer(optimizer, scheduler, meta: dict, tensors: dict) -> None:
-    state: dict[int, dict] = {}
-    for key, value in tensors.items():
-        _, index, name = key.split(".", 2)
-        state.setdefault(int(index), {})[name] = value
-    optimizer.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+    restore_optimizer(optimizer, tensors, meta["param_groups"])
     scheduler.load_state_dict(meta["scheduler"])
 
 

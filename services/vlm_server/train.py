@@ -27,6 +27,7 @@ from PIL import Image
 from tqdm import tqdm
 
 from services.common.actions import parse_action
+from services.common.resume import optimizer_tensors, read_resume_point, restore_optimizer, write_resume_point
 
 from .model import (
     ScoreRequest,
@@ -251,46 +252,23 @@ def _batches(train_set: list[Example], batch_size: int, seed: int):
 
 def _save_progress(resume: Path, config: TrainConfig, model, optimizer, scheduler, step: int,
                    losses: list[float], elapsed: float) -> None:
-    """Weights and optimizer moments as safetensors, the rest as JSON; written
-    beside and then renamed, so a crash mid-write leaves the previous point."""
-    from safetensors.torch import save_file
-
-    tmp = resume.with_name(resume.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
+    """Weights and optimizer moments as safetensors, the rest as JSON."""
     tensors = {f"model.{k}": v.detach().contiguous() for k, v in model.state_dict().items()}
-    opt = optimizer.state_dict()
-    for index, state in opt["state"].items():
-        for name, value in state.items():
-            tensors[f"opt.{index}.{name}"] = value if torch.is_tensor(value) else torch.tensor(value)
-    save_file(tensors, str(tmp / "state.safetensors"))
-    meta = {"fingerprint": config.fingerprint(), "step": step, "losses": losses, "elapsed_s": elapsed,
-            "param_groups": opt["param_groups"], "scheduler": scheduler.state_dict()}
-    (tmp / "progress.json").write_text(json.dumps(meta))
-    shutil.rmtree(resume, ignore_errors=True)
-    tmp.rename(resume)
+    moments, param_groups = optimizer_tensors(optimizer)
+    write_resume_point(resume, {**tensors, **moments},
+                       {"fingerprint": config.fingerprint(), "step": step, "losses": losses, "elapsed_s": elapsed,
+                        "param_groups": param_groups, "scheduler": scheduler.state_dict()})
 
 
 def _load_progress(resume: Path, config: TrainConfig, model, optimizer, scheduler) -> tuple[int, list[float], float]:
     """(first step, losses so far, seconds trained so far); (0, [], 0) when there is
     no resume point. A point written for another configuration is refused."""
-    meta_file = resume / "progress.json"
-    if not meta_file.exists():
+    point = read_resume_point(resume, config.fingerprint())
+    if point is None:
         return 0, [], 0.0
-    from safetensors.torch import load_file
-
-    meta = json.loads(meta_file.read_text())
-    if meta["fingerprint"] != config.fingerprint():
-        raise ValueError(f"{resume} holds a resume point of another training configuration "
-                         f"({meta['fingerprint']}, expected {config.fingerprint()}): delete it or change --out")
-    tensors = load_file(str(resume / "state.safetensors"))
+    meta, tensors = point
     model.load_state_dict({k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")})
-    state: dict[int, dict] = {}
-    for key, value in tensors.items():
-        if key.startswith("opt."):
-            _, index, name = key.split(".", 2)
-            state.setdefault(int(index), {})[name] = value
-    optimizer.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+    restore_optimizer(optimizer, tensors, meta["param_groups"])
     scheduler.load_state_dict(meta["scheduler"])
     return int(meta["step"]), list(meta["losses"]), float(meta["elapsed_s"])
 
