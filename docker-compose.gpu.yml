@@ -3,9 +3,9 @@
 #
 #   docker compose -f docker-compose.yml -f docker-compose.gpu.yml up --build
 #
-# The dynamics server runs on the GPU with REFLECTVLM_DYN_DEVICE=cuda (the default
-# here). The VLM server gets the GPU and the CUDA build of torch, but its code has no
-# device setting yet: services/vlm_server/model.py loads the model on the CPU.
+# Both model servers run on their GPU: REFLECTVLM_VLM_DEVICE=cuda with
+# REFLECTVLM_VLM_DTYPE=float16 (a real LLaVA-1.5-7B needs about 14 GB so) and
+# REFLECTVLM_DYN_DEVICE=cuda are the defaults here.
 
 x-gpu: &gpu
   build:
@@ -23,6 +23,9 @@ x-gpu: &gpu
 services:
   vlm_server:
     <<: *gpu
+    environment:
+      REFLECTVLM_VLM_DEVICE: ${REFLECTVLM_VLM_DEVICE:-cuda}
+      REFLECTVLM_VLM_DTYPE: ${REFLECTVLM_VLM_DTYPE:-float16}
 
   dynamics_server:
     <<: *gpu

@@ -188,6 +188,10 @@ class VLMServerSettings(ServiceSettings):
     image_max_side: int = Field(
         1024, ge=MIN_IMAGE_SIDE, le=4096, description="largest width or height of an image a request may send"
     )
+    device: Literal["auto", "cpu", "cuda"] = Field("cpu", description="where the model runs: cpu, cuda or auto")
+    dtype: Literal["float32", "float16", "bfloat16"] = Field(
+        "float32", description="weights and activations (float16 or bfloat16 halve a real LLaVA-1.5's memory on a GPU)"
+    )
 
     def checkpoint_path(self, checkpoint: str | None = None) -> Path:
         """``checkpoint`` (default: this setting) as a path; relative resolves against the repo root."""

@@ -36,6 +36,7 @@ import torch
 from PIL import Image
 
 from services.common.actions import COLORS, DONE, VERBS
+from services.common.devices import DeviceError, pick_device
 
 CONFIG_FILE = "dynamics.json"  # our sampling defaults and internal size, beside model_index.json
 MODEL_INDEX = "model_index.json"
@@ -253,12 +254,6 @@ def _no_progress_bars():
         transformers_logging.enable_progress_bar()
 
 
-def _pick_device(device: str | None) -> torch.device:
-    if device in (None, "auto"):
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
-
-
 class DynamicsModel:
     """A loaded pipeline: imagines the next image of each (image, action)."""
 
@@ -293,6 +288,10 @@ class DynamicsModel:
         from diffusers import StableDiffusionInstructPix2PixPipeline
 
         path = Path(path)
+        try:
+            target = pick_device(device)
+        except DeviceError as exc:
+            raise ModelLoadError(str(exc)) from exc
         if not path.is_dir():
             raise ModelLoadError(f"model directory {path} does not exist (expected a diffusers save_pretrained "
                                  "InstructPix2Pix directory)")
@@ -310,7 +309,7 @@ class DynamicsModel:
         sampling = SamplingConfig.read(path)
         if sampling is None:
             sampling = SamplingConfig(image_size=int(getattr(pipeline.vae.config, "sample_size", 512) or 512))
-        pipeline.to(_pick_device(device))
+        pipeline.to(target)
         return cls(pipeline, sampling, checkpoint_version(path), str(path))
 
     def save(self, path: str | Path, dtype: torch.dtype = torch.float16) -> None:

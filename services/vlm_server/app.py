@@ -85,7 +85,7 @@ def create_vlm_app(settings: VLMServerSettings | None = None, policy: VLMPolicy 
     async def initial_load() -> None:
         try:
             if slot.current is None:
-                loaded = await asyncio.to_thread(load_policy, checkpoint_path)
+                loaded = await asyncio.to_thread(load_policy, checkpoint_path, True, settings.device, settings.dtype)
                 if slot.current is None:  # unless a reload won the race
                     swapped(loaded, None)
             else:
@@ -223,7 +223,7 @@ def create_vlm_app(settings: VLMServerSettings | None = None, policy: VLMPolicy 
         try:
             old = slot.current
             try:
-                new = await asyncio.to_thread(load_policy, path)
+                new = await asyncio.to_thread(load_policy, path, True, settings.device, settings.dtype)
             except ModelLoadError as exc:
                 reloads.labels("failed").inc()
                 still = f"; still serving {old.model_version}" if old is not None else ""

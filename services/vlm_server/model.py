@@ -24,6 +24,7 @@ import torch
 from PIL import Image
 
 from services.common.actions import COLORS, DONE, VERBS, legal_actions, sort_colors
+from services.common.devices import DeviceError, pick_device
 
 from . import prompts
 
@@ -160,12 +161,21 @@ class VLMPolicy:
         self._prefix_cache: dict[tuple[int, ...], object] = {}  # shared prompt prefix -> its key/value cache
 
     # ------------------------------------------------------------------ loading
+    @property
+    def device(self) -> torch.device:
+        return next(self.model.parameters()).device
+
     @classmethod
-    def load(cls, path: str | Path, dtype: torch.dtype = torch.float32) -> VLMPolicy:
+    def load(cls, path: str | Path, dtype: torch.dtype = torch.float32, device: str | None = "cpu") -> VLMPolicy:
         """Load from a local ``save_pretrained`` directory (never a hub). A directory
-        with ``adapter_config.json`` is a LoRA adapter over the base model it names."""
+        with ``adapter_config.json`` is a LoRA adapter over the base model it names.
+        ``device``: ``cpu``, ``cuda`` or ``auto`` (CUDA when there is a GPU)."""
         from transformers import AutoProcessor, LlavaForConditionalGeneration
 
+        try:
+            target = pick_device(device)
+        except DeviceError as exc:
+            raise ModelLoadError(str(exc)) from exc
         path = Path(path)
         if not path.is_dir():
             raise ModelLoadError(f"model directory {path} does not exist (expected a save_pretrained directory)")
@@ -183,17 +193,18 @@ class VLMPolicy:
                 processor = AutoProcessor.from_pretrained(str(path), local_files_only=True)
         except (OSError, ValueError, KeyError) as exc:
             raise ModelLoadError(f"cannot load a LLaVA checkpoint from {path}: {exc}") from exc
-        return cls(model, processor, checkpoint_version(path), str(path))
+        return cls(model.to(target), processor, checkpoint_version(path), str(path))
 
     def save(self, path: str | Path, dtype: torch.dtype = torch.float16) -> None:
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
         self._prefix_cache.clear()  # computed in the dtype being changed
+        own = self.model.dtype
         model = self.model.to(dtype)
         try:
             model.save_pretrained(str(path), safe_serialization=True)
         finally:
-            self.model = self.model.to(torch.float32)
+            self.model = self.model.to(own)
         self.processor.save_pretrained(str(path))
 
     # ------------------------------------------------------------------ scoring
@@ -214,13 +225,13 @@ class VLMPolicy:
             return_tensors="pt",
             padding=True,
             padding_side="left",
-        )
+        ).to(self.device, dtype=self.model.dtype)  # floats (pixels) to the model's dtype; ids stay integers
         inputs, cache = self._split_shared_prefix(inputs)
         mask = inputs["attention_mask"]  # covers the cached prefix too
         positions = (mask.cumsum(-1) - 1).clamp(min=0)
         prompt_positions = positions[:, mask.shape[1] - inputs["input_ids"].shape[1]:]
         out = self.model(**inputs, position_ids=prompt_positions, cache=cache, use_cache=True)
-        last_logprobs = torch.log_softmax(out.logits[:, -1].float(), dim=-1)
+        last_logprobs = torch.log_softmax(out.logits[:, -1].float(), dim=-1).cpu()
 
         # Every request's candidates become one prefix tree, fed as one sequence
         # that continues the request's own cache: a tree node attends the prompt and
@@ -232,7 +243,7 @@ class VLMPolicy:
         ids = torch.full((batch, width), self.tokenizer.pad_token_id, dtype=torch.long)
         depth = torch.zeros((batch, width), dtype=torch.long)
         visible = torch.zeros((batch, width, prompt_len + width), dtype=torch.bool)
-        visible[:, :, :prompt_len] = mask.bool().unsqueeze(1)
+        visible[:, :, :prompt_len] = mask.bool().cpu().unsqueeze(1)
         for b, tree in enumerate(trees):
             n = len(tree.tokens)
             ids[b, :n] = torch.tensor(tree.tokens, dtype=torch.long)
@@ -242,14 +253,15 @@ class VLMPolicy:
         dtype = self.model.dtype
         additive = torch.zeros(visible.shape, dtype=dtype).masked_fill_(~visible, torch.finfo(dtype).min)
         cache = getattr(out, "cache", None) or out.past_key_values
+        device = self.device
         cont = self.model(
-            input_ids=ids,
-            attention_mask=additive.unsqueeze(1),
-            position_ids=positions[:, -1:] + 1 + depth,
+            input_ids=ids.to(device),
+            attention_mask=additive.unsqueeze(1).to(device),
+            position_ids=positions[:, -1:] + 1 + depth.to(device),
             cache=cache,
             use_cache=True,
         )
-        node_logprobs = torch.log_softmax(cont.logits.float(), dim=-1)
+        node_logprobs = torch.log_softmax(cont.logits.float(), dim=-1).cpu()  # read element by element below
 
         results: list[list[tuple[str, float]]] = []
         for b, (request, tree) in enumerate(zip(requests, trees)):
@@ -270,7 +282,7 @@ class VLMPolicy:
         Returns the remaining inputs (left-padded, ``attention_mask`` spanning prefix
         and rest) and the cache, or the inputs unchanged and ``None`` when the rows
         share no text prefix."""
-        ids, mask = inputs["input_ids"], inputs["attention_mask"]
+        ids, mask = inputs["input_ids"].cpu(), inputs["attention_mask"].cpu()
         rows = [row[m.bool()].tolist() for row, m in zip(ids, mask)]
         image_id = self.model.config.image_token_id
         shared = 0
@@ -283,7 +295,7 @@ class VLMPolicy:
         key = tuple(first[:shared])
         prefix = self._prefix_cache.get(key)
         if prefix is None:
-            out = self.model(input_ids=torch.tensor([key]), use_cache=True)
+            out = self.model(input_ids=torch.tensor([key], device=self.device), use_cache=True)
             prefix = getattr(out, "cache", None) or out.past_key_values
             if len(self._prefix_cache) >= PREFIX_CACHE_ENTRIES:
                 self._prefix_cache.pop(next(iter(self._prefix_cache)))
@@ -298,8 +310,9 @@ class VLMPolicy:
             rest[b, width - len(tail):] = torch.tensor(tail, dtype=torch.long)
             rest_mask[b, width - len(tail):] = 1
         remaining = dict(inputs)
-        remaining["input_ids"] = rest
-        remaining["attention_mask"] = torch.cat([torch.ones((len(rows), shared), dtype=torch.long), rest_mask], 1)
+        remaining["input_ids"] = rest.to(self.device)
+        remaining["attention_mask"] = torch.cat([torch.ones((len(rows), shared), dtype=torch.long), rest_mask],
+                                                1).to(self.device)
         return remaining, cache
 
     def _candidate_ids(self, text: str) -> list[int]:
@@ -311,7 +324,7 @@ class VLMPolicy:
     def generate(self, prompt: str, images: list[np.ndarray], max_new_tokens: int = 16) -> str:
         with self._lock:
             inputs = self.processor(text=[prompt], images=[[_to_pil(im) for im in images]] if images else None,
-                                    return_tensors="pt")
+                                    return_tensors="pt").to(self.device, dtype=self.model.dtype)
             out = self.model.generate(**inputs, max_new_tokens=max_new_tokens, do_sample=False,
                                       pad_token_id=self.tokenizer.pad_token_id)
             return self.tokenizer.decode(out[0, inputs["input_ids"].shape[1]:], skip_special_tokens=True).strip()

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from services.common.actions import ActionError, normalize_action
 from services.common.images import ImageError, data_url_to_payload, decode_image
@@ -168,11 +169,18 @@ def count_tokens(policy: VLMPolicy, text: str) -> int:
 PolicySlot = ModelSlot  # the served VLMPolicy (services/common/slot.py)
 
 
-def load_policy(path: str | Path, warm_up: bool = True) -> VLMPolicy:
-    """Load a checkpoint directory and (by default) score once on blank images, so a
-    checkpoint that loads but cannot score is refused before it serves."""
+TORCH_DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}
+
+
+def load_policy(path: str | Path, warm_up: bool = True, device: str | None = "cpu",
+                dtype: str = "float32") -> VLMPolicy:
+    """Load a checkpoint directory onto ``device`` in ``dtype`` (a name of
+    :data:`TORCH_DTYPES`) and (by default) score once on blank images, so a checkpoint
+    that loads but cannot score is refused before it serves."""
+    if dtype not in TORCH_DTYPES:
+        raise ModelLoadError(f"dtype must be one of {sorted(TORCH_DTYPES)}, got {dtype!r}")
     try:
-        policy = VLMPolicy.load(path)
+        policy = VLMPolicy.load(path, TORCH_DTYPES[dtype], device)
     except ModelLoadError:
         raise
     except Exception as exc:  # a corrupt file raises whatever its reader raises
@@ -194,8 +202,9 @@ class LocalPolicy:
         self.max_side = max_side
 
     @classmethod
-    def load(cls, path: str | Path, max_side: int = 1024) -> LocalPolicy:
-        return cls(load_policy(path), max_side)
+    def load(cls, path: str | Path, max_side: int = 1024, device: str | None = "cpu",
+             dtype: str = "float32") -> LocalPolicy:
+        return cls(load_policy(path, device=device, dtype=dtype), max_side)
 
     def _answer(self, score_request: ScoreRequest, top_k: int | None) -> PolicyResponse:
         started = time.perf_counter()

@@ -315,10 +315,11 @@ def test_gpu_override_reserves_a_gpu_for_the_model_servers() -> None:
         assert any(d.get("driver") == "nvidia" and "gpu" in d.get("capabilities", []) for d in devices), name
         for d in devices:  # docker-compose v1 refuses anything else at `up` (config -q does not check it)
             assert isinstance(d.get("count", "all"), int) or d["count"] == "all", f"{name}: count {d['count']!r}"
-    dyn_env = override["dynamics_server"]["environment"]
-    assert dyn_env["REFLECTVLM_DYN_DEVICE"] == "cuda"
-    cls = SERVICES["dynamics_server"].settings_class
-    assert settings_from_env(cls, dyn_env).device == "cuda"
+    for name in ("vlm_server", "dynamics_server"):  # on the GPU they reserve, not the CPU
+        env = override[name]["environment"]
+        assert settings_from_env(SERVICES[name].settings_class, env).device == "cuda", name
+    assert settings_from_env(SERVICES["vlm_server"].settings_class,
+                             override["vlm_server"]["environment"]).dtype == "float16"
 
 
 def interpolate_tree(node):

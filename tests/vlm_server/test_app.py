@@ -455,6 +455,18 @@ def test_missing_checkpoint_is_not_ready_then_reload_fixes_it(tmp_path, checkpoi
         assert httpx.get(f"{url}/readyz").status_code == 200
 
 
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="this machine has a GPU")
+def test_cuda_on_a_machine_without_one_is_not_ready_with_the_reason(checkpoints) -> None:
+    settings = settings_for(checkpoints[0]).model_copy(update={"device": "cuda"})
+    with serve_app(create_vlm_app(settings)) as url:
+        resp = wait_for_http(f"{url}/readyz", expect_status=None)
+        deadline = time.monotonic() + 30
+        while "CUDA" not in resp.text and time.monotonic() < deadline:
+            time.sleep(0.05)
+            resp = httpx.get(f"{url}/readyz")
+        assert resp.status_code == 503 and "no CUDA GPU" in resp.json()["reason"], resp.text
+
+
 # --------------------------------------------------------------------------- settings and CLI
 
 
@@ -464,7 +476,7 @@ def test_settings_defaults_env_and_paths(monkeypatch) -> None:
             monkeypatch.delenv(key)
     s = load_settings(VLMServerSettings)
     assert (s.port, s.checkpoint, s.max_batch_size, s.max_wait_ms, s.max_queue, s.torch_threads,
-            s.image_max_side) == (8002, "models/vlm-default", 16, 0.0, 256, 2, 1024)
+            s.image_max_side, s.device, s.dtype) == (8002, "models/vlm-default", 16, 0.0, 256, 2, 1024, "cpu", "float32")
     assert s.checkpoint_path() == Path(__file__).resolve().parents[2] / "models" / "vlm-default"
     assert s.checkpoint_path("/abs/dir") == Path("/abs/dir")
     monkeypatch.setenv("REFLECTVLM_VLM_MAX_BATCH_SIZE", "4")

@@ -97,3 +97,39 @@ def test_candidate_trie_shares_prefixes_and_feeds_all_but_the_last_token():
     assert trie.paths == [[0, 1, 2], [0, 1, 3], [4, 5], [6]]
     assert trie.ancestry[3].tolist() == [True, True, False, True, False, False, False]
     assert trie.ancestry[5].tolist() == [False, False, False, False, True, True, False]
+
+
+# ------------------------------------------------------------------- device and dtype
+
+
+@pytest.fixture(scope="module")
+def saved(policy, tmp_path_factory):
+    path = tmp_path_factory.mktemp("vlm") / "tiny"
+    policy.save(path, dtype=torch.float32)
+    return path
+
+
+def test_load_in_half_precision_scores_like_float32(policy, saved):
+    from services.vlm_server.service import load_policy
+
+    half = load_policy(saved, device="auto", dtype="bfloat16")
+    assert half.model.dtype == torch.bfloat16
+    assert half.device == torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    assert policy.model.dtype == torch.float32  # saving did not change the policy it saved
+    for want, got in zip(policy.score(requests()), half.score(requests())):
+        want, got = dict(want), dict(got)
+        assert got.keys() == want.keys()
+        spread = max(want.values()) - min(want.values())
+        for text in want:  # bfloat16 keeps about 3 significant digits
+            assert abs(got[text] - want[text]) < 0.05 * spread + 0.05, text
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a GPU")
+def test_cuda_without_a_gpu_is_a_load_error_that_says_so(saved):
+    from services.vlm_server.model import ModelLoadError
+    from services.vlm_server.service import load_policy
+
+    with pytest.raises(ModelLoadError, match="no CUDA GPU"):
+        load_policy(saved, device="cuda")
+    with pytest.raises(ModelLoadError, match="dtype must be one of"):
+        load_policy(saved, dtype="float8")
