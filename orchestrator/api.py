@@ -38,7 +38,7 @@ from pydantic import Field
 
 from services.common.http import ClientError, NotReady, create_app, get_request_id
 from services.common.schemas import RequestModel, ResponseModel, TaskSpec
-from services.common.settings import OrchestratorSettings, env_var, load_settings
+from services.common.settings import OrchestratorSettings, WorkerSettings, env_var, load_settings
 
 from .clients import HttpPolicyClient, HttpSimClient, PolicyClient, ServiceError, SimClient
 from .dagger import DaggerRunner, DaggerRunRequest  # the DAgger routes (end of create_orchestrator_app)
@@ -493,7 +493,12 @@ def create_orchestrator_app(
         """The evaluation's status and, when completed, its summary."""
         return JSONResponse(found(store.get_evaluation(evaluation_id), "evaluation", evaluation_id))
 
-    dagger_runs = DaggerRunner(settings.runs_path() / "dagger")
+    # a run's workers, reloads and evaluations call the services with this replica's token
+    # unless the worker settings name their own
+    worker_token = env_var(WorkerSettings, "service_auth_token")
+    dagger_env = ({worker_token: settings.service_auth_token.get_secret_value()}
+                  if settings.service_auth_token and not os.environ.get(worker_token) else {})
+    dagger_runs = DaggerRunner(settings.runs_path() / "dagger", extra_env=dagger_env)
 
     @app.post("/v1/dagger/runs", status_code=202, tags=["dagger"])
     def create_dagger_run(req: DaggerRunRequest) -> JSONResponse:

@@ -376,24 +376,35 @@ def merged_copy(adapter: Path, out: Path) -> Path:
 # ------------------------------------------------------------------ the VLM server
 
 
-def served_version(vlm_url: str, timeout: float = 10.0) -> str | None:
+def _bearer(token: str | None) -> dict[str, str]:
+    return {"Authorization": f"Bearer {token}"} if token else {}
+
+
+def served_version(vlm_url: str, timeout: float = 10.0, token: str | None = None) -> str | None:
     import httpx
 
-    resp = httpx.get(f"{vlm_url.rstrip('/')}/v1/models", timeout=timeout)
+    resp = httpx.get(f"{vlm_url.rstrip('/')}/v1/models", timeout=timeout, headers=_bearer(token))
     resp.raise_for_status()
     data = resp.json().get("data") or []
     return data[0]["id"] if data else None
 
 
 def reload_vlm(vlm_url: str, checkpoint: Path, expected_version: str | None = None, timeout: float = 600.0,
-               attempts: int = 5) -> dict:
-    """Make the VLM server at ``vlm_url`` serve ``checkpoint`` (``POST /admin/reload``),
-    unless it already does; returns ``{model_version, previous_version, reloaded}``."""
+               attempts: int = 5, token: str | None = None) -> dict:
+    """Make the VLM server at ``vlm_url`` serve ``checkpoint`` (``POST /admin/reload``,
+    with ``token`` as the bearer token when given), unless it already does; returns
+    ``{model_version, previous_version, reloaded}``."""
     import httpx
 
     url = vlm_url.rstrip("/")
     try:
-        current = served_version(url)
+        current = served_version(url, token=token)
+    except httpx.HTTPStatusError as exc:
+        if exc.response.status_code == 401:
+            raise DaggerError(f"the VLM server at {url} refused the bearer token (401): set "
+                              "REFLECTVLM_WORKER_SERVICE_AUTH_TOKEN to its REFLECTVLM_VLM_AUTH_TOKEN") from exc
+        raise DaggerError(f"the VLM server at {url} answered GET /v1/models with {exc.response.status_code}: "
+                          f"{exc.response.text[:300]}") from exc
     except httpx.HTTPError as exc:
         raise DaggerError(f"the VLM server at {url} does not answer GET /v1/models ({exc}); start it "
                           "(reflectvlm serve vlm-server) or drop --vlm-url") from exc
@@ -402,7 +413,8 @@ def reload_vlm(vlm_url: str, checkpoint: Path, expected_version: str | None = No
     last = ""
     for attempt in range(attempts):
         try:
-            resp = httpx.post(f"{url}/admin/reload", json={"checkpoint": str(checkpoint)}, timeout=timeout)
+            resp = httpx.post(f"{url}/admin/reload", json={"checkpoint": str(checkpoint)}, timeout=timeout,
+                              headers=_bearer(token))
         except httpx.HTTPError as exc:
             last = f"{type(exc).__name__}: {exc}"
         else:
@@ -511,7 +523,7 @@ class _Phases:
     def _serve(self, checkpoint: Path, version: str) -> dict | None:
         if not self.config.vlm_url:
             return None
-        answer = reload_vlm(self.config.vlm_url, checkpoint, version)
+        answer = reload_vlm(self.config.vlm_url, checkpoint, version, token=self.settings.service_token())
         if answer["reloaded"]:
             logger.info("the VLM server at %s now serves %s", self.config.vlm_url, answer["model_version"])
         return answer
@@ -710,7 +722,8 @@ class _Phases:
         if not self.config.vlm_url:
             return {"skipped": "no --vlm-url: nothing serves the checkpoint; evaluation loads it in process"}
         train_info = self.state.info(k, "train")
-        answer = reload_vlm(self.config.vlm_url, Path(train_info["checkpoint"]), train_info["model_version"])
+        answer = reload_vlm(self.config.vlm_url, Path(train_info["checkpoint"]), train_info["model_version"],
+                            token=self.settings.service_token())
         return {"vlm_url": self.config.vlm_url, **answer}
 
     # 6 ---------------------------------------------------------------------------
@@ -727,11 +740,12 @@ class _Phases:
         train_info = self.state.info(k, "train")
         checkpoint = Path(train_info["checkpoint"])
         closers: list[Callable[[], None]] = []
+        token = self.settings.service_token()
         try:
             if c.sim_urls:
                 from .clients import HttpSimClient
 
-                make_sim = lambda: HttpSimClient(list(c.sim_urls))  # noqa: E731
+                make_sim = lambda: HttpSimClient(list(c.sim_urls), token=token)  # noqa: E731
             else:
                 from services.sim_worker.simulator import Simulator
 
@@ -741,8 +755,8 @@ class _Phases:
             if c.vlm_url:
                 from .clients import HttpPolicyClient
 
-                reload_vlm(c.vlm_url, checkpoint, train_info["model_version"])
-                make_policy = lambda: HttpPolicyClient(c.vlm_url)  # noqa: E731
+                reload_vlm(c.vlm_url, checkpoint, train_info["model_version"], token=token)
+                make_policy = lambda: HttpPolicyClient(c.vlm_url, token=token)  # noqa: E731
             else:
                 import torch
 

@@ -423,6 +423,10 @@ class WorkerSettings(BaseSettings):
     )
     service_timeout_s: float = Field(60.0, gt=0, le=3600, description="timeout of one call to a service (seconds)")
     service_retries: int = Field(4, ge=0, le=20, description="retries of a service call on a connection error or 503")
+    service_auth_token: SecretStr | None = Field(
+        None, description="bearer token sent to the sim and VLM services (rollouts, reloads, evaluations), "
+        "when they require one"
+    )
     torch_threads: int = Field(1, ge=1, le=256, description="torch threads of the in-process VLM")
     sim_cache_size: int = Field(4, ge=1, description="compiled scenes the in-process simulator keeps")
     log_level: LogLevel = Field("info", description="critical, error, warning, info or debug")
@@ -445,10 +449,13 @@ class WorkerSettings(BaseSettings):
     def _check_sim_urls(cls, value: list[str]) -> list[str]:
         return [_http_url(v, "every sim URL") for v in value]
 
-    @field_validator("vlm_url", mode="before")
+    @field_validator("vlm_url", "service_auth_token", mode="before")
     @classmethod
     def _empty_is_none(cls, value: Any) -> Any:
         return None if isinstance(value, str) and not value.strip() else value
+
+    def service_token(self) -> str | None:
+        return self.service_auth_token.get_secret_value() if self.service_auth_token else None
 
     @field_validator("vlm_url")
     @classmethod
@@ -475,6 +482,8 @@ class WorkerSettings(BaseSettings):
                 env[env_var(type(self), name)] = ""
             elif isinstance(value, list):
                 env[env_var(type(self), name)] = json.dumps(value)
+            elif isinstance(value, SecretStr):
+                env[env_var(type(self), name)] = value.get_secret_value()
             else:
                 env[env_var(type(self), name)] = str(value)
         return env

@@ -199,6 +199,32 @@ def test_reload_vlm_serves_the_new_checkpoint_and_a_worker_refuses_another_versi
         reload_vlm(f"http://127.0.0.1:{free_port()}", newer)
 
 
+def test_reload_vlm_sends_the_workers_token_to_a_protected_vlm_server(tmp_path, checkpoint, monkeypatch):
+    import shutil
+
+    from orchestrator.dagger import reload_vlm, served_version
+    from services.common.settings import VLMServerSettings, WorkerSettings, load_settings
+    from services.vlm_server.app import create_vlm_app
+    from services.vlm_server.model import checkpoint_version
+    from tests.helpers import serve_app, wait_for_http
+
+    newer = tmp_path / "newer"
+    shutil.copytree(checkpoint, newer)
+    monkeypatch.setenv("REFLECTVLM_WORKER_SERVICE_AUTH_TOKEN", "s3cret")
+    worker = load_settings(WorkerSettings)
+    assert worker.service_token() == "s3cret"
+    assert worker.to_env()["REFLECTVLM_WORKER_SERVICE_AUTH_TOKEN"] == "s3cret"  # child workers get the value
+    settings = VLMServerSettings(port=0, checkpoint=str(checkpoint), auth_token="s3cret", torch_threads=1)
+    with serve_app(create_vlm_app(settings)) as url:
+        wait_for_http(f"{url}/healthz", timeout=60)
+        with pytest.raises(DaggerError, match="refused the bearer token.*REFLECTVLM_WORKER_SERVICE_AUTH_TOKEN"):
+            reload_vlm(url, newer)
+        with pytest.raises(DaggerError, match="401"):
+            reload_vlm(url, newer, token="wrong")
+        answer = reload_vlm(url, newer, checkpoint_version(newer), token=worker.service_token())
+        assert answer["reloaded"] and served_version(url, token="s3cret") == checkpoint_version(newer)
+
+
 @needs_redis
 def test_api_starts_a_dagger_run_as_a_process_and_reports_it(tmp_path, checkpoint, tok, monkeypatch, live_server):
     import httpx

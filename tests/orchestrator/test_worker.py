@@ -205,3 +205,25 @@ def test_a_worker_survives_redis_going_away_and_coming_back(tmp_path, checkpoint
     assert (job_path(one) / "llava.json").read_bytes() == before
     assert sorted(complete_jobs(rollouts)) == sorted(j.dir_name for j in (one, two, three))
     assert "answers again" in log and "Traceback" not in log, log
+
+
+def test_a_worker_sends_its_service_token_to_the_sim_workers(monkeypatch):
+    from orchestrator.clients import ServiceError
+    from orchestrator.worker import RolloutContext
+    from services.common.schemas import TaskSpec
+    from services.common.settings import SimWorkerSettings, WorkerSettings, load_settings
+    from services.sim_worker.app import create_sim_app
+    from tests.helpers import serve_app, wait_for_http
+
+    with serve_app(create_sim_app(SimWorkerSettings(port=0, auth_token="s3cret"))) as url:
+        wait_for_http(f"{url}/healthz", timeout=60)
+        monkeypatch.setenv("REFLECTVLM_WORKER_SIM_URLS", url)
+        monkeypatch.setenv("REFLECTVLM_WORKER_SERVICE_RETRIES", "0")
+        without = RolloutContext(load_settings(WorkerSettings))
+        with pytest.raises(ServiceError, match="401"):
+            without.sim().describe(TaskSpec(seed=3))
+        without.close()
+        monkeypatch.setenv("REFLECTVLM_WORKER_SERVICE_AUTH_TOKEN", "s3cret")
+        with_token = RolloutContext(load_settings(WorkerSettings))
+        assert with_token.sim().describe(TaskSpec(seed=3)).colors
+        with_token.close()
