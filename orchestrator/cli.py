@@ -42,7 +42,8 @@ def _up(args: argparse.Namespace) -> int:
     try:
         stack = Stack(sim_workers=args.sim_workers, host=args.host, port_base=args.port_base,
                       redis_url=args.redis_url, vlm=not args.no_vlm, dynamics=args.dynamics,
-                      orchestrator_workers=args.workers, vlm_checkpoint=args.checkpoint,
+                      orchestrator_workers=args.workers, dagger_workers=args.dagger_workers,
+                      vlm_checkpoint=args.checkpoint,
                       log_dir=Path(args.log_dir) if args.log_dir else DEFAULT_LOG_DIR, ready_timeout=args.timeout)
     except ValueError as exc:
         raise SystemExit(str(exc)) from exc
@@ -363,6 +364,8 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--checkpoint", help="VLM checkpoint directory (default: REFLECTVLM_VLM_CHECKPOINT)")
     up.add_argument("--no-vlm", action="store_true", help="no VLM server (expert and random modes only)")
     up.add_argument("--dynamics", action="store_true", help="also start the dynamics server (reflect-diffusion)")
+    up.add_argument("--dagger-workers", type=int, default=0,
+                    help="also start this many DAgger rollout workers (reflectvlm worker) on the stack's Redis")
     up.add_argument("--log-dir", help="where each child's log goes (default: runs/up/logs in the repository)")
     up.add_argument("--timeout", type=float, default=180.0, help="seconds to wait for every /readyz")
     up.set_defaults(func=_up)

@@ -1,23 +1,25 @@
 """``reflectvlm up``: the whole system as local processes (DESIGN.md 2, 9).
 
 Redis (started as a child only when none answers at the configured URL), ``N`` sim
-workers, the VLM server, the dynamics server when asked for (it is not part of this
-build yet: skipped with a note), and the orchestrator API, each as a
-``reflectvlm serve ...`` child on its port. Every ``/readyz`` is waited for; on
-Ctrl-C or SIGTERM, or when a child dies, everything stops, in reverse order.
+workers, the VLM server, the dynamics server when asked for, and the orchestrator
+API, each as a ``reflectvlm serve ...`` child on its port, plus ``M`` DAgger
+workers (``reflectvlm worker``, pulling rollout jobs from that Redis and stepping on
+those sim workers). Every ``/readyz`` is waited for; on Ctrl-C or SIGTERM, or when a
+child dies, everything stops, in reverse order.
 
     with Stack(sim_workers=2) as stack:
         httpx.post(f"{stack.urls['orchestrator']}/v1/episodes", json=...)
 
 Ports: ``port_base`` B gives the orchestrator B, the first sim worker B+1, the VLM
 server B+2, the dynamics server B+3 and further sim workers B+4, B+5 ...; without
-it they come from the settings (8000, 8001, 8002, 8003); ``port_base=0`` takes free
-ports (tests).
+it they come from the settings (``REFLECTVLM_ORCH_PORT``, ``_SIM_PORT``, ``_VLM_PORT``,
+``_DYN_PORT``: 8000, 8001, 8002, 8003); ``port_base=0`` takes free ports (tests).
 """
 
 from __future__ import annotations
 
 import ipaddress
+import os
 import shutil
 import signal
 import socket
@@ -34,9 +36,12 @@ import redis
 
 from services.common.settings import (
     REPO_ROOT,
+    DynamicsServerSettings,
     OrchestratorSettings,
     SimWorkerSettings,
     VLMServerSettings,
+    WorkerSettings,
+    env_var,
     load_settings,
 )
 
@@ -89,19 +94,14 @@ def redis_answers(url: str, timeout: float = 1.0) -> bool:
         client.close()
 
 
-def dynamics_available() -> bool:
-    """Whether this build has a dynamics server that ``reflectvlm serve`` can start."""
-    from .cli import SERVICES
-
-    return "dynamics-server" in SERVICES
-
-
 @dataclass
 class Stack:
     """Local processes of the whole system; a context manager (stops on exit).
 
     ``urls`` after start: ``orchestrator``, ``vlm_server``, ``dynamics_server``
     (``None`` unless running or configured), ``sim_workers`` (a list) and ``redis``.
+    ``dagger_workers``: ``reflectvlm worker`` processes on that Redis and those sim
+    workers (each job's checkpoint in process, unless ``REFLECTVLM_WORKER_VLM_URL``).
     """
 
     sim_workers: int = 1
@@ -112,6 +112,7 @@ class Stack:
     dynamics: bool = False
     orchestrator: bool = True
     orchestrator_workers: int = 1
+    dagger_workers: int = 0
     vlm_checkpoint: str | None = None
     log_dir: Path | None = DEFAULT_LOG_DIR
     env: dict[str, str] = field(default_factory=dict)  # extra environment for every child
@@ -123,6 +124,8 @@ class Stack:
     def __post_init__(self) -> None:
         if self.sim_workers < 1:
             raise ValueError(f"sim_workers must be at least 1, got {self.sim_workers}")
+        if self.dagger_workers < 0:
+            raise ValueError(f"dagger_workers must be 0 or more, got {self.dagger_workers}")
         if self.port_base is not None and not 0 <= self.port_base <= 65535 - 4 - self.sim_workers:
             raise ValueError(f"port_base must be 0 (free ports) or leave room for the stack's ports, "
                              f"got {self.port_base}")
@@ -151,7 +154,7 @@ class Stack:
             orch = load_settings(OrchestratorSettings).port
             sim0 = load_settings(SimWorkerSettings).port
             vlm = load_settings(VLMServerSettings).port
-            dyn = orch + DYNAMICS_PORT_OFFSET
+            dyn = load_settings(DynamicsServerSettings).port
         taken = {orch, sim0, vlm, dyn}
         sims, nxt = [sim0], max(taken) + 1
         while len(sims) < self.sim_workers:
@@ -236,22 +239,25 @@ class Stack:
             env = {"REFLECTVLM_VLM_CHECKPOINT": self.vlm_checkpoint} if self.vlm_checkpoint else {}
             vlm_url = self._spawn("vlm-server", ports["vlm_server"], env).url
         dynamics_url = orch_settings.dynamics_url
-        if self.dynamics and dynamics_available():
+        if self.dynamics:
             self._check_free("dynamics-server", ports["dynamics_server"])
             dynamics_url = self._spawn("dynamics-server", ports["dynamics_server"]).url
-        elif self.dynamics:
-            self.entries.append(StackEntry("dynamics-server", None, None,
-                                           "skipped: no dynamics server in this build yet (reflect-diffusion "
-                                           "is unavailable)"))
         elif dynamics_url:
             self.entries.append(StackEntry("dynamics-server", dynamics_url, None, "configured, not started here"))
         sim_urls = [p.url for p in sims]
+        # the DAgger queue: where the API's runs enqueue and the workers pull (one Redis), and
+        # the sim workers the rollouts step on
+        queue_env = {env_var(WorkerSettings, "redis_url"): redis_url,
+                     env_var(WorkerSettings, "sim_urls"): ",".join(sim_urls)}
+        for k in range(self.dagger_workers):
+            self._spawn_dagger_worker(k, queue_env)
         orch_url = None
         if self.orchestrator:
             env = {
                 "REFLECTVLM_ORCH_REDIS_URL": redis_url,
                 "REFLECTVLM_ORCH_SIM_URLS": ",".join(sim_urls),
                 "REFLECTVLM_ORCH_VLM_URL": vlm_url,
+                **queue_env,
             }
             if dynamics_url:
                 env["REFLECTVLM_ORCH_DYNAMICS_URL"] = dynamics_url
@@ -259,11 +265,22 @@ class Stack:
             orch_url = self._spawn("orchestrator", ports["orchestrator"], env, args).url
         self.urls = {"orchestrator": orch_url, "sim_workers": sim_urls, "vlm_server": vlm_url if self.vlm else None,
                      "dynamics_server": dynamics_url, "redis": redis_url}
-        services = [e.process for e in self.entries if e.process is not None and e.name != "redis"]
+        services = [e.process for e in self.entries if e.process is not None and e.url
+                    and e.name not in ("redis", "dagger-worker")]
         try:
             wait_ready(services, self.ready_timeout)
         except (RuntimeError, TimeoutError) as exc:
             raise StackError(str(exc)) from exc
+        self.check()  # a DAgger worker that died at start (it has no /readyz)
+
+    def _spawn_dagger_worker(self, k: int, env: dict[str, str]) -> ServiceProcess:
+        name = f"up-{k}"
+        cmd = [sys.executable, "-m", "orchestrator.cli", "worker", "--name", name]
+        log = self.log_dir / f"dagger-worker-{k}.log" if self.log_dir is not None else None
+        proc = spawn_process("dagger-worker", cmd, "", log, {**os.environ, **self.env, **env}, new_session=True,
+                             die_with_parent=threading.current_thread() is threading.main_thread())
+        self.entries.append(StackEntry("dagger-worker", None, proc, f"queue {load_settings(WorkerSettings).queue}"))
+        return proc
 
     @property
     def processes(self) -> list[ServiceProcess]:
@@ -325,6 +342,8 @@ def run_up(stack: Stack, out=sys.stdout) -> int:
     code = 0
     try:
         print(f"starting {stack.sim_workers} sim worker(s)" + (", the VLM server" if stack.vlm else "")
+              + (", the dynamics server" if stack.dynamics else "")
+              + (f", {stack.dagger_workers} DAgger worker(s)" if stack.dagger_workers else "")
               + (", the orchestrator" if stack.orchestrator else "") + " ...", file=out, flush=True)
         started = time.monotonic()
         stack.start()

@@ -67,11 +67,12 @@ def test_stack_children_get_the_compose_settings(clean_env, tmp_path) -> None:
     prefix = f"reflectvlm-test-{uuid.uuid4().hex[:8]}"
     isolation = {"REFLECTVLM_ORCH_REDIS_PREFIX": prefix, "REFLECTVLM_ORCH_RUNS_DIR": str(tmp_path / "runs")}
     stack = Stack(sim_workers=1, port_base=0, redis_url=REDIS_URL, vlm=False, log_dir=tmp_path / "logs",
-                  env=isolation, ready_timeout=60)
+                  env=isolation, ready_timeout=60, dagger_workers=1)
     try:
         with stack:
-            children = {p.name: p for p in stack.processes if p.name != "redis"}
+            children = {p.name: p for p in stack.processes if p.name not in ("redis", "dagger-worker")}
             assert set(children) == {"sim-worker", "orchestrator"}
+            dagger_worker = next(p for p in stack.processes if p.name == "dagger-worker")
             started = {}
             for name, proc in children.items():
                 # every child answers its readiness probe, as compose's health checks ask
@@ -109,5 +110,20 @@ def test_stack_children_get_the_compose_settings(clean_env, tmp_path) -> None:
             compose_orch = settings_from_env(settings_module.OrchestratorSettings, orch_compose)
             assert [url_target(u) for u in compose_orch.sim_urls] == [("sim_worker", 8001)]
             assert url_target(compose_orch.redis_url) == ("redis", 6379)
+
+            # the DAgger worker: compose's dagger_worker command and settings; it pulls from the
+            # Redis the orchestrator enqueues on and steps on this stack's sim workers
+            cmdline = _proc(dagger_worker.process.pid, "cmdline")
+            environ = dict(item.split("=", 1) for item in _proc(dagger_worker.process.pid, "environ") if "=" in item)
+            assert build_parser().parse_args(cmdline[3:]).command == COMPOSE["dagger_worker"].command[1] == "worker"
+            compose_worker_env = COMPOSE["dagger_worker"].environment
+            assert not _diff(WorkerSettings, compose_worker_env, environ, ADDRESS_FIELDS), \
+                _diff(WorkerSettings, compose_worker_env, environ, ADDRESS_FIELDS)
+            worker = settings_from_env(WorkerSettings, environ)
+            assert worker.redis_url == settings_from_env(WorkerSettings, orch_env).redis_url == REDIS_URL
+            assert worker.sim_urls == stack.urls["sim_workers"]
+            compose_worker = settings_from_env(WorkerSettings, compose_worker_env)
+            assert url_target(compose_worker.redis_url) == ("redis", 6379)
+            assert [url_target(u) for u in compose_worker.sim_urls] == [("sim_worker", 8001)]
     finally:
         EpisodeStore(REDIS_URL, prefix=prefix).clear()

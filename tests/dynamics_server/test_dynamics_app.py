@@ -316,8 +316,7 @@ def test_settings_defaults_env_and_readme(monkeypatch) -> None:
 
 def test_cli_knows_the_service() -> None:
     from orchestrator.cli import SERVICE_APPS, build_parser
-    from orchestrator.up import dynamics_available
 
     args = build_parser().parse_args(["serve", "dynamics-server", "--port", "9003"])
     assert (args.service, args.port) == ("dynamics-server", 9003)
-    assert SERVICE_APPS["dynamics-server"][0] == "DynamicsServerSettings" and dynamics_available()
+    assert SERVICE_APPS["dynamics-server"][0] == "DynamicsServerSettings"

@@ -152,3 +152,36 @@ def test_cli_up_prints_the_table_and_stops_all_on_sigterm(tmp_path) -> None:
         while not gone(pid) and time.monotonic() < deadline:
             time.sleep(0.05)
         assert gone(pid), f"child {pid} still runs"
+
+
+@pytest.mark.skipif(not redis_answers(REDIS_URL), reason=f"no Redis answers at {REDIS_URL}")
+def test_stack_dagger_workers_pull_jobs_from_its_redis_and_step_on_its_sim_workers(tmp_path) -> None:
+    from orchestrator.jobs import JobQueue, RolloutJob
+    from orchestrator.rollouts import is_complete, job_path
+    from services.common.settings import WorkerSettings
+    from tests.orchestrator.dagger_helpers import REDIS_DB_URL, cleanup_redis, tiny_checkpoint
+
+    tok = f"t{uuid.uuid4().hex[:8]}"
+    queue_env = {"REFLECTVLM_WORKER_QUEUE": f"dagger-{tok}", "REFLECTVLM_WORKER_TORCH_THREADS": "1"}
+    job = RolloutJob(run=f"run-{tok}", iteration=1, task_seed=3, init_seed=0,
+                     checkpoint=str(tiny_checkpoint(tmp_path / "ckpt")), out_dir=str(tmp_path / "rollouts"), p=0.0,
+                     horizon=2, max_steps=3, image_size=64)
+    try:
+        with Stack(sim_workers=1, port_base=0, redis_url=REDIS_DB_URL, vlm=False, orchestrator=False,
+                   dagger_workers=1, log_dir=tmp_path / "logs", env=queue_env) as stack:
+            assert [e.name for e in stack.entries] == ["redis", "sim-worker", "dagger-worker"]
+            queue = JobQueue(WorkerSettings(redis_url=REDIS_DB_URL, queue=f"dagger-{tok}"))
+            queue.enqueue([job])
+            deadline = time.monotonic() + 90
+            while queue.status(job.job_id).status != "finished":
+                assert time.monotonic() < deadline, (tmp_path / "logs" / "dagger-worker-0.log").read_text()[-2000:]
+                stack.check()
+                time.sleep(0.2)
+            assert is_complete(job_path(job))
+            log = (tmp_path / "logs" / "dagger-worker-0.log").read_text()
+            assert f"queue dagger-{tok}" in log and f"sim {stack.urls['sim_workers'][0]}" in log, log[-2000:]
+            assert "dagger-worker" in stack.table()
+            worker = stack.processes[-1]
+        assert worker.process.poll() is not None
+    finally:
+        cleanup_redis(tok)
