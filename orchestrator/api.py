@@ -40,7 +40,7 @@ from services.common.http import ClientError, NotReady, create_app, get_request_
 from services.common.schemas import RequestModel, ResponseModel, TaskSpec
 from services.common.settings import OrchestratorSettings, WorkerSettings, env_var, load_settings
 
-from .clients import HttpPolicyClient, HttpSimClient, PolicyClient, ServiceError, SimClient
+from .clients import CallMetrics, HttpPolicyClient, HttpSimClient, PolicyClient, ServiceError, SimClient
 from .dagger import DaggerRunner, DaggerRunRequest  # the DAgger routes (end of create_orchestrator_app)
 from .episode import MAX_STEPS, run_episode
 from .planners import PLANNERS, Planner, create_planner
@@ -124,11 +124,12 @@ class Services:
     built from them."""
 
     def __init__(self, settings: OrchestratorSettings, sim: SimClient | None = None,
-                 policy: PolicyClient | None = None, dynamics: Any | None = None) -> None:
+                 policy: PolicyClient | None = None, dynamics: Any | None = None,
+                 metrics: CallMetrics | None = None) -> None:
         self.settings = settings
         token = settings.service_auth_token.get_secret_value() if settings.service_auth_token else None
         self._client_options = {"timeout": settings.service_timeout_s, "retries": settings.service_retries,
-                                "token": token}
+                                "token": token, "metrics": metrics}
         self._owned: list[Any] = []
         self.sim = sim if sim is not None else self._own(HttpSimClient(settings.sim_urls, **self._client_options))
         self.policy = policy if policy is not None else self._own(
@@ -416,7 +417,6 @@ def create_orchestrator_app(
     from ``settings`` (e.g. an in-process ``Simulator`` in tests)."""
     settings = settings or load_settings(OrchestratorSettings)
     store = store or EpisodeStore.from_settings(settings)
-    services = Services(settings, sim=sim, policy=policy)
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI):
@@ -435,6 +435,10 @@ def create_orchestrator_app(
 
     app = create_app("ReflectVLM orchestrator", VERSION, settings=settings, ready_check=ready, lifespan=lifespan)
     registry = app.state.registry
+    services = Services(settings, sim=sim, policy=policy, metrics=CallMetrics(registry))
+    from .jobs import QueueCollector
+
+    registry.register(QueueCollector(load_settings(WorkerSettings)))  # the queue POST /v1/dagger/runs fills
     finished = Counter("reflectvlm_orch_episodes_total", "episodes finished, by mode and status",
                        ["mode", "status"], registry=registry)
     Gauge("reflectvlm_orch_episodes_running", "episodes running on this replica",

@@ -10,6 +10,7 @@ from collections.abc import Sequence
 from typing import Protocol, TypeVar
 
 import httpx
+from prometheus_client import CollectorRegistry, Counter, Histogram
 from pydantic import BaseModel
 
 from services.common.http import REQUEST_ID_HEADER, get_request_id
@@ -61,14 +62,33 @@ class PolicyClient(Protocol):
 class ServiceError(RuntimeError):
     """A service answered with an error, or could not be reached after retries."""
 
-    def __init__(self, message: str, status: int | None = None):
+    def __init__(self, message: str, status: int | None = None, outcome: str = "refused"):
         super().__init__(message)
         self.status = status
+        self.outcome = outcome  # the CallMetrics label
+
+
+class CallMetrics:
+    """What a process's calls to the services cost, on its ``/metrics``: seconds per
+    call (retries and backoff included) by service, path and outcome (``ok``,
+    ``refused``: a 4xx/5xx answer, ``timeout``, ``unavailable``: gave up after retries),
+    and the retries themselves."""
+
+    BUCKETS = (0.002, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0)
+
+    def __init__(self, registry: CollectorRegistry) -> None:
+        self.seconds = Histogram("reflectvlm_orch_service_call_seconds",
+                                 "seconds per call to a service, retries included, by service, path and outcome",
+                                 ["service", "path", "outcome"], buckets=self.BUCKETS, registry=registry)
+        self.retries = Counter("reflectvlm_orch_service_call_retries",
+                               "calls to a service sent again after a connection error or a 503",
+                               ["service", "path"], registry=registry)
 
 
 class HttpJsonClient:
     """POSTs JSON to one of several replicas (round robin), retrying connection
-    errors and 503s with exponential backoff on the next replica."""
+    errors and 503s with exponential backoff on the next replica. ``service`` names
+    the role in ``metrics`` (a :class:`CallMetrics`, optional)."""
 
     def __init__(
         self,
@@ -77,6 +97,8 @@ class HttpJsonClient:
         retries: int = 4,
         backoff: float = 0.2,
         token: str | None = None,
+        service: str = "service",
+        metrics: CallMetrics | None = None,
     ):
         urls = [base_urls] if isinstance(base_urls, str) else list(base_urls)
         if not urls:
@@ -88,12 +110,27 @@ class HttpJsonClient:
         self._http = httpx.Client(timeout=timeout, headers=headers)
         self._next = itertools.cycle(range(len(self.base_urls)))
         self._lock = threading.Lock()
+        self.service = service
+        self.metrics = metrics
 
     def _pick(self) -> str:
         with self._lock:
             return self.base_urls[next(self._next)]
 
     def post(self, path: str, body: dict, response_model: type[R]) -> R:
+        if self.metrics is None:
+            return self._post(path, body, response_model)
+        started = time.perf_counter()
+        outcome = "ok"
+        try:
+            return self._post(path, body, response_model)
+        except ServiceError as exc:
+            outcome = exc.outcome
+            raise
+        finally:
+            self.metrics.seconds.labels(self.service, path, outcome).observe(time.perf_counter() - started)
+
+    def _post(self, path: str, body: dict, response_model: type[R]) -> R:
         last_error = "no attempt"
         headers = {}
         request_id = get_request_id()
@@ -106,7 +143,7 @@ class HttpJsonClient:
             except (httpx.ConnectError, httpx.RemoteProtocolError, httpx.ReadError, httpx.WriteError) as exc:
                 last_error = f"{url}: {type(exc).__name__}: {exc}"
             except httpx.TimeoutException as exc:
-                raise ServiceError(f"{url} timed out: {exc}") from exc
+                raise ServiceError(f"{url} timed out: {exc}", outcome="timeout") from exc
             else:
                 if resp.status_code == 503:
                     last_error = f"{url}: 503 {resp.text[:200]}"
@@ -115,8 +152,10 @@ class HttpJsonClient:
                 else:
                     return response_model.model_validate_json(resp.content)
             if attempt < self.retries:
+                if self.metrics is not None:
+                    self.metrics.retries.labels(self.service, path).inc()
                 time.sleep(self.backoff * 2**attempt)
-        raise ServiceError(f"gave up after {self.retries + 1} attempts: {last_error}")
+        raise ServiceError(f"gave up after {self.retries + 1} attempts: {last_error}", outcome="unavailable")
 
     def close(self) -> None:
         self._http.close()
@@ -126,7 +165,7 @@ class HttpSimClient:
     """The simulator role over HTTP (sim_worker, DESIGN.md 3.1)."""
 
     def __init__(self, base_urls: str | Sequence[str], **kwargs):
-        self._client = HttpJsonClient(base_urls, **kwargs)
+        self._client = HttpJsonClient(base_urls, **{"service": "sim", **kwargs})
 
     @staticmethod
     def _size(image_size):
@@ -164,7 +203,7 @@ class HttpPolicyClient:
     """The VLM role over HTTP."""
 
     def __init__(self, base_urls: str | Sequence[str], **kwargs):
-        self._client = HttpJsonClient(base_urls, **kwargs)
+        self._client = HttpJsonClient(base_urls, **{"service": "vlm", **kwargs})
 
     def propose(self, request: ProposeRequest) -> PolicyResponse:
         return self._client.post("/v1/propose", request.model_dump(exclude_none=True), PolicyResponse)
@@ -192,7 +231,7 @@ class HttpDynamicsClient:
     """The dynamics role over HTTP."""
 
     def __init__(self, base_urls: str | Sequence[str], **kwargs):
-        self._client = HttpJsonClient(base_urls, **kwargs)
+        self._client = HttpJsonClient(base_urls, **{"service": "dynamics", **kwargs})
 
     def imagine(self, request: ImagineRequest) -> ImagineResponse:
         return self._client.post("/v1/imagine", request.model_dump(exclude_none=True), ImagineResponse)

@@ -354,12 +354,48 @@ class JobQueue:
         self.connection.close()
 
 
+class QueueCollector:
+    """The DAgger queue on a ``/metrics`` page, read from Redis at each scrape:
+    ``reflectvlm_dagger_jobs{state}`` (queued, started, scheduled, failed, finished)
+    and ``reflectvlm_dagger_queue_up`` (0 while Redis cannot be reached)."""
+
+    def __init__(self, settings: WorkerSettings) -> None:
+        self.settings = settings
+        self._queue: JobQueue | None = None
+
+    def _families(self) -> tuple[Any, Any]:
+        from prometheus_client.core import GaugeMetricFamily
+
+        jobs = GaugeMetricFamily("reflectvlm_dagger_jobs", f"DAgger rollout jobs in queue {self.settings.queue!r}, "
+                                 "by state", labels=["state"])
+        up = GaugeMetricFamily("reflectvlm_dagger_queue_up", "1 when the DAgger queue's Redis answered this scrape")
+        return jobs, up
+
+    def describe(self) -> Iterable[Any]:  # registration must not call Redis
+        return self._families()
+
+    def collect(self) -> Iterable[Any]:
+        jobs, up = self._families()
+        try:
+            if self._queue is None:
+                self._queue = JobQueue(self.settings)
+            counts = self._queue.counts()
+        except (QueueUnavailable, RedisError):
+            up.add_metric([], 0)
+        else:
+            up.add_metric([], 1)
+            for state, count in counts.items():
+                jobs.add_metric([state], count)
+        return [jobs, up]
+
+
 __all__ = [
     "EnqueueReport",
     "JOB_FUNCTION",
     "JobQueue",
     "JobState",
     "MISSING",
+    "QueueCollector",
     "QueueUnavailable",
     "RolloutJob",
     "TERMINAL_FAILURES",

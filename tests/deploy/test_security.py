@@ -256,7 +256,9 @@ REQUIRED_METRICS = {
     "dynamics_server": {"reflectvlm_dyn_batch_size": "histogram", "reflectvlm_dyn_queue_depth": "gauge",
                         "reflectvlm_dyn_model_info": "gauge"},
     "orchestrator": {"reflectvlm_orch_episodes_queued": "gauge", "reflectvlm_orch_episodes_running": "gauge",
-                     "reflectvlm_orch_episodes": "counter"},
+                     "reflectvlm_orch_episodes": "counter", "reflectvlm_orch_service_call_seconds": "histogram",
+                     "reflectvlm_orch_service_call_retries": "counter", "reflectvlm_dagger_jobs": "gauge",
+                     "reflectvlm_dagger_queue_up": "gauge"},
 }
 
 
@@ -314,6 +316,15 @@ def test_request_id_reaches_every_service_an_episode_calls(deployment, request_l
     assert expected <= seen, f"request id {rid} did not reach {sorted(expected - seen)}; saw {request_log.entries}"
     strays = [e for e in request_log.entries if e[0] in expected - {"/v1/episodes"} and e[2] != rid]
     assert not strays, f"service calls of the episode under another request id: {strays}"
+
+    # the orchestrator's own view of those calls: one latency histogram per service and path
+    text = httpx.get(f"{base}/metrics").text
+    calls = {(s.labels["service"], s.labels["path"]): s.value for f in text_string_to_metric_families(text)
+             if f.name == "reflectvlm_orch_service_call_seconds" for s in f.samples
+             if s.name.endswith("_count") and s.labels["outcome"] == "ok"}
+    for key in [("sim", "/v1/reset"), ("sim", "/v1/step"), ("vlm", "/v1/propose"), ("vlm", "/v1/reflect"),
+                ("dynamics", "/v1/imagine")]:
+        assert calls.get(key, 0) >= 1, f"no ok call {key} in the orchestrator's /metrics: {calls}"
 
 
 @pytest.mark.parametrize("name", SERVICES)

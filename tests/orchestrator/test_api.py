@@ -243,3 +243,20 @@ def test_orchestrator_settings_from_the_environment(monkeypatch) -> None:
     monkeypatch.setenv("REFLECTVLM_ORCH_REDIS_URL", "localhost:6379")
     with pytest.raises(SettingsError, match="REFLECTVLM_ORCH_REDIS_URL: got 'localhost:6379'"):
         load_settings(OrchestratorSettings)
+
+
+def test_service_call_metrics_count_outcomes_and_retries() -> None:
+    from prometheus_client import CollectorRegistry
+
+    from orchestrator.clients import CallMetrics, HttpSimClient, ServiceError
+    from services.common.schemas import TaskSpec
+
+    registry = CollectorRegistry()
+    dead = HttpSimClient([f"http://127.0.0.1:{free_port()}"], retries=2, backoff=0.0, metrics=CallMetrics(registry))
+    with pytest.raises(ServiceError, match="gave up after 3 attempts"):
+        dead.describe(TaskSpec(seed=3))
+    dead.close()
+    assert registry.get_sample_value("reflectvlm_orch_service_call_retries_total",
+                                     {"service": "sim", "path": "/v1/describe"}) == 2
+    assert registry.get_sample_value("reflectvlm_orch_service_call_seconds_count",
+                                     {"service": "sim", "path": "/v1/describe", "outcome": "unavailable"}) == 1

@@ -28,27 +28,9 @@ from tests.helpers import free_port
 from tests.orchestrator.dagger_helpers import (
     REDIS_DB_URL,
     REPO,
-    cleanup_redis,
     needs_redis,
     settings_for,
-    tiny_checkpoint,
-    token,
 )
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    import torch
-
-    torch.set_num_threads(1)
-    return tiny_checkpoint(tmp_path_factory.mktemp("vlm") / "tiny")
-
-
-@pytest.fixture
-def tok():
-    value = token()
-    yield value
-    cleanup_redis(value)
 
 
 def small_config(out_dir, checkpoint, **overrides) -> DaggerConfig:

@@ -19,28 +19,10 @@ from tests.orchestrator.dagger_helpers import (
     REDIS_DB_URL,
     RedisServer,
     WorkerProcess,
-    cleanup_redis,
     needs_redis,
     settings_for,
-    tiny_checkpoint,
-    token,
     wait_until,
 )
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    import torch
-
-    torch.set_num_threads(1)
-    return tiny_checkpoint(tmp_path_factory.mktemp("vlm") / "tiny")
-
-
-@pytest.fixture
-def tok():
-    value = token()
-    yield value
-    cleanup_redis(value)
 
 
 def make_job(tok, out_dir, checkpoint, task=3, init=0, p=0.0, max_steps=4, iteration=1) -> RolloutJob:
@@ -227,3 +209,21 @@ def test_a_worker_sends_its_service_token_to_the_sim_workers(monkeypatch):
         with_token = RolloutContext(load_settings(WorkerSettings))
         assert with_token.sim().describe(TaskSpec(seed=3)).colors
         with_token.close()
+
+
+@needs_redis
+def test_queue_collector_reports_jobs_by_state_and_whether_redis_answers(tmp_path, checkpoint, tok):
+    from prometheus_client import CollectorRegistry
+
+    from orchestrator.jobs import QueueCollector
+
+    registry = CollectorRegistry()
+    registry.register(QueueCollector(settings_for(tok)))
+    JobQueue(settings_for(tok)).enqueue([make_job(tok, tmp_path, checkpoint, task=t) for t in (3, 5)])
+    assert registry.get_sample_value("reflectvlm_dagger_queue_up") == 1
+    assert registry.get_sample_value("reflectvlm_dagger_jobs", {"state": "queued"}) == 2
+    assert registry.get_sample_value("reflectvlm_dagger_jobs", {"state": "failed"}) == 0
+    down = CollectorRegistry()
+    down.register(QueueCollector(settings_for(tok, redis_url=f"redis://127.0.0.1:{free_port()}/0")))
+    assert down.get_sample_value("reflectvlm_dagger_queue_up") == 0
+    assert down.get_sample_value("reflectvlm_dagger_jobs", {"state": "queued"}) is None
