@@ -38,6 +38,17 @@ def wait_for_http(url: str, timeout: float = 30.0, expect_status: int | None = 2
     raise TimeoutError(f"{url} did not answer within {timeout}s (last: {last})")
 
 
+def wait_not_ready(base_url: str, reason: str, timeout: float = 30.0) -> httpx.Response:
+    """Poll ``/readyz`` until its 503 gives a reason containing ``reason`` (a model that
+    failed to load); returns that answer, or the last one when the time ran out."""
+    resp = wait_for_http(f"{base_url}/readyz", expect_status=None)
+    deadline = time.monotonic() + timeout
+    while reason not in resp.text and time.monotonic() < deadline:
+        time.sleep(0.05)
+        resp = httpx.get(f"{base_url}/readyz")
+    return resp
+
+
 @contextlib.contextmanager
 def serve_app(app: Any, *, host: str = LOOPBACK, timeout: float = 30.0, **config: Any) -> Iterator[str]:
     """Run an ASGI app under real uvicorn on a free loopback port, in a thread.

@@ -24,7 +24,7 @@ from services.common.settings import DynamicsServerSettings, env_vars, load_sett
 from services.dynamics_server.app import create_dynamics_app
 from services.dynamics_server.model import DynamicsModel
 from services.dynamics_server.service import ImagineInputError, ImagineLimits, LocalDynamics
-from tests.helpers import serve_app, wait_for_http
+from tests.helpers import serve_app, wait_for_http, wait_not_ready
 
 from .conftest import scene
 
@@ -278,11 +278,7 @@ def post_ok_reload(http: httpx.Client, checkpoint: Path) -> dict:
 
 def test_missing_checkpoint_is_not_ready_then_reload_fixes_it(tmp_path, tiny_checkpoint) -> None:
     with serve_app(create_dynamics_app(settings_for(tmp_path / "no-such-model"))) as url:
-        resp = wait_for_http(f"{url}/readyz", expect_status=None)
-        deadline = time.monotonic() + 30
-        while "does not exist" not in resp.text and time.monotonic() < deadline:
-            time.sleep(0.05)
-            resp = httpx.get(f"{url}/readyz")
+        resp = wait_not_ready(url, "does not exist")
         assert resp.status_code == 503 and "does not exist" in resp.json()["reason"], resp.text
         assert httpx.get(f"{url}/healthz").status_code == 200
         refused = httpx.post(f"{url}/v1/imagine", json=body(), timeout=30)

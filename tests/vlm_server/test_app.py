@@ -36,7 +36,7 @@ from services.vlm_server.model import (
     build_tokenizer,
     candidates_for,
 )
-from tests.helpers import serve_app, wait_for_http
+from tests.helpers import serve_app, wait_for_http, wait_not_ready
 
 torch.set_num_threads(1)
 
@@ -440,11 +440,7 @@ def test_full_queue_is_a_503_with_retry_after(checkpoints, policy) -> None:
 
 def test_missing_checkpoint_is_not_ready_then_reload_fixes_it(tmp_path, checkpoints) -> None:
     with serve_app(create_vlm_app(settings_for(tmp_path / "no-such-model"))) as url:
-        resp = wait_for_http(f"{url}/readyz", expect_status=None)
-        deadline = time.monotonic() + 30
-        while "does not exist" not in resp.text and time.monotonic() < deadline:
-            time.sleep(0.05)
-            resp = httpx.get(f"{url}/readyz")
+        resp = wait_not_ready(url, "does not exist")
         assert resp.status_code == 503 and "does not exist" in resp.json()["reason"], resp.text
         assert httpx.get(f"{url}/healthz").status_code == 200
         refused = httpx.post(f"{url}/v1/propose", json=propose_body(0), timeout=30)
@@ -459,11 +455,7 @@ def test_missing_checkpoint_is_not_ready_then_reload_fixes_it(tmp_path, checkpoi
 def test_cuda_on_a_machine_without_one_is_not_ready_with_the_reason(checkpoints) -> None:
     settings = settings_for(checkpoints[0]).model_copy(update={"device": "cuda"})
     with serve_app(create_vlm_app(settings)) as url:
-        resp = wait_for_http(f"{url}/readyz", expect_status=None)
-        deadline = time.monotonic() + 30
-        while "CUDA" not in resp.text and time.monotonic() < deadline:
-            time.sleep(0.05)
-            resp = httpx.get(f"{url}/readyz")
+        resp = wait_not_ready(url, "no CUDA GPU")
         assert resp.status_code == 503 and "no CUDA GPU" in resp.json()["reason"], resp.text
 
 
