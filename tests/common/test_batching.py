@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import pytest
 from prometheus_client import CollectorRegistry
 
-from services.vlm_server.batching import Batcher, BatcherStopped, NoPolicy, QueueFull
+from services.common.batching import Batcher, BatcherStopped, NoPolicy, QueueFull
 
 
 @dataclass

@@ -34,9 +34,9 @@ from typing import TYPE_CHECKING, Any, Protocol
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 if TYPE_CHECKING:  # the batcher itself never touches torch
-    from .model import ScoreRequest
+    from services.vlm_server.model import ScoreRequest
 
-logger = logging.getLogger("reflectvlm.vlm.batching")
+logger = logging.getLogger("reflectvlm.batching")
 
 Ranked = list[tuple[str, float]]
 BATCH_SIZE_BUCKETS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 128, 256)
