@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import statistics
 import sys
 import tempfile
@@ -34,25 +33,10 @@ import numpy as np  # noqa: E402
 
 from services.common.images import encode_image  # noqa: E402
 
+from _common import scene, serve_locally, stats_ms  # noqa: E402  (bench/ is this script's folder)
+
 CONCURRENCY = (1, 4, 16)
 ACTIONS = ["pick up red", "insert blue", "put down green", "reorient orange"]
-
-
-def stats_ms(values: list[float]) -> dict:
-    ms = np.array(values) * 1000
-    return {"n": len(values), "median_ms": round(float(np.median(ms)), 2),
-            "p95_ms": round(float(np.percentile(ms, 95)), 2), "mean_ms": round(float(ms.mean()), 2)}
-
-
-def scene(rng: np.random.Generator, side: int) -> np.ndarray:
-    """A frame like the simulator's: a shaded table and a few coloured blocks."""
-    shade = np.linspace(150, 200, side, dtype=np.float32)[:, None, None]
-    img = np.broadcast_to(shade * np.array([1.0, 0.95, 0.85], dtype=np.float32), (side, side, 3)).copy()
-    for _ in range(5):
-        x, y = rng.integers(0, side - side // 6, 2)
-        w, h = rng.integers(side // 12, side // 5, 2)
-        img[y: y + h, x: x + w] = rng.integers(0, 256, 3)
-    return np.clip(img + rng.normal(0, 2, img.shape), 0, 255).astype(np.uint8)
 
 
 def make_bodies(n: int, side: int, steps: int) -> list[bytes]:
@@ -136,40 +120,12 @@ def throughput(url: str, bodies: list[bytes], clients: int, duration: float) -> 
 
 @contextmanager
 def local_server(checkpoint: Path, overrides: dict):
-    import uvicorn
-
     from services.common.settings import DynamicsServerSettings, load_settings
     from services.dynamics_server.app import create_dynamics_app
 
     settings = load_settings(DynamicsServerSettings, checkpoint=str(checkpoint), **overrides)
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM, socket.IPPROTO_TCP)  # TCP_NODELAY, see bench/vlm.py
-    sock.bind(("127.0.0.1", 0))
-    port = sock.getsockname()[1]
-    server = uvicorn.Server(uvicorn.Config(create_dynamics_app(settings), host="127.0.0.1", port=port,
-                                           log_level="warning", access_log=False))
-    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
-    thread.start()
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 300
-        while True:
-            try:
-                resp = httpx.get(f"{url}/readyz", timeout=5)
-                if resp.status_code == 200:
-                    break
-                reason = resp.json().get("reason", "")
-                if "does not exist" in reason or "cannot load" in reason or "failed" in reason:
-                    raise SystemExit(f"the server cannot serve {checkpoint}: {reason}")
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                raise SystemExit("the server did not become ready within 300 s")
-            time.sleep(0.1)
+    with serve_locally(create_dynamics_app(settings), checkpoint) as url:
         yield url, settings
-    finally:
-        server.should_exit = True
-        thread.join(30)
-        sock.close()
 
 
 def untrained_checkpoint(directory: Path) -> Path:

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import statistics
 import sys
 import tempfile
@@ -31,30 +30,10 @@ import numpy as np  # noqa: E402
 
 from services.common.images import encode_image  # noqa: E402
 
+from _common import scene, serve_locally, stats_ms  # noqa: E402  (bench/ is this script's folder)
+
 COLORS = ["blue", "orange", "green", "red"]
 CONCURRENCY = (1, 4, 16)
-
-
-def stats_ms(values: list[float]) -> dict:
-    ms = np.array(values) * 1000
-    return {
-        "n": len(values),
-        "median_ms": round(float(np.median(ms)), 2),
-        "p95_ms": round(float(np.percentile(ms, 95)), 2),
-        "mean_ms": round(float(ms.mean()), 2),
-    }
-
-
-def scene(rng: np.random.Generator, side: int) -> np.ndarray:
-    """A frame like the simulator's: a shaded table and a few coloured blocks."""
-    shade = np.linspace(150, 200, side, dtype=np.float32)[:, None, None]
-    img = np.broadcast_to(shade * np.array([1.0, 0.95, 0.85], dtype=np.float32), (side, side, 3)).copy()
-    for _ in range(5):
-        x, y = rng.integers(0, side - side // 6, 2)
-        w, h = rng.integers(side // 12, side // 5, 2)
-        img[y : y + h, x : x + w] = rng.integers(0, 256, 3)
-    img += rng.normal(0, 2, img.shape)  # a little sensor-like noise
-    return np.clip(img, 0, 255).astype(np.uint8)
 
 
 def make_bodies(n: int, side: int) -> list[bytes]:
@@ -151,42 +130,12 @@ def throughput(url: str, bodies: list[bytes], clients: int, duration: float, max
 
 @contextmanager
 def local_server(checkpoint: Path, settings_overrides: dict):
-    import uvicorn
-
     from services.common.settings import VLMServerSettings, load_settings
     from services.vlm_server.app import create_vlm_app
 
     settings = load_settings(VLMServerSettings, checkpoint=str(checkpoint), **settings_overrides)
-    # proto=IPPROTO_TCP matters: asyncio sets TCP_NODELAY only on sockets whose proto
-    # says TCP, and without it every response waits ~40 ms for a delayed ACK.
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM, socket.IPPROTO_TCP)
-    sock.bind(("127.0.0.1", 0))
-    port = sock.getsockname()[1]
-    server = uvicorn.Server(uvicorn.Config(create_vlm_app(settings), host="127.0.0.1", port=port,
-                                           log_level="warning", access_log=False))
-    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
-    thread.start()
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 300
-        while True:
-            try:
-                resp = httpx.get(f"{url}/readyz", timeout=5)
-                if resp.status_code == 200:
-                    break
-                reason = resp.json().get("reason", "")
-                if "does not exist" in reason or "cannot load" in reason or "failed" in reason:
-                    raise SystemExit(f"the server cannot serve {checkpoint}: {reason}")
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                raise SystemExit("the server did not become ready within 300 s")
-            time.sleep(0.1)
+    with serve_locally(create_vlm_app(settings), checkpoint) as url:
         yield url, settings
-    finally:
-        server.should_exit = True
-        thread.join(30)
-        sock.close()
 
 
 def tiny_checkpoint(directory: Path) -> Path:
