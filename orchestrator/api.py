@@ -127,9 +127,7 @@ class Services:
                  policy: PolicyClient | None = None, dynamics: Any | None = None,
                  metrics: CallMetrics | None = None) -> None:
         self.settings = settings
-        token = settings.service_auth_token.get_secret_value() if settings.service_auth_token else None
-        self._client_options = {"timeout": settings.service_timeout_s, "retries": settings.service_retries,
-                                "token": token, "metrics": metrics}
+        self._client_options = {**settings.client_options(), "metrics": metrics}
         self._owned: list[Any] = []
         self.sim = sim if sim is not None else self._own(HttpSimClient(settings.sim_urls, **self._client_options))
         self.policy = policy if policy is not None else self._own(
@@ -500,7 +498,7 @@ def create_orchestrator_app(
     # a run's workers, reloads and evaluations call the services with this replica's token
     # unless the worker settings name their own
     worker_token = env_var(WorkerSettings, "service_auth_token")
-    dagger_env = ({worker_token: settings.service_auth_token.get_secret_value()}
+    dagger_env = ({worker_token: settings.service_token()}
                   if settings.service_auth_token and not os.environ.get(worker_token) else {})
     dagger_runs = DaggerRunner(settings.runs_path() / "dagger", extra_env=dagger_env)
 

@@ -71,8 +71,7 @@ class RolloutContext:
             if s.sim_urls:
                 from .clients import HttpSimClient
 
-                self._sim = HttpSimClient(s.sim_urls, timeout=s.service_timeout_s, retries=s.service_retries,
-                                           token=s.service_token())
+                self._sim = HttpSimClient(s.sim_urls, **s.client_options())
             else:
                 from services.sim_worker.simulator import Simulator
 
@@ -86,8 +85,7 @@ class RolloutContext:
             if self._policy is None:
                 from .clients import HttpPolicyClient
 
-                self._policy = HttpPolicyClient(s.vlm_url, timeout=s.service_timeout_s, retries=s.service_retries,
-                                                 token=s.service_token())
+                self._policy = HttpPolicyClient(s.vlm_url, **s.client_options())
             return self._policy
         key = (job.checkpoint, job.model_version)
         if self._policy_key != key:

@@ -223,7 +223,43 @@ def _http_url(value: str, what: str) -> str:
     return value
 
 
-class OrchestratorSettings(ServiceSettings):
+class ServiceCallSettings(BaseSettings):
+    """How a process calls the services (the orchestrator, DAgger workers): the
+    sim worker replicas it steps on, timeouts, retries and the bearer token."""
+
+    sim_urls: Annotated[list[str], NoDecode] = Field(
+        default_factory=list, description="sim_worker replicas (comma-separated or a JSON list), used round robin"
+    )
+    service_timeout_s: float = Field(60.0, gt=0, le=3600, description="timeout of one call to a service (seconds)")
+    service_retries: int = Field(4, ge=0, le=20, description="retries of a service call on a connection error or 503")
+    service_auth_token: SecretStr | None = Field(
+        None, description="bearer token sent to the services this process calls (when they require one)"
+    )
+
+    @field_validator("sim_urls", mode="before")
+    @classmethod
+    def _split_urls(cls, value: Any) -> Any:
+        return _url_list(value)
+
+    @field_validator("sim_urls")
+    @classmethod
+    def _check_sim_urls(cls, value: list[str]) -> list[str]:
+        return [_http_url(v, "every sim URL") for v in value]
+
+    @field_validator("service_auth_token", mode="before")
+    @classmethod
+    def _empty_service_token_is_none(cls, value: Any) -> Any:  # a name of its own: ServiceSettings has the other
+        return None if isinstance(value, str) and not value.strip() else value
+
+    def service_token(self) -> str | None:
+        return self.service_auth_token.get_secret_value() if self.service_auth_token else None
+
+    def client_options(self) -> dict[str, Any]:
+        """Keyword arguments of the HTTP role clients (``orchestrator.clients``)."""
+        return {"timeout": self.service_timeout_s, "retries": self.service_retries, "token": self.service_token()}
+
+
+class OrchestratorSettings(ServiceCallSettings, ServiceSettings):
     """Settings of the orchestrator API (``REFLECTVLM_ORCH_*``): where Redis and the
     other services are, how many episodes run at once, how long records live."""
 
@@ -257,11 +293,6 @@ class OrchestratorSettings(ServiceSettings):
     zero_shot_model: str | None = Field(
         None, description="model name sent to the zero-shot endpoint (unset: REFLECTVLM_ZERO_SHOT_MODEL or its default)"
     )
-    service_timeout_s: float = Field(60.0, gt=0, le=3600, description="timeout of one call to a service (seconds)")
-    service_retries: int = Field(4, ge=0, le=20, description="retries of a call on a connection error or 503")
-    service_auth_token: SecretStr | None = Field(
-        None, description="bearer token sent to the sim, VLM and dynamics services (when they require one)"
-    )
     episode_workers: int = Field(2, ge=1, le=256, description="episodes this replica runs at once")
     max_pending_episodes: int = Field(
         256, ge=1, description="episodes waiting for a worker at most; more are answered 503 + Retry-After"
@@ -278,22 +309,12 @@ class OrchestratorSettings(ServiceSettings):
         description="where evaluations write their run directories (relative: to the repo root)",
     )
 
-    @field_validator("sim_urls", mode="before")
-    @classmethod
-    def _split_urls(cls, value: Any) -> Any:
-        return _url_list(value)
-
-    @field_validator("sim_urls")
-    @classmethod
-    def _check_sim_urls(cls, value: list[str]) -> list[str]:
-        return [_http_url(v, "every sim URL") for v in value]
-
     @field_validator("vlm_url")
     @classmethod
     def _check_vlm_url(cls, value: str) -> str:
         return _http_url(value, "the vlm_server URL")
 
-    @field_validator("dynamics_url", "zero_shot_url", "zero_shot_model", "service_auth_token", mode="before")
+    @field_validator("dynamics_url", "zero_shot_url", "zero_shot_model", mode="before")
     @classmethod
     def _empty_is_none(cls, value: Any) -> Any:
         return None if isinstance(value, str) and not value.strip() else value
@@ -371,7 +392,7 @@ class DynamicsServerSettings(ServiceSettings):
 __all__ += ["DynamicsServerSettings"]
 
 
-class WorkerSettings(BaseSettings):
+class WorkerSettings(ServiceCallSettings):
     """Settings of the DAgger job queue and its workers (``REFLECTVLM_WORKER_*``): read
     by ``reflectvlm worker`` (what it pulls and how it runs an episode) and by whoever
     enqueues (``reflectvlm dagger``, the orchestrator API: retries, time limit, TTLs)."""
@@ -421,12 +442,6 @@ class WorkerSettings(BaseSettings):
     vlm_url: str | None = Field(
         None, description="the vlm_server a worker asks for learner actions; unset: the job's checkpoint in process"
     )
-    service_timeout_s: float = Field(60.0, gt=0, le=3600, description="timeout of one call to a service (seconds)")
-    service_retries: int = Field(4, ge=0, le=20, description="retries of a service call on a connection error or 503")
-    service_auth_token: SecretStr | None = Field(
-        None, description="bearer token sent to the sim and VLM services (rollouts, reloads, evaluations), "
-        "when they require one"
-    )
     torch_threads: int = Field(1, ge=1, le=256, description="torch threads of the in-process VLM")
     sim_cache_size: int = Field(4, ge=1, description="compiled scenes the in-process simulator keeps")
     log_level: LogLevel = Field("info", description="critical, error, warning, info or debug")
@@ -439,23 +454,10 @@ class WorkerSettings(BaseSettings):
     def _lower_log_level(cls, value: Any) -> Any:
         return value.strip().lower() if isinstance(value, str) else value
 
-    @field_validator("sim_urls", mode="before")
-    @classmethod
-    def _split_urls(cls, value: Any) -> Any:
-        return _url_list(value)
-
-    @field_validator("sim_urls")
-    @classmethod
-    def _check_sim_urls(cls, value: list[str]) -> list[str]:
-        return [_http_url(v, "every sim URL") for v in value]
-
-    @field_validator("vlm_url", "service_auth_token", mode="before")
+    @field_validator("vlm_url", mode="before")
     @classmethod
     def _empty_is_none(cls, value: Any) -> Any:
         return None if isinstance(value, str) and not value.strip() else value
-
-    def service_token(self) -> str | None:
-        return self.service_auth_token.get_secret_value() if self.service_auth_token else None
 
     @field_validator("vlm_url")
     @classmethod
