@@ -1,12 +1,19 @@
-"""Where a model runs: one reading of the ``device`` setting for both model servers."""
+"""Where a model runs: one reading of the ``device`` setting for both model servers,
+and the lock every checkpoint load holds."""
 
 from __future__ import annotations
 
+import threading
 from typing import Literal
 
 import torch
 
 DeviceName = Literal["auto", "cpu", "cuda"]
+
+# transformers and diffusers build a model on the meta device by patching torch
+# process-wide while they load; a second load in another thread then gets meta
+# tensors ("Cannot copy out of meta tensor"). Every from_pretrained holds this.
+MODEL_LOADING = threading.Lock()
 
 
 class DeviceError(ValueError):

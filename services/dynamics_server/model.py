@@ -36,7 +36,7 @@ import torch
 from PIL import Image
 
 from services.common.actions import COLORS, DONE, VERBS
-from services.common.devices import DeviceError, pick_device
+from services.common.devices import MODEL_LOADING, DeviceError, pick_device
 
 CONFIG_FILE = "dynamics.json"  # our sampling defaults and internal size, beside model_index.json
 MODEL_INDEX = "model_index.json"
@@ -299,7 +299,7 @@ class DynamicsModel:
             raise ModelLoadError(f"{path} has no {MODEL_INDEX}: expected a diffusers pipeline directory "
                                  "(vae/, unet/, text_encoder/, tokenizer/, scheduler/)")
         try:
-            with _no_progress_bars():  # no loading bars in service logs
+            with MODEL_LOADING, _no_progress_bars():  # no loading bars in service logs
                 pipeline = StableDiffusionInstructPix2PixPipeline.from_pretrained(
                     str(path), dtype=dtype, local_files_only=True, safety_checker=None,
                     requires_safety_checker=False,

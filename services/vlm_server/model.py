@@ -24,7 +24,7 @@ import torch
 from PIL import Image
 
 from services.common.actions import COLORS, DONE, VERBS, legal_actions, sort_colors
-from services.common.devices import DeviceError, pick_device
+from services.common.devices import MODEL_LOADING, DeviceError, pick_device
 
 from . import prompts
 
@@ -170,8 +170,6 @@ class VLMPolicy:
         """Load from a local ``save_pretrained`` directory (never a hub). A directory
         with ``adapter_config.json`` is a LoRA adapter over the base model it names.
         ``device``: ``cpu``, ``cuda`` or ``auto`` (CUDA when there is a GPU)."""
-        from transformers import AutoProcessor, LlavaForConditionalGeneration
-
         try:
             target = pick_device(device)
         except DeviceError as exc:
@@ -181,19 +179,25 @@ class VLMPolicy:
             raise ModelLoadError(f"model directory {path} does not exist (expected a save_pretrained directory)")
         adapter = path / "adapter_config.json"
         try:
-            if adapter.exists():
-                from peft import PeftModel
-
-                base_path = json.loads(adapter.read_text())["base_model_name_or_path"]
-                base = LlavaForConditionalGeneration.from_pretrained(base_path, dtype=dtype, local_files_only=True)
-                model = PeftModel.from_pretrained(base, str(path), local_files_only=True)
-                processor = AutoProcessor.from_pretrained(base_path, local_files_only=True)
-            else:
-                model = LlavaForConditionalGeneration.from_pretrained(str(path), dtype=dtype, local_files_only=True)
-                processor = AutoProcessor.from_pretrained(str(path), local_files_only=True)
+            with MODEL_LOADING:
+                model, processor = cls._from_pretrained(path, adapter, dtype)
         except (OSError, ValueError, KeyError) as exc:
             raise ModelLoadError(f"cannot load a LLaVA checkpoint from {path}: {exc}") from exc
         return cls(model.to(target), processor, checkpoint_version(path), str(path))
+
+    @staticmethod
+    def _from_pretrained(path: Path, adapter: Path, dtype: torch.dtype):
+        from transformers import AutoProcessor, LlavaForConditionalGeneration
+
+        if adapter.exists():
+            from peft import PeftModel
+
+            base_path = json.loads(adapter.read_text())["base_model_name_or_path"]
+            base = LlavaForConditionalGeneration.from_pretrained(base_path, dtype=dtype, local_files_only=True)
+            model = PeftModel.from_pretrained(base, str(path), local_files_only=True)
+            return model, AutoProcessor.from_pretrained(base_path, local_files_only=True)
+        model = LlavaForConditionalGeneration.from_pretrained(str(path), dtype=dtype, local_files_only=True)
+        return model, AutoProcessor.from_pretrained(str(path), local_files_only=True)
 
     def save(self, path: str | Path, dtype: torch.dtype = torch.float16) -> None:
         path = Path(path)
