@@ -137,13 +137,15 @@ class DaggerConfig:
     eval_concurrency: int = 1
     vlm_url: str | None = None
     sim_urls: tuple[str, ...] = ()
+    dynamics_url: str | None = None  # reflect-diffusion evaluation: a dynamics_server, else a checkpoint in process
+    dynamics_checkpoint: str | None = None  # None: the dynamics server settings' (models/dynamics-default)
     seed: int = 0
     poll_s: float = 0.5
     rollout_timeout_s: float = 0.0  # 0: wait as long as it takes
 
     # fields that may change between a run and its resumption
-    RESUMABLE_CHANGES = ("iterations", "workers", "vlm_url", "sim_urls", "train_threads", "eval_concurrency",
-                         "poll_s", "rollout_timeout_s", "checkpoint_every")
+    RESUMABLE_CHANGES = ("iterations", "workers", "vlm_url", "sim_urls", "dynamics_url", "train_threads",
+                         "eval_concurrency", "poll_s", "rollout_timeout_s", "checkpoint_every")
 
     def __post_init__(self) -> None:
         set_ = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731
@@ -151,6 +153,8 @@ class DaggerConfig:
         set_("init", _absolute(self.init))
         set_("data", tuple(_absolute(d) for d in self.data))
         set_("sim_urls", tuple(self.sim_urls))
+        if self.dynamics_checkpoint is not None:
+            set_("dynamics_checkpoint", _absolute(self.dynamics_checkpoint))
         if self.eval_modes is not None:
             set_("eval_modes", tuple(self.eval_modes))
         checks = [
@@ -168,6 +172,9 @@ class DaggerConfig:
         ]
         checks += [(Path(d).exists(), f"--data {d} does not exist (expected a `reflectvlm collect` output)")
                    for d in self.data]
+        if self.dynamics_checkpoint is not None:
+            checks.append((Path(self.dynamics_checkpoint).is_dir(),
+                           f"--dynamics-checkpoint {self.dynamics_checkpoint} is not a checkpoint directory"))
         for ok, message in checks:
             if not ok:
                 raise ValueError(message)
@@ -239,6 +246,10 @@ class DaggerConfig:
             parts += ["--vlm-url", self.vlm_url]
         for url in self.sim_urls:
             parts += ["--sim-url", url]
+        if self.dynamics_url:
+            parts += ["--dynamics-url", self.dynamics_url]
+        if self.dynamics_checkpoint:
+            parts += ["--dynamics-checkpoint", self.dynamics_checkpoint]
         return shlex.join(parts)
 
 
@@ -766,8 +777,11 @@ class _Phases:
                 local = LocalPolicy.load(checkpoint)
                 make_policy = lambda: local  # noqa: E731
 
+            make_dynamics = self._dynamics(token) if "reflect-diffusion" in c.modes else (lambda: None)
+
             def make_planner(mode: str):
-                return create_planner(mode, sim=make_sim(), policy=make_policy(), horizon=c.horizon, seed=0)
+                return create_planner(mode, sim=make_sim(), policy=make_policy(), dynamics=make_dynamics(),
+                                      horizon=c.horizon, seed=0)
 
             summary = evaluate(list(c.modes), eval_task_seeds(c.eval_tasks), list(EVAL_INIT_SEEDS[: c.eval_seeds]),
                                make_planner, make_sim, iteration_dir(c, k) / "eval", concurrency=c.eval_concurrency,
@@ -779,6 +793,20 @@ class _Phases:
                                                    "completed", "failed", "steps_mean", "model_versions")}
                  for mode, m in summary["modes"].items()}
         return {"modes": modes, "eval_dir": str(iteration_dir(c, k) / "eval")}
+
+    def _dynamics(self, token: str | None) -> Callable[[], Any]:
+        """The imagination of ``reflect-diffusion`` (the paper's "reflect w/ diffusion"
+        row): the dynamics server at ``dynamics_url``, else the checkpoint in process."""
+        c = self.config
+        if c.dynamics_url:
+            from .clients import HttpDynamicsClient
+
+            return lambda: HttpDynamicsClient(c.dynamics_url, token=token)
+        from services.common.settings import DynamicsServerSettings, load_settings
+        from services.dynamics_server.service import LocalDynamics
+
+        local = LocalDynamics.load(c.dynamics_checkpoint or load_settings(DynamicsServerSettings).checkpoint_path())
+        return lambda: local
 
     # summaries -------------------------------------------------------------------
 
@@ -930,6 +958,9 @@ class DaggerRunRequest(RequestModel):
     eval_max_steps: int = Field(50, ge=1, le=500)
     vlm_url: str | None = Field(None, description="a vlm_server to reload after each iteration")
     sim_urls: list[str] = Field(default_factory=list)
+    dynamics_url: str | None = Field(None, description="a dynamics_server for the reflect-diffusion evaluation")
+    dynamics_checkpoint: str | None = Field(
+        None, description="else this dynamics checkpoint in process (relative: repo root; default: the shipped one)")
 
 
 class DaggerRunner:
@@ -967,7 +998,8 @@ class DaggerRunner:
                 reflect_data=req.reflect_data, lora=req.lora, epochs=req.epochs, lr=req.lr,
                 batch_size=req.batch_size, eval_tasks=req.eval_tasks, eval_seeds=req.eval_seeds,
                 eval_modes=tuple(req.eval_modes) if req.eval_modes else None, vlm_url=req.vlm_url,
-                sim_urls=tuple(req.sim_urls))
+                sim_urls=tuple(req.sim_urls), dynamics_url=req.dynamics_url,
+                dynamics_checkpoint=self._path(req.dynamics_checkpoint) if req.dynamics_checkpoint else None)
         except ValueError as exc:
             raise ClientError(422, str(exc)) from exc
         state_file = Path(config.out_dir) / STATE_FILE

@@ -40,7 +40,8 @@ def _dagger(args: argparse.Namespace) -> int:
             held_out_from=args.held_out_from, eval_examples=args.eval_examples, eval_tasks=args.eval_tasks,
             eval_seeds=args.eval_seeds, eval_modes=tuple(_modes(args.eval_modes)) if args.eval_modes else None,
             eval_max_steps=args.eval_max_steps, eval_concurrency=args.eval_concurrency,
-            vlm_url=args.vlm_url, sim_urls=tuple(args.sim_url or ()), seed=args.seed,
+            vlm_url=args.vlm_url, sim_urls=tuple(args.sim_url or ()), dynamics_url=args.dynamics_url,
+            dynamics_checkpoint=args.dynamics_checkpoint, seed=args.seed,
             rollout_timeout_s=args.rollout_timeout)
     except (SettingsError, ValueError) as exc:
         raise SystemExit(str(exc)) from exc
@@ -112,6 +113,10 @@ def add_dagger_commands(sub) -> None:
     dg.add_argument("--eval-concurrency", type=int, default=1)
     dg.add_argument("--vlm-url", help="a vlm_server to reload with each new checkpoint (and evaluate through)")
     dg.add_argument("--sim-url", action="append", help="sim worker URL(s) for evaluation and local workers")
+    dg.add_argument("--dynamics-url", help="a dynamics_server for the reflect-diffusion evaluation "
+                                           "(default: the dynamics checkpoint in process)")
+    dg.add_argument("--dynamics-checkpoint", help="dynamics checkpoint for an in-process reflect-diffusion "
+                                                  "evaluation (default: REFLECTVLM_DYN_CHECKPOINT)")
     dg.add_argument("--queue", help="queue name (default: REFLECTVLM_WORKER_QUEUE)")
     dg.add_argument("--redis-url", help="Redis of the queue (default: REFLECTVLM_WORKER_REDIS_URL)")
     dg.add_argument("--rollout-timeout", type=float, default=0.0, help="seconds to wait for rollouts (0: no limit)")

@@ -20,3 +20,13 @@ def tok():
     value = token()
     yield value
     cleanup_redis(value)
+
+
+@pytest.fixture(scope="module")
+def dynamics_checkpoint(tmp_path_factory):
+    """A tiny untrained dynamics pipeline (2 denoising steps): enough to imagine."""
+    from tests.dynamics_server.conftest import tiny_model
+
+    path = tmp_path_factory.mktemp("dyn") / "tiny"
+    tiny_model(0, steps=2).save(path)
+    return path

@@ -4,6 +4,8 @@ resumes without enqueueing again; the variant table; the CLI's Redis-down error.
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import subprocess
 import sys
@@ -54,9 +56,11 @@ def test_jobs_are_distinct_training_boards_and_the_same_every_time(tmp_path, che
 
 @needs_redis
 def test_the_loop_trains_evaluates_and_resumes_after_a_crash_without_enqueueing_again(tmp_path, checkpoint, tok,
-                                                                                     monkeypatch):
+                                                                                     monkeypatch, dynamics_checkpoint):
     settings = settings_for(tok, heartbeat_ttl_s=5)
-    config = small_config(tmp_path / "runs" / f"loop-{tok}", checkpoint)
+    config = small_config(tmp_path / "runs" / f"loop-{tok}", checkpoint,
+                          eval_modes=("propose", "reflect-sim", "reflect-diffusion"),
+                          dynamics_checkpoint=str(dynamics_checkpoint))
 
     def crash(iteration, phase):
         if phase == "enqueue":
@@ -94,12 +98,16 @@ def test_the_loop_trains_evaluates_and_resumes_after_a_crash_without_enqueueing_
 
     assert VLMPolicy.load(run / "iter_1" / "checkpoint").model_version.startswith("checkpoint@")
     evaluation = json.loads((run / "iter_1" / "eval" / "summary.json").read_text())
-    assert set(evaluation["modes"]) == {"propose", "reflect-sim"}
+    assert set(evaluation["modes"]) == {"propose", "reflect-sim", "reflect-diffusion"}
+    assert all(m["failed"] == 0 for m in evaluation["modes"].values()), evaluation["modes"]
+    assert evaluation["modes"]["reflect-diffusion"]["model_versions"]  # imagined by the dynamics checkpoint
     iteration = json.loads((run / "iter_1" / "summary.json").read_text())
-    assert set(iteration["variants"]) == {"w/o reflect@test", "reflect w/ sim"}
+    assert set(iteration["variants"]) == {"w/o reflect@test", "reflect w/ sim", "reflect w/ diffusion"}
     assert iteration["rollouts"]["complete"] == 2 and iteration["dataset"]["episodes"] == 2
     table = (run / "table.md").read_text()
     assert "| variant | iter 1 |" in table and "| w/o reflect@test |" in table and "| reflect w/ sim |" in table
+    assert "| reflect w/ diffusion |" in table
+    assert f"--dynamics-checkpoint {dynamics_checkpoint}" in config.command()
     assert summary["table"] == table.strip()
     assert (run / "iter_1" / "rollouts").is_dir() and not list((run / "iter_1" / "rollouts").glob(".staging-*"))
 
@@ -107,7 +115,7 @@ def test_the_loop_trains_evaluates_and_resumes_after_a_crash_without_enqueueing_
     assert run_dagger(config, settings, progress=False)["table"] == summary["table"]  # all phases done: skipped
     assert time.monotonic() - again < took / 2
     with pytest.raises(DaggerError, match="other settings.*changed: p"):
-        run_dagger(small_config(run, checkpoint, p=0.3), settings, progress=False)
+        run_dagger(dataclasses.replace(config, p=0.3), settings, progress=False)
 
 
 def test_variant_names_and_a_table_from_two_runs():
