@@ -60,6 +60,17 @@ def _modes(values: list[str]) -> list[str]:
     return modes
 
 
+def _service_call_options() -> dict:
+    """Timeouts, retries and the bearer token of ``reflectvlm eval``'s calls to the
+    services: the orchestrator's (``REFLECTVLM_ORCH_SERVICE_*``), which it stands in for."""
+    from services.common.settings import OrchestratorSettings, SettingsError, load_settings
+
+    try:
+        return load_settings(OrchestratorSettings).client_options()
+    except SettingsError as exc:
+        raise SystemExit(str(exc)) from exc
+
+
 def _eval(args: argparse.Namespace) -> int:
     from orchestrator.clients import HttpPolicyClient, HttpSimClient
     from orchestrator.evaluate import evaluate, markdown_table
@@ -78,6 +89,7 @@ def _eval(args: argparse.Namespace) -> int:
         raise SystemExit(f"--seeds must be 1..{len(EVAL_INIT_SEEDS)}, got {args.seeds}")
     init_seeds = list(EVAL_INIT_SEEDS[: args.seeds])
     needs = set().union(*(PLANNERS[m].needs for m in modes))
+    calls = _service_call_options()
     out = Path(args.out)
     started, closers = [], []
     try:
@@ -95,7 +107,7 @@ def _eval(args: argparse.Namespace) -> int:
                 print(f"starting {count} local sim worker(s) ...", file=sys.stderr)
                 started += [start_service("sim-worker", log_dir=out / "logs") for _ in range(count)]
                 urls = [p.url for p in started]
-            make_sim = lambda: HttpSimClient(urls)  # noqa: E731
+            make_sim = lambda: HttpSimClient(urls, **calls)  # noqa: E731
         make_policy = lambda: None  # noqa: E731
         vlm_urls = list(args.vlm_url or [])
         if "policy" in needs or ("zero_shot" in needs and not args.zero_shot_url):
@@ -116,7 +128,7 @@ def _eval(args: argparse.Namespace) -> int:
                 started.append(vlm)
                 vlm_urls = [vlm.url]
             if vlm_urls and not (args.in_process and "policy" in needs):
-                make_policy = lambda: HttpPolicyClient(vlm_urls)  # noqa: E731
+                make_policy = lambda: HttpPolicyClient(vlm_urls, **calls)  # noqa: E731
         make_dynamics = lambda: None  # noqa: E731
         if "dynamics" in needs:
             if args.in_process:
@@ -136,7 +148,7 @@ def _eval(args: argparse.Namespace) -> int:
                     dyn = start_service("dynamics-server", log_dir=out / "logs", extra_env=env, timeout=300)
                     started.append(dyn)
                     dyn_urls = [dyn.url]
-                make_dynamics = lambda: HttpDynamicsClient(dyn_urls)  # noqa: E731
+                make_dynamics = lambda: HttpDynamicsClient(dyn_urls, **calls)  # noqa: E731
         zero_shot = None
         if "zero_shot" in needs:
             from orchestrator.planners.zero_shot import ZeroShotSettings

@@ -99,3 +99,21 @@ def test_a_vlm_server_that_dies_mid_evaluation_fails_the_rest_with_a_reason_and_
         sim.close()
     assert again["episodes_run_now"] == 3
     assert again["modes"]["propose"]["completed"] == 4 and again["modes"]["propose"]["failed"] == 0
+
+
+def test_cli_eval_sends_the_orchestrators_service_token(tmp_path, monkeypatch, capsys):
+    from services.common.settings import SimWorkerSettings
+    from services.sim_worker.app import create_sim_app
+    from tests.helpers import serve_app, wait_for_http
+
+    monkeypatch.setenv("REFLECTVLM_ORCH_SERVICE_RETRIES", "0")
+    with serve_app(create_sim_app(SimWorkerSettings(port=0, auth_token="s3cret"))) as url:
+        wait_for_http(f"{url}/healthz")
+        argv = ["eval", "--mode", "expert", "--tasks", "seeds:3-3", "--concurrency", "1", "--sim-url", url, "--quiet"]
+        main([*argv, "--out", str(tmp_path / "without")])
+        refused = json.loads((tmp_path / "without" / "summary.json").read_text())["modes"]["expert"]
+        assert refused["failed"] == 1 and "401" in refused["failures"][0]["reason"]
+        monkeypatch.setenv("REFLECTVLM_ORCH_SERVICE_AUTH_TOKEN", "s3cret")
+        assert main([*argv, "--out", str(tmp_path / "with")]) == 0
+        accepted = json.loads((tmp_path / "with" / "summary.json").read_text())["modes"]["expert"]
+        assert accepted["success_rate"] == 100.0
