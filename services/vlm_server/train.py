@@ -160,7 +160,6 @@ def train(config: TrainConfig, progress: bool = True) -> dict:
     torch.set_num_threads(config.threads)
     torch.set_flush_denormal(True)  # denormal activations made elementwise ops ~3x slower on CPU
     torch.manual_seed(config.seed)
-    started = time.time()
     examples = load_examples(config.data)
     train_set, held_out = split_by_board(examples, config.held_out_from)
     if config.max_examples:
