@@ -43,6 +43,7 @@ from services.common.settings import OrchestratorSettings, WorkerSettings, env_v
 from .clients import CallMetrics, HttpPolicyClient, HttpSimClient, PolicyClient, ServiceError, SimClient
 from .dagger import DaggerRunner, DaggerRunRequest  # the DAgger routes (end of create_orchestrator_app)
 from .episode import MAX_STEPS, run_episode
+from .jobs import QueueCollector
 from .planners import PLANNERS, Planner, create_planner
 from .store import EpisodeStore, StoreUnavailable, new_id, now
 
@@ -434,8 +435,6 @@ def create_orchestrator_app(
     app = create_app("ReflectVLM orchestrator", VERSION, settings=settings, ready_check=ready, lifespan=lifespan)
     registry = app.state.registry
     services = Services(settings, sim=sim, policy=policy, metrics=CallMetrics(registry))
-    from .jobs import QueueCollector
-
     registry.register(QueueCollector(load_settings(WorkerSettings)))  # the queue POST /v1/dagger/runs fills
     finished = Counter("reflectvlm_orch_episodes_total", "episodes finished, by mode and status",
                        ["mode", "status"], registry=registry)

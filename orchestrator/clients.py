@@ -68,6 +68,11 @@ class ServiceError(RuntimeError):
         self.outcome = outcome  # the CallMetrics label
 
 
+def bearer_headers(token: str | None) -> dict[str, str]:
+    """The ``Authorization`` header a token-protected service wants (none without a token)."""
+    return {"Authorization": f"Bearer {token}"} if token else {}
+
+
 class CallMetrics:
     """What a process's calls to the services cost, on its ``/metrics``: seconds per
     call (retries and backoff included) by service, path and outcome (``ok``,
@@ -106,8 +111,7 @@ class HttpJsonClient:
         self.base_urls = [u.rstrip("/") for u in urls]
         self.retries = retries
         self.backoff = backoff
-        headers = {"Authorization": f"Bearer {token}"} if token else {}
-        self._http = httpx.Client(timeout=timeout, headers=headers)
+        self._http = httpx.Client(timeout=timeout, headers=bearer_headers(token))
         self._next = itertools.cycle(range(len(self.base_urls)))
         self._lock = threading.Lock()
         self.service = service

@@ -387,14 +387,12 @@ def merged_copy(adapter: Path, out: Path) -> Path:
 # ------------------------------------------------------------------ the VLM server
 
 
-def _bearer(token: str | None) -> dict[str, str]:
-    return {"Authorization": f"Bearer {token}"} if token else {}
-
-
 def served_version(vlm_url: str, timeout: float = 10.0, token: str | None = None) -> str | None:
     import httpx
 
-    resp = httpx.get(f"{vlm_url.rstrip('/')}/v1/models", timeout=timeout, headers=_bearer(token))
+    from .clients import bearer_headers
+
+    resp = httpx.get(f"{vlm_url.rstrip('/')}/v1/models", timeout=timeout, headers=bearer_headers(token))
     resp.raise_for_status()
     data = resp.json().get("data") or []
     return data[0]["id"] if data else None
@@ -406,6 +404,8 @@ def reload_vlm(vlm_url: str, checkpoint: Path, expected_version: str | None = No
     with ``token`` as the bearer token when given), unless it already does; returns
     ``{model_version, previous_version, reloaded}``."""
     import httpx
+
+    from .clients import bearer_headers
 
     url = vlm_url.rstrip("/")
     try:
@@ -425,7 +425,7 @@ def reload_vlm(vlm_url: str, checkpoint: Path, expected_version: str | None = No
     for attempt in range(attempts):
         try:
             resp = httpx.post(f"{url}/admin/reload", json={"checkpoint": str(checkpoint)}, timeout=timeout,
-                              headers=_bearer(token))
+                              headers=bearer_headers(token))
         except httpx.HTTPError as exc:
             last = f"{type(exc).__name__}: {exc}"
         else:
@@ -751,12 +751,12 @@ class _Phases:
         train_info = self.state.info(k, "train")
         checkpoint = Path(train_info["checkpoint"])
         closers: list[Callable[[], None]] = []
-        token = self.settings.service_token()
+        calls = self.settings.client_options()  # the workers' timeout, retries and token
         try:
             if c.sim_urls:
                 from .clients import HttpSimClient
 
-                make_sim = lambda: HttpSimClient(list(c.sim_urls), token=token)  # noqa: E731
+                make_sim = lambda: HttpSimClient(list(c.sim_urls), **calls)  # noqa: E731
             else:
                 from services.sim_worker.simulator import Simulator
 
@@ -766,8 +766,8 @@ class _Phases:
             if c.vlm_url:
                 from .clients import HttpPolicyClient
 
-                reload_vlm(c.vlm_url, checkpoint, train_info["model_version"], token=token)
-                make_policy = lambda: HttpPolicyClient(c.vlm_url, token=token)  # noqa: E731
+                reload_vlm(c.vlm_url, checkpoint, train_info["model_version"], token=calls["token"])
+                make_policy = lambda: HttpPolicyClient(c.vlm_url, **calls)  # noqa: E731
             else:
                 import torch
 
@@ -777,7 +777,7 @@ class _Phases:
                 local = LocalPolicy.load(checkpoint)
                 make_policy = lambda: local  # noqa: E731
 
-            make_dynamics = self._dynamics(token) if "reflect-diffusion" in c.modes else (lambda: None)
+            make_dynamics = self._dynamics(calls) if "reflect-diffusion" in c.modes else (lambda: None)
 
             def make_planner(mode: str):
                 return create_planner(mode, sim=make_sim(), policy=make_policy(), dynamics=make_dynamics(),
@@ -794,14 +794,14 @@ class _Phases:
                  for mode, m in summary["modes"].items()}
         return {"modes": modes, "eval_dir": str(iteration_dir(c, k) / "eval")}
 
-    def _dynamics(self, token: str | None) -> Callable[[], Any]:
+    def _dynamics(self, calls: dict[str, Any]) -> Callable[[], Any]:
         """The imagination of ``reflect-diffusion`` (the paper's "reflect w/ diffusion"
         row): the dynamics server at ``dynamics_url``, else the checkpoint in process."""
         c = self.config
         if c.dynamics_url:
             from .clients import HttpDynamicsClient
 
-            return lambda: HttpDynamicsClient(c.dynamics_url, token=token)
+            return lambda: HttpDynamicsClient(c.dynamics_url, **calls)
         from services.common.settings import DynamicsServerSettings, load_settings
         from services.dynamics_server.service import LocalDynamics
 

@@ -277,9 +277,11 @@ class Stack:
         name = f"up-{k}"
         cmd = [sys.executable, "-m", "orchestrator.cli", "worker", "--name", name]
         log = self.log_dir / f"dagger-worker-{k}.log" if self.log_dir is not None else None
-        proc = spawn_process("dagger-worker", cmd, "", log, {**os.environ, **self.env, **env}, new_session=True,
+        child_env = {**os.environ, **self.env, **env}
+        proc = spawn_process("dagger-worker", cmd, "", log, child_env, new_session=True,
                              die_with_parent=threading.current_thread() is threading.main_thread())
-        self.entries.append(StackEntry("dagger-worker", None, proc, f"queue {load_settings(WorkerSettings).queue}"))
+        queue = child_env.get(env_var(WorkerSettings, "queue"), WorkerSettings.model_fields["queue"].default)
+        self.entries.append(StackEntry("dagger-worker", None, proc, f"queue {queue}"))
         return proc
 
     @property

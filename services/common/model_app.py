@@ -68,6 +68,7 @@ class ModelApp:
         self.app.add_exception_handler(Unavailable, _on_unavailable)
         self._add_reload_route()
         self.app.state.batcher = self.batcher
+        self.app.state.model_slot = self.slot
 
     # ------------------------------------------------------------------ serving
 

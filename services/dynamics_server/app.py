@@ -86,7 +86,6 @@ def create_dynamics_app(settings: DynamicsServerSettings | None = None,
             frames.append(image)
         return await asyncio.to_thread(imagine_response, prepared, frames, version, time.perf_counter() - started)
 
-    app.state.model_slot = server.slot
     return app
 
 

@@ -7,7 +7,6 @@ checkpoint that cannot load a :class:`ModelLoadError`.
 * :func:`prepare_imagine` checks a ``/v1/imagine`` request against the limits.
 * :func:`run_steps` is what one batch runs: imagine steps grouped by their sampling
   settings, each group one pipeline call.
-* :class:`ModelSlot` holds the model being served and swaps it atomically.
 * :class:`LocalDynamics` is the dynamics role in process (same checks, no HTTP).
 """
 
@@ -23,8 +22,6 @@ import numpy as np
 from services.common.actions import DONE, ActionError, normalize_action
 from services.common.images import ImageError, decode_image, encode_image
 from services.common.schemas import MIN_IMAGE_SIDE, ImagePayload, ImagineRequest, ImagineResponse
-
-from services.common.slot import ModelSlot
 
 from .model import DynamicsModel, ModelLoadError
 
@@ -208,7 +205,6 @@ __all__ = [
     "ImagineLimits",
     "ImagineStep",
     "LocalDynamics",
-    "ModelSlot",
     "PreparedImagine",
     "check_actions",
     "decode_square",

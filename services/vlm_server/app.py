@@ -118,7 +118,6 @@ def create_vlm_app(settings: VLMServerSettings | None = None, policy: VLMPolicy 
         """The model being served (its id is the checkpoint's ``model_version``)."""
         return ModelList(data=[ModelCard(id=serving().model_version, owned_by=OWNER)])
 
-    app.state.policy_slot = server.slot
     return app
 
 

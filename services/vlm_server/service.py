@@ -8,7 +8,6 @@ and back. No HTTP here: errors are :class:`ActionError` / :class:`ImageError` /
   prompt, every legal action as a candidate.
 * :func:`chat_inputs` turns OpenAI chat messages into one prompt with an image
   token where each image was.
-* :class:`PolicySlot` holds the policy being served and swaps it atomically.
 """
 
 from __future__ import annotations
@@ -34,8 +33,6 @@ from services.common.schemas import (
 )
 
 from . import prompts
-from services.common.slot import ModelSlot
-
 from .model import ModelLoadError, ScoreRequest, VLMPolicy, candidates_for
 
 DEFAULT_CHAT_TOKENS = 16
@@ -163,12 +160,6 @@ def count_tokens(policy: VLMPolicy, text: str) -> int:
     return len(policy.tokenizer(text, add_special_tokens=False)["input_ids"])
 
 
-# --------------------------------------------------------------------------- the slot
-
-
-PolicySlot = ModelSlot  # the served VLMPolicy (services/common/slot.py)
-
-
 TORCH_DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}
 
 
@@ -223,7 +214,6 @@ __all__ = [
     "LocalPolicy",
     "ChatInputError",
     "ChatInputs",
-    "PolicySlot",
     "chat_inputs",
     "check_actions",
     "count_tokens",

@@ -32,6 +32,7 @@ from prometheus_client.parser import text_string_to_metric_families  # noqa: E40
 
 from orchestrator.api import create_orchestrator_app  # noqa: E402
 from orchestrator.store import EpisodeStore  # noqa: E402
+from orchestrator.up import redis_answers  # noqa: E402
 from services.common.http import PUBLIC_PATHS, REQUEST_ID_HEADER, get_request_id  # noqa: E402
 from services.common.settings import (  # noqa: E402
     DynamicsServerSettings,
@@ -57,14 +58,6 @@ SERVICES = ("sim_worker", "vlm_server", "dynamics_server", "orchestrator")
 TASK = {"seed": 3}
 TINY_DYNAMICS = TinyDynamicsSpec(image_size=32, vae_channels=(8, 16), unet_channels=(16, 32), norm_groups=8,
                                  text_hidden=32, attention_head_dim=8, text_layers=1)
-
-
-def _redis_answers() -> bool:
-    try:
-        EpisodeStore(REDIS_URL, timeout_s=1.0).ping()
-        return True
-    except Exception:
-        return False
 
 
 class Deployment:
@@ -120,7 +113,7 @@ def checkpoints(tmp_path_factory) -> dict[str, Path]:
 
 @pytest.fixture(scope="module")
 def deployment(checkpoints, request_log, tmp_path_factory):
-    if not _redis_answers():
+    if not redis_answers(REDIS_URL):
         pytest.skip(f"no Redis answers at {REDIS_URL}")
     prefix = f"reflectvlm-test-{uuid.uuid4().hex[:8]}"
     common = {"port": 0, "max_body_bytes": MAX_BODY}

@@ -14,6 +14,7 @@ import pytest  # noqa: E402
 
 from orchestrator.api import create_orchestrator_app  # noqa: E402
 from orchestrator.store import EpisodeStore  # noqa: E402
+from orchestrator.up import redis_answers  # noqa: E402
 from services.common.settings import OrchestratorSettings  # noqa: E402
 from services.sim_worker.simulator import Simulator  # noqa: E402
 from tests.helpers import free_port  # noqa: E402
@@ -23,15 +24,7 @@ TASK = {"seed": 3}  # a small board the expert solves in a few steps
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
-def _redis_answers() -> bool:
-    try:
-        EpisodeStore(REDIS_URL, timeout_s=1.0).ping()
-        return True
-    except Exception:
-        return False
-
-
-pytestmark = pytest.mark.skipif(not _redis_answers(), reason=f"no Redis answers at {REDIS_URL}")
+pytestmark = pytest.mark.skipif(not redis_answers(REDIS_URL), reason=f"no Redis answers at {REDIS_URL}")
 
 
 @pytest.fixture(scope="module")

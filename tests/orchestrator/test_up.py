@@ -180,7 +180,7 @@ def test_stack_dagger_workers_pull_jobs_from_its_redis_and_step_on_its_sim_worke
             assert is_complete(job_path(job))
             log = (tmp_path / "logs" / "dagger-worker-0.log").read_text()
             assert f"queue dagger-{tok}" in log and f"sim {stack.urls['sim_workers'][0]}" in log, log[-2000:]
-            assert "dagger-worker" in stack.table()
+            assert f"queue dagger-{tok}" in stack.table()  # the queue the worker was given
             worker = stack.processes[-1]
         assert worker.process.poll() is not None
     finally:
