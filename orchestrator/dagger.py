@@ -127,6 +127,7 @@ class DaggerConfig:
     lr: float = 1e-4
     train_threads: int = 1
     max_examples: int = 0
+    expert_examples: int = 0  # expert examples drawn into each round's training set (0: all of --data)
     checkpoint_every: int = 200
     held_out_from: int = 900
     eval_examples: int = 500
@@ -168,6 +169,7 @@ class DaggerConfig:
             (self.eval_tasks >= 0, f"eval_tasks must be >= 0 (0: no evaluation), got {self.eval_tasks}"),
             (1 <= self.eval_seeds <= 5, f"eval_seeds must be 1..5, got {self.eval_seeds}"),
             (self.epochs > 0, f"epochs must be > 0, got {self.epochs}"),
+            (self.expert_examples >= 0, f"expert_examples must be >= 0 (0: all), got {self.expert_examples}"),
             (Path(self.init).is_dir(), f"--init {self.init} is not a checkpoint directory"),
         ]
         checks += [(Path(d).exists(), f"--data {d} does not exist (expected a `reflectvlm collect` output)")
@@ -226,7 +228,8 @@ class DaggerConfig:
                  "horizon": "--horizon", "init": "--init", "tasks": "--tasks", "init_seeds": "--init-seeds",
                  "max_steps": "--max-steps", "image_size": "--image-size", "lora_rank": "--lora-rank",
                  "epochs": "--epochs", "batch_size": "--batch-size", "lr": "--lr", "train_threads": "--train-threads",
-                 "max_examples": "--max-examples", "checkpoint_every": "--checkpoint-every",
+                 "max_examples": "--max-examples", "expert_examples": "--expert-examples",
+                 "checkpoint_every": "--checkpoint-every",
                  "held_out_from": "--held-out-from", "eval_examples": "--eval-examples",
                  "eval_tasks": "--eval-tasks", "eval_seeds": "--eval-seeds", "eval_max_steps": "--eval-max-steps",
                  "eval_concurrency": "--eval-concurrency", "seed": "--seed"}
@@ -699,7 +702,7 @@ class _Phases:
                 filter_dataset(Path(source), copy, kinds)
             expert.append(str(copy))
         sources = expert + [str(iteration_dir(self.config, i) / "dataset") for i in range(1, k + 1)]
-        return {"dataset": manifest, "train_data": sources, "kinds": list(kinds)}
+        return {"dataset": manifest, "train_data": sources, "expert_data": expert, "kinds": list(kinds)}
 
     # 4 ---------------------------------------------------------------------------
 
@@ -713,11 +716,13 @@ class _Phases:
             init = Path(self.state.info(k, "enqueue")["policy"])
             if is_adapter(init):
                 init = merged_copy(init, iteration_dir(c, k) / "init_merged")
-            config = TrainConfig(data=list(self.state.info(k, "aggregate")["train_data"]), out=str(out),
+            aggregated = self.state.info(k, "aggregate")
+            config = TrainConfig(data=list(aggregated["train_data"]), out=str(out),
                                  init=str(init), lora=c.lora, lora_rank=c.lora_rank, epochs=c.epochs,
                                  batch_size=c.batch_size, lr=c.lr, held_out_from=c.held_out_from,
                                  eval_examples=c.eval_examples, seed=c.seed + k, threads=c.train_threads,
-                                 max_examples=c.max_examples, checkpoint_every=c.checkpoint_every)
+                                 max_examples=c.max_examples, checkpoint_every=c.checkpoint_every,
+                                 replay_data=list(aggregated["expert_data"]), replay_examples=c.expert_examples)
             train(config, progress=self.progress)
         record = json.loads(record_file.read_text())
         from services.vlm_server.model import checkpoint_version
@@ -952,6 +957,7 @@ class DaggerRunRequest(RequestModel):
     epochs: float = Field(1.0, gt=0)
     lr: float = Field(1e-4, gt=0)
     batch_size: int = Field(16, ge=1)
+    expert_examples: int = Field(0, ge=0, description="expert examples drawn into each round's training set (0: all)")
     eval_tasks: int = Field(10, ge=0, le=100)
     eval_seeds: int = Field(1, ge=1, le=5)
     eval_modes: list[str] | None = None
@@ -996,7 +1002,7 @@ class DaggerRunner:
                 data=tuple(self._path(d) for d in req.data), tasks=req.tasks, init_seeds=req.init_seeds,
                 max_steps=req.max_steps, image_size=req.image_size, eval_max_steps=req.eval_max_steps,
                 reflect_data=req.reflect_data, lora=req.lora, epochs=req.epochs, lr=req.lr,
-                batch_size=req.batch_size, eval_tasks=req.eval_tasks, eval_seeds=req.eval_seeds,
+                batch_size=req.batch_size, expert_examples=req.expert_examples, eval_tasks=req.eval_tasks, eval_seeds=req.eval_seeds,
                 eval_modes=tuple(req.eval_modes) if req.eval_modes else None, vlm_url=req.vlm_url,
                 sim_urls=tuple(req.sim_urls), dynamics_url=req.dynamics_url,
                 dynamics_checkpoint=self._path(req.dynamics_checkpoint) if req.dynamics_checkpoint else None)

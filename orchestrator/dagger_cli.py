@@ -36,7 +36,7 @@ def _dagger(args: argparse.Namespace) -> int:
             init_seeds=args.init_seeds, max_steps=args.max_steps, image_size=args.image_size,
             reflect_data=not args.no_reflect_data, lora=args.lora, lora_rank=args.lora_rank, epochs=args.epochs,
             batch_size=args.batch_size, lr=args.lr, train_threads=args.train_threads,
-            max_examples=args.max_examples, checkpoint_every=args.checkpoint_every,
+            max_examples=args.max_examples, expert_examples=args.expert_examples, checkpoint_every=args.checkpoint_every,
             held_out_from=args.held_out_from, eval_examples=args.eval_examples, eval_tasks=args.eval_tasks,
             eval_seeds=args.eval_seeds, eval_modes=tuple(_modes(args.eval_modes)) if args.eval_modes else None,
             eval_max_steps=args.eval_max_steps, eval_concurrency=args.eval_concurrency,
@@ -102,6 +102,8 @@ def add_dagger_commands(sub) -> None:
     dg.add_argument("--lr", type=float, default=1e-4)
     dg.add_argument("--train-threads", type=int, default=1, help="torch threads of training and evaluation")
     dg.add_argument("--max-examples", type=int, default=0, help="subsample each training set (0: all)")
+    dg.add_argument("--expert-examples", type=int, default=0,
+                    help="expert examples drawn into each round's training set beside all DAgger samples (0: all)")
     dg.add_argument("--checkpoint-every", type=int, default=200, help="training steps between resume points")
     dg.add_argument("--held-out-from", type=int, default=900, help="task seeds >= this are held out of training")
     dg.add_argument("--eval-examples", type=int, default=500, help="held-out propose states scored after training")

@@ -59,6 +59,10 @@ class TrainConfig:
     seed: int = 0
     threads: int = 2
     max_examples: int = 0
+    # DAgger's replay: examples of these data dirs (training boards only) are drawn down
+    # to replay_examples in all, so a round's new samples are not drowned by the expert's
+    replay_data: list[str] = field(default_factory=list)
+    replay_examples: int = 0  # 0: replay_data used whole
     spec: dict = field(default_factory=dict)
     checkpoint_every: int = 200  # steps between resume points (a rerun continues from the last)
 
@@ -108,6 +112,23 @@ def split_by_board(examples: list[Example], held_out_from: int) -> tuple[list[Ex
     train = [e for e in examples if e.task < held_out_from]
     held = [e for e in examples if e.task >= held_out_from]
     return train, held
+
+
+def training_sets(config: TrainConfig) -> tuple[list[Example], list[Example]]:
+    """(training examples, held-out examples) of ``config.data``, the replay cap applied."""
+    unknown = [d for d in config.replay_data if d not in config.data]
+    if unknown:
+        raise ValueError(f"replay_data must be a subset of data {config.data}; not in it: {unknown}")
+    if config.replay_examples < 0:
+        raise ValueError(f"replay_examples must be >= 0 (0: all), got {config.replay_examples}")
+    replayed, rest = [], []
+    for item in config.data:
+        (replayed if item in config.replay_data else rest).extend(load_examples([item]))
+    train_replayed, held_replayed = split_by_board(replayed, config.held_out_from)
+    train_rest, held_rest = split_by_board(rest, config.held_out_from)
+    if config.replay_examples and len(train_replayed) > config.replay_examples:
+        train_replayed = random.Random(config.seed).sample(train_replayed, config.replay_examples)
+    return train_replayed + train_rest, held_replayed + held_rest
 
 
 def _image(path: str) -> Image.Image:
@@ -160,8 +181,7 @@ def train(config: TrainConfig, progress: bool = True) -> dict:
     torch.set_num_threads(config.threads)
     torch.set_flush_denormal(True)  # denormal activations made elementwise ops ~3x slower on CPU
     torch.manual_seed(config.seed)
-    examples = load_examples(config.data)
-    train_set, held_out = split_by_board(examples, config.held_out_from)
+    train_set, held_out = training_sets(config)
     if config.max_examples:
         train_set = random.Random(config.seed).sample(train_set, min(config.max_examples, len(train_set)))
     if not train_set:

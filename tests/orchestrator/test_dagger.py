@@ -254,10 +254,12 @@ def test_api_starts_a_dagger_run_as_a_process_and_reports_it(tmp_path, checkpoin
 def test_two_lora_iterations_without_reflect_data(tmp_path, checkpoint, tok):
     """--lora --no-reflect-data over two iterations: the expert data and the samples
     lose their reflect examples; iteration 2 trains a new adapter over iteration 1's
-    merged; the table has the "w/o reflect" row for both iterations."""
+    merged; the table has the "w/o reflect" row for both iterations. --expert-examples 1
+    draws one expert example into each round beside all of its DAgger samples."""
     expert = make_expert_data(tmp_path, checkpoint)
     config = small_config(tmp_path / "runs" / f"lora-{tok}", checkpoint, iterations=2, trajectories=1, lora=True,
-                          lora_rank=4, reflect_data=False, data=(str(expert),), max_steps=2, eval_max_steps=1)
+                          lora_rank=4, reflect_data=False, data=(str(expert),), max_steps=2, eval_max_steps=1,
+                          expert_examples=1)
     summary = run_dagger(config, settings_for(tok, heartbeat_ttl_s=5), progress=False)
     run = tmp_path / "runs" / f"lora-{tok}"
     kept = json.loads((run / "expert_data" / "0" / "llava.json").read_text())
@@ -267,6 +269,9 @@ def test_two_lora_iterations_without_reflect_data(tmp_path, checkpoint, tok):
         assert set(iteration["variants"]) == {"w/o reflect"}
         assert set(iteration["training"]["kinds"]) == {"propose"}
         assert (run / f"iter_{k}" / "checkpoint" / "adapter_config.json").exists()
+        samples = sum(len(json.loads((run / f"iter_{i}" / "dataset" / "llava.json").read_text()))
+                      for i in range(1, k + 1))
+        assert iteration["training"]["train_examples"] == 1 + samples
     assert (run / "iter_2" / "init_merged" / "model.safetensors").exists()
     assert summary["iterations"][1]["policy"] == str(run / "iter_1" / "checkpoint")
     assert summary["table"].splitlines()[2].startswith("| w/o reflect | ")

@@ -18,7 +18,7 @@ from services.common.settings import VLMServerSettings
 from services.vlm_server import prompts
 from services.vlm_server.app import create_vlm_app
 from services.vlm_server.model import ScoreRequest, VLMPolicy, candidates_for
-from services.vlm_server.train import TrainConfig, collate, evaluate_accuracy, load_examples, train
+from services.vlm_server.train import TrainConfig, collate, evaluate_accuracy, load_examples, train, training_sets
 from tests.helpers import serve_app
 
 SPEC = dict(image_size=32, vision_hidden=32, vision_layers=1, text_hidden=32, text_layers=1, text_heads=2)
@@ -166,3 +166,19 @@ def _trainer():
     model = build_tiny_model(TinyLlavaSpec(**SPEC), build_tokenizer())
     optimizer = torch.optim.AdamW(model.parameters())
     return model, optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: 1.0)
+
+
+def test_replay_cap_draws_the_replayed_sets_down_and_keeps_the_rest_whole(tmp_path):
+    expert = write_dataset((tmp_path / "expert").mkdir() or tmp_path / "expert", n=12)  # 6 train, 6 held out
+    new = write_dataset((tmp_path / "new").mkdir() or tmp_path / "new", n=8)  # 4 train, 4 held out
+    base = dict(data=[str(expert), str(new)], out=str(tmp_path / "out"))
+    whole, held = training_sets(TrainConfig(**base))
+    assert len(whole) == 10 and len(held) == 10
+    capped, capped_held = training_sets(TrainConfig(**base, replay_data=[str(expert)], replay_examples=2))
+    roots = [Path(e.images[0]).parent.name for e in capped]
+    assert roots.count("expert") == 2 and roots.count("new") == 4
+    assert len(capped_held) == 10  # held-out examples are never drawn down
+    again, _ = training_sets(TrainConfig(**base, replay_data=[str(expert)], replay_examples=2))
+    assert [e.images for e in again] == [e.images for e in capped]  # the seed fixes the draw
+    with pytest.raises(ValueError, match="replay_data must be a subset of data"):
+        training_sets(TrainConfig(**base, replay_data=[str(tmp_path / "elsewhere")], replay_examples=2))
