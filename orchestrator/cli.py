@@ -132,9 +132,11 @@ def _eval(args: argparse.Namespace) -> int:
         make_dynamics = lambda: None  # noqa: E731
         if "dynamics" in needs:
             if args.in_process:
+                from services.common.settings import DynamicsServerSettings, load_settings
                 from services.dynamics_server.service import LocalDynamics
 
-                local_dynamics = LocalDynamics.load(args.dynamics_checkpoint or _default_dynamics_checkpoint())
+                local_dynamics = LocalDynamics.from_settings(load_settings(DynamicsServerSettings),
+                                                             args.dynamics_checkpoint)
                 make_dynamics = lambda: local_dynamics  # noqa: E731
             else:
                 from orchestrator.clients import HttpDynamicsClient
@@ -186,12 +188,6 @@ def _default_checkpoint() -> str:
     from services.common.settings import VLMServerSettings, load_settings
 
     return str(load_settings(VLMServerSettings).checkpoint_path())
-
-
-def _default_dynamics_checkpoint() -> str:
-    from services.common.settings import DynamicsServerSettings, load_settings
-
-    return str(load_settings(DynamicsServerSettings).checkpoint_path())
 
 
 def _collect(args: argparse.Namespace) -> int:

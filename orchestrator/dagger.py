@@ -810,7 +810,7 @@ class _Phases:
         from services.common.settings import DynamicsServerSettings, load_settings
         from services.dynamics_server.service import LocalDynamics
 
-        local = LocalDynamics.load(c.dynamics_checkpoint or load_settings(DynamicsServerSettings).checkpoint_path())
+        local = LocalDynamics.from_settings(load_settings(DynamicsServerSettings), c.dynamics_checkpoint)
         return lambda: local
 
     # summaries -------------------------------------------------------------------

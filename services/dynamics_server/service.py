@@ -190,6 +190,13 @@ class LocalDynamics:
              ) -> LocalDynamics:
         return cls(load_model(path, device), limits)
 
+    @classmethod
+    def from_settings(cls, settings, checkpoint: str | Path | None = None) -> LocalDynamics:
+        """In process as the server would serve: the settings' checkpoint (unless one is
+        given), device, limits and default denoising steps."""
+        return cls.load(checkpoint or settings.checkpoint_path(), ImagineLimits.from_settings(settings),
+                        settings.device)
+
     def imagine(self, request: ImagineRequest) -> ImagineResponse:
         started = time.perf_counter()
         prepared = prepare_imagine(request, self.limits, self.model.sampling.num_inference_steps)

@@ -131,6 +131,16 @@ def test_http_client_and_local_dynamics_meet_the_protocol(base_url, model) -> No
         bad.close()
 
 
+def test_local_dynamics_from_settings_samples_as_the_server_would(tiny_checkpoint) -> None:
+    """An in-process evaluation honours REFLECTVLM_DYN_DEFAULT_INFERENCE_STEPS and the
+    limits, as the server does."""
+    local = LocalDynamics.from_settings(settings_for(tiny_checkpoint, default_inference_steps=1))
+    answer = local.imagine(ImagineRequest(image=encode_image(scene(4, 30)), action="pick up red", seed=1))
+    assert answer.num_inference_steps == 1
+    with pytest.raises(ImagineInputError, match="at most 4"):
+        local.imagine(ImagineRequest(image=encode_image(scene(4, 30)), actions=["done"] * 5))
+
+
 # --------------------------------------------------------------------------- bad input
 
 
