@@ -57,7 +57,7 @@ import shlex
 import socket
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -897,11 +897,45 @@ def load_run(run_dir: Path) -> list[dict]:
     return [json.loads(f.read_text()) for f in files]
 
 
-def variant_table(iterations: Sequence[dict]) -> str:
+def refused_percent(episodes: Iterable[dict]) -> float | None:
+    """% of steps whose action the simulator refused (picking up with a full gripper,
+    inserting with an empty one, lifting a piece another rests on): the states a
+    policy trained on expert states alone never saw, which DAgger labels. None
+    when there was no step."""
+    steps = [s for episode in episodes for s in episode.get("steps", [])]
+    return 100.0 * sum(not s.get("executed", True) for s in steps) / len(steps) if steps else None
+
+
+def _success_cell(summary: dict, variant: dict) -> str:
+    cell = f"{variant['success_rate']:.1f}"
+    if variant.get("seeds", 1) > 1:
+        cell += f" ± {variant['success_std']:.1f}"
+    return cell
+
+
+def _refused_cell(summary: dict, variant: dict) -> str:
+    eval_dir = summary.get("evaluation", {}).get("eval_dir")
+    results = Path(eval_dir) / "results.jsonl" if eval_dir else None
+    if results is None or not results.exists():
+        return "-"
+    rows = [json.loads(line) for line in results.read_text().splitlines() if line.strip()]
+    value = refused_percent(r for r in rows if r.get("mode") == variant["mode"])
+    return "-" if value is None else f"{value:.1f}"
+
+
+# what a Table 1 cell shows (dagger-table --metric NAME)
+TABLE_METRICS: dict[str, Callable[[dict, dict], str]] = {"success": _success_cell, "refused": _refused_cell}
+
+
+def variant_table(iterations: Sequence[dict], metric: str = "success") -> str:
     """Markdown: one row per variant (paper Table 1 order first), one column per
-    iteration, success % (± std over seeds when there are several). ``iterations``
+    iteration; a cell is the variant's ``metric`` (``TABLE_METRICS``): success % (±
+    std over seeds when there are several), or ``refused_percent``. ``iterations``
     may come from several runs (e.g. one with and one without ``--no-reflect-data``);
     a variant two runs both have is shown once per run."""
+    if metric not in TABLE_METRICS:
+        raise ValueError(f"unknown table metric {metric!r}; expected one of {', '.join(TABLE_METRICS)}")
+    cell_of = TABLE_METRICS[metric]
     rows: dict[str, dict[int, str]] = {}
     owners: dict[str, set[str]] = {}
     for summary in iterations:
@@ -911,10 +945,7 @@ def variant_table(iterations: Sequence[dict]) -> str:
     for summary in iterations:
         for name, v in summary.get("variants", {}).items():
             label = name if len(owners[name]) == 1 else f"{name} ({summary.get('run', '?')})"
-            cell = f"{v['success_rate']:.1f}"
-            if v.get("seeds", 1) > 1:
-                cell += f" ± {v['success_std']:.1f}"
-            rows.setdefault(label, {})[int(summary["iteration"])] = cell
+            rows.setdefault(label, {})[int(summary["iteration"])] = cell_of(summary, v)
     order = [name for name, _, _ in VARIANTS]
 
     def rank(label: str) -> tuple[int, str]:

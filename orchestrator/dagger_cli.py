@@ -65,7 +65,7 @@ def _dagger_table(args: argparse.Namespace) -> int:
         iterations = [s for run in args.runs for s in load_run(Path(run))]
     except FileNotFoundError as exc:
         raise SystemExit(str(exc)) from exc
-    table = variant_table(iterations)
+    table = variant_table(iterations, args.metric)
     if args.out:
         Path(args.out).write_text(table + "\n")
     print(table)
@@ -128,5 +128,8 @@ def add_dagger_commands(sub) -> None:
 
     dt = sub.add_parser("dagger-table", help="the paper's Table 1 from one or more DAgger run directories")
     dt.add_argument("runs", nargs="+", help="run directories (e.g. one trained with, one without reflect data)")
+    dt.add_argument("--metric", choices=["success", "refused"], default="success",
+                    help="what a cell shows: success %% on the evaluation, or the %% of steps whose action the "
+                         "simulator refused")
     dt.add_argument("--out", help="also write the markdown table here")
     dt.set_defaults(func=_dagger_table)
