@@ -914,12 +914,11 @@ def _success_cell(summary: dict, variant: dict) -> str:
 
 
 def _refused_cell(summary: dict, variant: dict) -> str:
+    from .evaluate import load_results
+
     eval_dir = summary.get("evaluation", {}).get("eval_dir")
-    results = Path(eval_dir) / "results.jsonl" if eval_dir else None
-    if results is None or not results.exists():
-        return "-"
-    rows = [json.loads(line) for line in results.read_text().splitlines() if line.strip()]
-    value = refused_percent(r for r in rows if r.get("mode") == variant["mode"])
+    rows = load_results(Path(eval_dir)).values() if eval_dir else ()
+    value = refused_percent(r for r in rows if r["mode"] == variant["mode"])
     return "-" if value is None else f"{value:.1f}"
 
 
@@ -1033,7 +1032,8 @@ class DaggerRunner:
                 data=tuple(self._path(d) for d in req.data), tasks=req.tasks, init_seeds=req.init_seeds,
                 max_steps=req.max_steps, image_size=req.image_size, eval_max_steps=req.eval_max_steps,
                 reflect_data=req.reflect_data, lora=req.lora, epochs=req.epochs, lr=req.lr,
-                batch_size=req.batch_size, expert_examples=req.expert_examples, eval_tasks=req.eval_tasks, eval_seeds=req.eval_seeds,
+                batch_size=req.batch_size, expert_examples=req.expert_examples, eval_tasks=req.eval_tasks,
+                eval_seeds=req.eval_seeds,
                 eval_modes=tuple(req.eval_modes) if req.eval_modes else None, vlm_url=req.vlm_url,
                 sim_urls=tuple(req.sim_urls), dynamics_url=req.dynamics_url,
                 dynamics_checkpoint=self._path(req.dynamics_checkpoint) if req.dynamics_checkpoint else None)

@@ -295,15 +295,16 @@ def make_expert_data(tmp_path, checkpoint):
 
 
 def test_refused_percent_and_a_table_of_it_read_from_each_iterations_results(tmp_path):
-    def episode(mode, executed):
-        return {"mode": mode, "steps": [{"action": "pick up red", "executed": e} for e in executed]}
+    def episode(mode, executed, task=1):
+        return {"mode": mode, "task": {"seed": task}, "init_seed": 0,
+                "steps": [{"action": "pick up red", "executed": e} for e in executed]}
 
     assert refused_percent([episode("propose", [True, False]), episode("propose", [False, False])]) == 75.0
     assert refused_percent([]) is None
     eval_dir = tmp_path / "iter_1" / "eval"
     eval_dir.mkdir(parents=True)
     rows = [episode("propose", [True, True, True, False]), episode("reflect-sim", [True, True])]
-    (eval_dir / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    (eval_dir / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows) + '{"torn')
     summary = {"run": "r", "iteration": 1, "evaluation": {"eval_dir": str(eval_dir)}, "variants": {
         variant_name(True, mode): {"mode": mode, "success_rate": 1.0, "success_std": 0.0, "seeds": 1}
         for mode in ("propose", "reflect-sim")}}
