@@ -32,7 +32,9 @@ Each iteration writes ``iter_k/summary.json`` with its variant rows (paper Table
 reflect@test`` = trained with, tested with propose; ``reflect w/ sim`` = trained with,
 tested with reflect-sim); the run writes ``summary.json`` and ``table.md``.
 :func:`variant_table` puts several runs (one with and one without ``--no-reflect-data``)
-into one table (``reflectvlm dagger-table``).
+into one table (``reflectvlm dagger-table``). :func:`add_evaluation` (``reflectvlm
+dagger-eval``) evaluates finished iterations again (more modes, tasks or seeds;
+iteration 0 is ``--init``) and rewrites the summaries and the table.
 
 Run directory::
 
@@ -43,6 +45,7 @@ Run directory::
     NAME/iter_k/checkpoint/                (save_pretrained + training_record.json)
     NAME/iter_k/eval/                      (results.jsonl, summary.json, results.md)
     NAME/iter_k/summary.json
+    NAME/iter_0/eval/  NAME/iter_0/summary.json   (dagger-eval --iteration 0: the --init policy)
 """
 
 from __future__ import annotations
@@ -747,116 +750,18 @@ class _Phases:
     def _evaluate(self, k: int) -> dict:
         if not self.config.eval_tasks:
             return {"skipped": "--eval-tasks 0"}
-        from services.sim_worker.assembly.tasksets import EVAL_INIT_SEEDS, eval_task_seeds
-
-        from .evaluate import evaluate
-        from .planners import create_planner
-
-        c = self.config
         train_info = self.state.info(k, "train")
-        checkpoint = Path(train_info["checkpoint"])
-        closers: list[Callable[[], None]] = []
-        calls = self.settings.client_options()  # the workers' timeout, retries and token
-        try:
-            if c.sim_urls:
-                from .clients import HttpSimClient
-
-                make_sim = lambda: HttpSimClient(list(c.sim_urls), **calls)  # noqa: E731
-            else:
-                from services.sim_worker.simulator import Simulator
-
-                shared = Simulator(cache_size=8)
-                closers.append(shared.close)
-                make_sim = lambda: shared  # noqa: E731
-            if c.vlm_url:
-                from .clients import HttpPolicyClient
-
-                reload_vlm(c.vlm_url, checkpoint, train_info["model_version"], token=calls["token"])
-                make_policy = lambda: HttpPolicyClient(c.vlm_url, **calls)  # noqa: E731
-            else:
-                import torch
-
-                from services.vlm_server.service import LocalPolicy
-
-                torch.set_num_threads(c.train_threads)
-                local = LocalPolicy.load(checkpoint)
-                make_policy = lambda: local  # noqa: E731
-
-            make_dynamics = self._dynamics(calls) if "reflect-diffusion" in c.modes else (lambda: None)
-
-            def make_planner(mode: str):
-                return create_planner(mode, sim=make_sim(), policy=make_policy(), dynamics=make_dynamics(),
-                                      horizon=c.horizon, seed=0)
-
-            summary = evaluate(list(c.modes), eval_task_seeds(c.eval_tasks), list(EVAL_INIT_SEEDS[: c.eval_seeds]),
-                               make_planner, make_sim, iteration_dir(c, k) / "eval", concurrency=c.eval_concurrency,
-                               max_steps=c.eval_max_steps, progress=self.progress, filmstrips=0)
-        finally:
-            for close in closers:
-                close()
-        modes = {mode: {key: m[key] for key in ("success_rate", "success_std", "success_by_seed", "episodes",
-                                                   "completed", "failed", "steps_mean", "model_versions")}
-                 for mode, m in summary["modes"].items()}
-        return {"modes": modes, "eval_dir": str(iteration_dir(c, k) / "eval")}
-
-    def _dynamics(self, calls: dict[str, Any]) -> Callable[[], Any]:
-        """The imagination of ``reflect-diffusion`` (the paper's "reflect w/ diffusion"
-        row): the dynamics server at ``dynamics_url``, else the checkpoint in process."""
-        c = self.config
-        if c.dynamics_url:
-            from .clients import HttpDynamicsClient
-
-            return lambda: HttpDynamicsClient(c.dynamics_url, **calls)
-        from services.common.settings import DynamicsServerSettings, load_settings
-        from services.dynamics_server.service import LocalDynamics
-
-        local = LocalDynamics.from_settings(load_settings(DynamicsServerSettings), c.dynamics_checkpoint)
-        return lambda: local
+        return evaluate_policy(Path(train_info["checkpoint"]), train_info["model_version"],
+                               EvalSpec.of_config(self.config), iteration_dir(self.config, k) / "eval",
+                               self.settings, self.progress)
 
     # summaries -------------------------------------------------------------------
 
-    def _iteration_summary(self, k: int) -> dict:
-        phases = self.state.iteration(k)["phases"]
-        evaluation = phases.get("evaluate", {})
-        variants = {}
-        for mode, m in evaluation.get("modes", {}).items():
-            variants[variant_name(self.config.reflect_data, mode)] = {
-                "mode": mode, "trained_with_reflect_data": self.config.reflect_data,
-                "success_rate": m["success_rate"], "success_std": m["success_std"],
-                "seeds": len(m["success_by_seed"]), "episodes": m["completed"]}
-        enqueue, rollouts, aggregate_ = phases["enqueue"], phases["rollouts"], phases["aggregate"]
-        return {
-            "run": self.config.name,
-            "iteration": k,
-            "trained_with_reflect_data": self.config.reflect_data,
-            "policy": enqueue["policy"],
-            "policy_version": enqueue["policy_version"],
-            "rollouts": {"jobs": len(enqueue["jobs"]), "complete": rollouts["complete"],
-                         "failed": len(rollouts["failed"]), "wall_s": rollouts["wall_s"],
-                         "rollouts_per_min": rollouts["rollouts_per_min"], "p": self.config.p,
-                         "horizon": self.config.horizon},
-            "dataset": aggregate_["dataset"],
-            "train_data": aggregate_["train_data"],
-            "training": phases["train"],
-            "reload": phases["reload"],
-            "evaluation": evaluation,
-            "variants": variants,
-        }
-
     def _write_iteration_summary(self, k: int) -> dict:
-        summary = self._iteration_summary(k)
-        _write_json(iteration_dir(self.config, k) / SUMMARY_FILE, summary)
-        return summary
+        return write_iteration_summary(self.state, k)
 
     def _write_run_summary(self) -> dict:
-        iterations = [self._iteration_summary(k) for k in range(1, self.config.iterations + 1)
-                      if self.state.done(k, PHASES[-1])]
-        table = variant_table(iterations)
-        summary = {"run": self.config.name, "config": self.config.to_json(), "command": self.config.command(),
-                   "iterations": iterations, "table": table}
-        _write_json(Path(self.config.out_dir) / SUMMARY_FILE, summary)
-        (Path(self.config.out_dir) / TABLE_FILE).write_text(table + "\n")
-        return summary
+        return write_run_summary(self.state)
 
 
 def run_dagger(config: DaggerConfig, settings: WorkerSettings, hooks: DaggerHooks | None = None,
@@ -873,6 +778,234 @@ def run_dagger(config: DaggerConfig, settings: WorkerSettings, hooks: DaggerHook
         raise
     state.data.update(status="completed", error=None)
     state.save()
+    return summary
+
+
+# ------------------------------------------------------------------- the evaluation
+
+# what an iteration's evaluation keeps per mode (the rest stays in its eval_dir)
+MODE_FIELDS = ("success_rate", "success_std", "success_by_seed", "episodes", "completed", "failed", "steps_mean",
+               "model_versions")
+
+
+@dataclass(frozen=True)
+class EvalSpec:
+    """How a DAgger checkpoint is evaluated: which modes on the first ``tasks`` tasks of
+    eval100, with which clients (URLs, else everything in process)."""
+
+    modes: tuple[str, ...]
+    tasks: int
+    seeds: int = 1
+    max_steps: int = 50
+    concurrency: int = 1
+    threads: int = 1
+    horizon: int = 5
+    vlm_url: str | None = None
+    sim_urls: tuple[str, ...] = ()
+    dynamics_urls: tuple[str, ...] = ()  # reflect-diffusion: dynamics servers, else a checkpoint in process
+    dynamics_checkpoint: str | None = None
+
+    def __post_init__(self) -> None:
+        from .planners import PLANNERS
+
+        object.__setattr__(self, "modes", tuple(self.modes))
+        if self.dynamics_checkpoint is not None:
+            object.__setattr__(self, "dynamics_checkpoint", _absolute(self.dynamics_checkpoint))
+        if not self.modes:
+            raise ValueError("at least one eval mode is needed")
+        unknown = [m for m in self.modes if m not in PLANNERS]
+        if unknown:
+            raise ValueError(f"unknown eval mode(s) {unknown}; registered modes: {', '.join(sorted(PLANNERS))}")
+        if not 1 <= self.tasks <= 100:
+            raise ValueError(f"eval tasks must be 1..100 (the first N tasks of eval100), got {self.tasks}")
+        if not 1 <= self.seeds <= 5:
+            raise ValueError(f"eval seeds must be 1..5, got {self.seeds}")
+        if self.dynamics_checkpoint is not None and not Path(self.dynamics_checkpoint).is_dir():
+            raise ValueError(f"dynamics checkpoint {self.dynamics_checkpoint} is not a checkpoint directory")
+
+    @classmethod
+    def of_config(cls, c: DaggerConfig) -> EvalSpec:
+        return cls(modes=c.modes, tasks=c.eval_tasks, seeds=c.eval_seeds, max_steps=c.eval_max_steps,
+                   concurrency=c.eval_concurrency, threads=c.train_threads, horizon=c.horizon, vlm_url=c.vlm_url,
+                   sim_urls=c.sim_urls, dynamics_urls=(c.dynamics_url,) if c.dynamics_url else (),
+                   dynamics_checkpoint=c.dynamics_checkpoint)
+
+
+def evaluate_policy(checkpoint: Path, version: str, spec: EvalSpec, out_dir: Path, settings: WorkerSettings,
+                    progress: bool = True) -> dict:
+    """:func:`orchestrator.evaluate.evaluate` of one checkpoint into ``out_dir`` (episodes
+    already there are not run again); the per-mode figures an iteration keeps."""
+    from services.sim_worker.assembly.tasksets import EVAL_INIT_SEEDS, eval_task_seeds
+
+    from .evaluate import evaluate
+    from .planners import create_planner
+
+    closers: list[Callable[[], None]] = []
+    calls = settings.client_options()  # the workers' timeout, retries and token
+    try:
+        if spec.sim_urls:
+            from .clients import HttpSimClient
+
+            make_sim = lambda: HttpSimClient(list(spec.sim_urls), **calls)  # noqa: E731
+        else:
+            from services.sim_worker.simulator import Simulator
+
+            shared = Simulator(cache_size=8)
+            closers.append(shared.close)
+            make_sim = lambda: shared  # noqa: E731
+        if spec.vlm_url:
+            from .clients import HttpPolicyClient
+
+            reload_vlm(spec.vlm_url, checkpoint, version, token=calls["token"])
+            make_policy = lambda: HttpPolicyClient(spec.vlm_url, **calls)  # noqa: E731
+        else:
+            import torch
+
+            from services.vlm_server.service import LocalPolicy
+
+            torch.set_num_threads(spec.threads)
+            local = LocalPolicy.load(checkpoint)
+            make_policy = lambda: local  # noqa: E731
+        make_dynamics = _dynamics(spec, calls) if "reflect-diffusion" in spec.modes else (lambda: None)
+
+        def make_planner(mode: str):
+            return create_planner(mode, sim=make_sim(), policy=make_policy(), dynamics=make_dynamics(),
+                                  horizon=spec.horizon, seed=0)
+
+        summary = evaluate(list(spec.modes), eval_task_seeds(spec.tasks), list(EVAL_INIT_SEEDS[: spec.seeds]),
+                           make_planner, make_sim, out_dir, concurrency=spec.concurrency, max_steps=spec.max_steps,
+                           progress=progress, filmstrips=0)
+    finally:
+        for close in closers:
+            close()
+    modes = {mode: {key: m[key] for key in MODE_FIELDS} for mode, m in summary["modes"].items()}
+    return {"modes": modes, "eval_dir": str(out_dir)}
+
+
+def _dynamics(spec: EvalSpec, calls: dict[str, Any]) -> Callable[[], Any]:
+    """The imagination of ``reflect-diffusion`` (the paper's "reflect w/ diffusion"
+    row): the dynamics servers (one client per episode thread, round robin), else the
+    checkpoint in process."""
+    if spec.dynamics_urls:
+        from .clients import HttpDynamicsClient
+
+        return lambda: HttpDynamicsClient(list(spec.dynamics_urls), **calls)
+    from services.common.settings import DynamicsServerSettings, load_settings
+    from services.dynamics_server.service import LocalDynamics
+
+    local = LocalDynamics.from_settings(load_settings(DynamicsServerSettings), spec.dynamics_checkpoint)
+    return lambda: local
+
+
+def add_evaluation(run_dir: Path, iterations: Sequence[int], spec: EvalSpec, settings: WorkerSettings,
+                   progress: bool = True) -> dict:
+    """Evaluate finished iterations of a DAgger run again, with more modes, tasks or
+    seeds (``reflectvlm dagger-eval``); iteration 0 is the run's ``--init`` policy (the
+    paper's BC column). Episodes go to ``iter_k/eval`` beside the loop's (those already
+    there are not run again); an iteration's evaluation becomes every episode in that
+    directory, and its summary, the run's summary and ``table.md`` are rewritten.
+    Returns the run summary."""
+    from services.vlm_server.model import checkpoint_version
+
+    from .evaluate import load_results, markdown_table, summarize
+
+    path = Path(run_dir) / STATE_FILE
+    if not path.exists():
+        raise DaggerError(f"{run_dir} holds no {STATE_FILE}: not a DAgger run directory")
+    state = DaggerState(path, json.loads(path.read_text()))
+    if state.data.get("status") == "running" and _pid_alive(state.data):
+        raise DaggerError(f"the DAgger run in {run_dir} is running (pid {state.data['pid']}); add evaluations once "
+                          "it has stopped, so that neither writes over the other's state")
+    config = state.data["config"]
+    for k in iterations:
+        if k == 0:
+            checkpoint = Path(config["init"])
+            if not checkpoint.is_dir():
+                raise DaggerError(f"iteration 0's policy (the run's --init) {checkpoint} is not a directory")
+            version = checkpoint_version(checkpoint)
+        else:
+            phases = state.data["iterations"].get(str(k), {}).get("phases", {})
+            if "evaluate" not in phases:
+                raise DaggerError(f"iteration {k} of {run_dir} has not finished (phases done: "
+                                  f"{', '.join(phases) or 'none'}; the run has {config['iterations']}): resume the "
+                                  "run first")
+            checkpoint, version = Path(phases["train"]["checkpoint"]), phases["train"]["model_version"]
+        out_dir = Path(run_dir) / f"iter_{k}" / "eval"
+        logger.info("iteration %d: evaluating %s with %s on %d task(s)", k, checkpoint, ",".join(spec.modes),
+                    spec.tasks)
+        evaluate_policy(checkpoint, version, spec, out_dir, settings, progress)
+        everything = summarize(list(load_results(out_dir).values()))  # the loop's episodes and these
+        (out_dir / "summary.json").write_text(json.dumps(everything, indent=2) + "\n")
+        (out_dir / "results.md").write_text(markdown_table(everything) + "\n")
+        record = state.iteration(k)["phases"].get("evaluate", {})
+        added = record.get("added", []) + [{"at": _now(), **asdict(spec)}]
+        modes = {mode: {key: m[key] for key in MODE_FIELDS} for mode, m in everything["modes"].items()}
+        state.mark(k, "evaluate", modes=modes, eval_dir=str(out_dir), added=added)
+        write_iteration_summary(state, k)
+    return write_run_summary(state)
+
+
+# ---------------------------------------------------------------------- the summaries
+
+
+def iteration_summary(state: DaggerState, k: int) -> dict:
+    """Iteration k's record: what it rolled out, trained and scored, and its Table 1
+    rows. Iteration 0 (an evaluation of ``--init`` added by ``dagger-eval``) has only
+    the evaluation."""
+    config = state.data["config"]
+    reflect_data = bool(config["reflect_data"])
+    phases = state.iteration(k)["phases"]
+    evaluation = phases.get("evaluate", {})
+    variants = {}
+    for mode, m in evaluation.get("modes", {}).items():
+        variants[variant_name(reflect_data, mode)] = {
+            "mode": mode, "trained_with_reflect_data": reflect_data,
+            "success_rate": m["success_rate"], "success_std": m["success_std"],
+            "seeds": len(m["success_by_seed"]), "episodes": m["completed"]}
+    summary = {"run": state.data["run"], "iteration": k, "trained_with_reflect_data": reflect_data}
+    if k == 0:
+        init = Path(config["init"])
+        from services.vlm_server.model import checkpoint_version
+
+        return {**summary, "policy": str(init), "policy_version": checkpoint_version(init) if init.is_dir() else None,
+                "evaluation": evaluation, "variants": variants}
+    enqueue, rollouts, aggregate_ = phases["enqueue"], phases["rollouts"], phases["aggregate"]
+    return {
+        **summary,
+        "policy": enqueue["policy"],
+        "policy_version": enqueue["policy_version"],
+        "rollouts": {"jobs": len(enqueue["jobs"]), "complete": rollouts["complete"],
+                     "failed": len(rollouts["failed"]), "wall_s": rollouts["wall_s"],
+                     "rollouts_per_min": rollouts["rollouts_per_min"], "p": config["p"],
+                     "horizon": config["horizon"]},
+        "dataset": aggregate_["dataset"],
+        "train_data": aggregate_["train_data"],
+        "training": phases["train"],
+        "reload": phases["reload"],
+        "evaluation": evaluation,
+        "variants": variants,
+    }
+
+
+def write_iteration_summary(state: DaggerState, k: int) -> dict:
+    summary = iteration_summary(state, k)
+    _write_json(state.path.parent / f"iter_{k}" / SUMMARY_FILE, summary)
+    return summary
+
+
+def write_run_summary(state: DaggerState) -> dict:
+    """``summary.json`` and ``table.md`` of the run: every finished iteration, and
+    iteration 0 when it was evaluated."""
+    config = state.data["config"]
+    finished = [k for k in range(1, config["iterations"] + 1) if PHASES[-1] in state.iteration(k)["phases"]]
+    if "evaluate" in state.data["iterations"].get("0", {}).get("phases", {}):
+        finished.insert(0, 0)
+    iterations = [iteration_summary(state, k) for k in finished]
+    table = variant_table(iterations)
+    summary = {"run": state.data["run"], "config": config, "command": state.data.get("command"),
+               "iterations": iterations, "table": table}
+    _write_json(state.path.parent / SUMMARY_FILE, summary)
+    (state.path.parent / TABLE_FILE).write_text(table + "\n")
     return summary
 
 
@@ -929,7 +1062,8 @@ TABLE_METRICS: dict[str, Callable[[dict, dict], str]] = {"success": _success_cel
 def variant_table(iterations: Sequence[dict], metric: str = "success") -> str:
     """Markdown: one row per variant (paper Table 1 order first), one column per
     iteration; a cell is the variant's ``metric`` (``TABLE_METRICS``): success % (±
-    std over seeds when there are several), or ``refused_percent``. ``iterations``
+    std over seeds when there are several), or ``refused_percent``; a cell whose episode
+    count differs from the table's most common one shows it (``n=20``). ``iterations``
     may come from several runs (e.g. one with and one without ``--no-reflect-data``);
     a variant two runs both have is shown once per run."""
     if metric not in TABLE_METRICS:
@@ -941,10 +1075,15 @@ def variant_table(iterations: Sequence[dict], metric: str = "success") -> str:
         for name in summary.get("variants", {}):
             owners.setdefault(name, set()).add(summary.get("run", "?"))
     columns = sorted({int(s["iteration"]) for s in iterations})
+    counts = [v.get("episodes") for s in iterations for v in s.get("variants", {}).values() if v.get("episodes")]
+    usual = max(set(counts), key=counts.count) if counts else None
     for summary in iterations:
         for name, v in summary.get("variants", {}).items():
             label = name if len(owners[name]) == 1 else f"{name} ({summary.get('run', '?')})"
-            rows.setdefault(label, {})[int(summary["iteration"])] = cell_of(summary, v)
+            cell = cell_of(summary, v)
+            if v.get("episodes") and v["episodes"] != usual:  # a cell measured on fewer (or more) episodes says so
+                cell += f" (n={v['episodes']})"
+            rows.setdefault(label, {})[int(summary["iteration"])] = cell
     order = [name for name, _, _ in VARIANTS]
 
     def rank(label: str) -> tuple[int, str]:

@@ -1,4 +1,4 @@
-"""The DAgger subcommands of ``reflectvlm`` (``worker``, ``dagger``, ``dagger-table``),
+"""The DAgger subcommands of ``reflectvlm`` (``worker``, ``dagger``, ``dagger-eval``, ``dagger-table``),
 added to the parser by :func:`add_dagger_commands`. Thin: parse, then call."""
 
 from __future__ import annotations
@@ -59,6 +59,38 @@ def _dagger(args: argparse.Namespace) -> int:
     return 0
 
 
+def _dagger_eval(args: argparse.Namespace) -> int:
+    import json
+
+    from orchestrator.cli import _modes
+    from orchestrator.dagger import STATE_FILE, DaggerError, EvalSpec, add_evaluation
+    from services.common.http import configure_logging
+    from services.common.settings import SettingsError, WorkerSettings, load_settings
+
+    state_file = Path(args.run) / STATE_FILE
+    if not state_file.exists():
+        raise SystemExit(f"{args.run} holds no {STATE_FILE}: not a DAgger run directory")
+    config = json.loads(state_file.read_text())["config"]
+    try:
+        settings = load_settings(WorkerSettings)
+        spec = EvalSpec(modes=tuple(_modes(args.modes)), tasks=args.tasks, seeds=args.seeds,
+                        max_steps=args.max_steps, concurrency=args.concurrency, threads=args.torch_threads,
+                        horizon=config["horizon"], vlm_url=args.vlm_url, sim_urls=tuple(args.sim_url or ()),
+                        dynamics_urls=tuple(args.dynamics_url or ()), dynamics_checkpoint=args.dynamics_checkpoint)
+    except (SettingsError, ValueError) as exc:
+        raise SystemExit(str(exc)) from exc
+    configure_logging(settings.log_level, json_lines=False)
+    iterations = args.iteration if args.iteration is not None else [config["iterations"]]
+    try:
+        summary = add_evaluation(Path(args.run), iterations, spec, settings, progress=not args.quiet)
+    except DaggerError as exc:
+        print(f"reflectvlm dagger-eval: {exc}", file=sys.stderr)
+        return 2
+    print(summary["table"])
+    print(f"\nwrote {args.run}/summary.json, {args.run}/table.md")
+    return 0
+
+
 def _dagger_table(args: argparse.Namespace) -> int:
     from orchestrator.dagger import load_run, variant_table
 
@@ -74,7 +106,7 @@ def _dagger_table(args: argparse.Namespace) -> int:
 
 
 def add_dagger_commands(sub) -> None:
-    """Add ``worker``, ``dagger`` and ``dagger-table`` to ``reflectvlm``'s subparsers."""
+    """Add ``worker``, ``dagger``, ``dagger-eval`` and ``dagger-table`` to ``reflectvlm``'s subparsers."""
     wk = sub.add_parser("worker", help="pull DAgger rollout jobs from the Redis queue and run them")
     wk.add_argument("--queue", help="queue name (default: REFLECTVLM_WORKER_QUEUE, reflectvlm-dagger)")
     wk.add_argument("--redis-url", help="Redis (default: REFLECTVLM_WORKER_REDIS_URL)")
@@ -126,6 +158,25 @@ def add_dagger_commands(sub) -> None:
     dg.add_argument("--seed", type=int, default=0)
     dg.add_argument("--quiet", action="store_true", help="no progress bars")
     dg.set_defaults(func=_dagger)
+
+    de = sub.add_parser("dagger-eval", help="evaluate finished iterations of a DAgger run again (more modes, tasks "
+                                            "or seeds), adding to its table")
+    de.add_argument("run", help="the run directory")
+    de.add_argument("--iteration", type=int, action="append",
+                    help="iteration to evaluate (repeatable; 0: the run's --init policy; default: the last)")
+    de.add_argument("--modes", action="append", required=True, help="test modes, e.g. reflect-diffusion")
+    de.add_argument("--tasks", type=int, default=100, help="the first N tasks of eval100")
+    de.add_argument("--seeds", type=int, default=1, help="seed runs (1..5)")
+    de.add_argument("--max-steps", type=int, default=50)
+    de.add_argument("--concurrency", type=int, default=1, help="episodes at a time")
+    de.add_argument("--torch-threads", type=int, default=1, help="torch threads of an in-process VLM")
+    de.add_argument("--vlm-url", help="a vlm_server to evaluate through (reloaded with each iteration's checkpoint)")
+    de.add_argument("--sim-url", action="append", help="sim worker URL(s) (default: the simulator in process)")
+    de.add_argument("--dynamics-url", action="append",
+                    help="dynamics server URL(s) for reflect-diffusion (default: the dynamics checkpoint in process)")
+    de.add_argument("--dynamics-checkpoint", help="dynamics checkpoint in process (default: REFLECTVLM_DYN_CHECKPOINT)")
+    de.add_argument("--quiet", action="store_true", help="no progress bars")
+    de.set_defaults(func=_dagger_eval)
 
     dt = sub.add_parser("dagger-table", help="the paper's Table 1 from one or more DAgger run directories")
     dt.add_argument("runs", nargs="+", help="run directories (e.g. one trained with, one without reflect data)")

@@ -5,7 +5,6 @@ resumes without enqueueing again; the variant table; the CLI's Redis-down error.
 from __future__ import annotations
 
 import dataclasses
-
 import json
 import subprocess
 import sys
@@ -312,3 +311,81 @@ def test_refused_percent_and_a_table_of_it_read_from_each_iterations_results(tmp
     assert lines[2:] == ["| w/o reflect@test | 25.0 |", "| reflect w/ sim | 0.0 |"]
     with pytest.raises(ValueError, match="unknown table metric 'speed'; expected one of success, refused"):
         variant_table([summary], metric="speed")
+
+
+def finished_run(run_dir, checkpoint) -> DaggerConfig:
+    """A run whose one iteration has finished without an evaluation (--eval-tasks 0),
+    its phases recorded as the loop records them; iteration 1's checkpoint is ``checkpoint``."""
+    config = small_config(run_dir, checkpoint, eval_tasks=0)
+    state = DaggerState.open(config)
+    state.mark(1, "enqueue", jobs=[], policy=str(checkpoint), policy_version="v0")
+    state.mark(1, "rollouts", complete=2, failed=[], wall_s=1.0, rollouts_per_min=120.0)
+    state.mark(1, "aggregate", dataset={"episodes": 2}, train_data=[], expert_data=[], kinds=["propose"])
+    state.mark(1, "train", checkpoint=str(checkpoint), model_version="v1", steps=1)
+    state.mark(1, "reload", skipped="no --vlm-url")
+    state.mark(1, "evaluate", skipped="--eval-tasks 0")
+    state.data.update(status="completed")
+    state.save()
+    return config
+
+
+def test_dagger_eval_adds_modes_and_iteration_0_to_a_finished_run_without_rerunning_episodes(tmp_path, checkpoint,
+                                                                                            capsys):
+    from orchestrator.cli import main
+
+    run = tmp_path / "run"
+    finished_run(run, checkpoint)
+    base = ["dagger-eval", str(run), "--tasks", "1", "--max-steps", "2", "--quiet"]
+    assert main(base + ["--iteration", "0", "--iteration", "1", "--modes", "propose"]) == 0
+    assert "| w/o reflect@test | " in capsys.readouterr().out
+    assert main(base + ["--modes", "propose,reflect-sim"]) == 0  # default: the last iteration
+    results = [json.loads(line) for line in (run / "iter_1" / "eval" / "results.jsonl").read_text().splitlines()]
+    assert sorted(r["mode"] for r in results) == ["propose", "reflect-sim"]  # propose's episode not run again
+    state = json.loads((run / "state.json").read_text())
+    evaluation = state["iterations"]["1"]["phases"]["evaluate"]
+    assert set(evaluation["modes"]) == {"propose", "reflect-sim"} and len(evaluation["added"]) == 2
+    assert evaluation["added"][1]["modes"] == ["propose", "reflect-sim"] and evaluation["added"][1]["tasks"] == 1
+    eval_summary = json.loads((run / "iter_1" / "eval" / "summary.json").read_text())
+    assert set(eval_summary["modes"]) == {"propose", "reflect-sim"}  # every episode of the directory
+    assert json.loads((run / "iter_0" / "summary.json").read_text())["policy"] == str(checkpoint)
+    table = (run / "table.md").read_text().splitlines()
+    assert table[0] == "| variant | iter 0 | iter 1 |"
+    assert table[2].startswith("| w/o reflect@test | ") and table[3].startswith("| reflect w/ sim | - | ")
+    assert json.loads((run / "summary.json").read_text())["table"] == "\n".join(table)
+    from orchestrator.dagger import load_run
+
+    assert [s["iteration"] for s in load_run(run)] == [0, 1]
+
+
+def test_dagger_eval_refuses_an_unfinished_iteration_a_running_run_and_a_directory_that_is_no_run(tmp_path,
+                                                                                                checkpoint):
+    from orchestrator.dagger import EvalSpec, add_evaluation
+
+    run = tmp_path / "run"
+    finished_run(run, checkpoint)
+    spec = EvalSpec(modes=("propose",), tasks=1, max_steps=1)
+    settings = settings_for("no-redis-needed")
+    with pytest.raises(DaggerError, match=r"iteration 2 of .* has not finished \(phases done: none; the run has 1\)"):
+        add_evaluation(run, [2], spec, settings, progress=False)
+    state = json.loads((run / "state.json").read_text())
+    (run / "state.json").write_text(json.dumps({**state, "status": "running"}))  # this process's pid and host
+    with pytest.raises(DaggerError, match="is running .*add evaluations once it has stopped"):
+        add_evaluation(run, [1], spec, settings, progress=False)
+    with pytest.raises(DaggerError, match="holds no state.json: not a DAgger run directory"):
+        add_evaluation(tmp_path, [1], spec, settings, progress=False)
+    with pytest.raises(ValueError, match=r"eval tasks must be 1..100 .*got 0"):
+        EvalSpec(modes=("propose",), tasks=0)
+    with pytest.raises(ValueError, match=r"unknown eval mode\(s\) \['fly'\]"):
+        EvalSpec(modes=("fly",), tasks=1)
+
+
+def test_a_table_cell_on_fewer_episodes_than_the_rest_says_how_many():
+    def iteration(k, rates):
+        return {"run": "r", "iteration": k, "variants": {
+            variant_name(True, mode): {"mode": mode, "success_rate": rate, "success_std": 0.0, "seeds": 1,
+                                       "episodes": n} for mode, (rate, n) in rates.items()}}
+
+    table = variant_table([iteration(0, {"propose": (2.0, 100), "reflect-diffusion": (5.0, 20)}),
+                           iteration(3, {"propose": (5.0, 100), "reflect-diffusion": (4.0, 100)})])
+    assert table.splitlines()[2:] == ["| w/o reflect@test | 2.0 | 5.0 |",
+                                      "| reflect w/ diffusion | 5.0 (n=20) | 4.0 |"]
