@@ -41,7 +41,7 @@ from services.common.schemas import RequestModel, ResponseModel, TaskSpec
 from services.common.settings import OrchestratorSettings, WorkerSettings, env_var, load_settings
 
 from .clients import CallMetrics, HttpPolicyClient, HttpSimClient, PolicyClient, ServiceError, SimClient
-from .dagger import DaggerRunner, DaggerRunRequest  # the DAgger routes (end of create_orchestrator_app)
+from .dagger import DaggerEvalRequest, DaggerRunner, DaggerRunRequest  # the DAgger routes (end of the app)
 from .episode import MAX_STEPS, run_episode
 from .jobs import QueueCollector
 from .planners import PLANNERS, Planner, create_planner
@@ -505,6 +505,12 @@ def create_orchestrator_app(
     def create_dagger_run(req: DaggerRunRequest) -> JSONResponse:
         """Start (or resume) a DAgger run as a `reflectvlm dagger` process; poll ``GET /v1/dagger/runs/{id}``."""
         return JSONResponse(dagger_runs.submit(req), status_code=202)
+
+    @app.post("/v1/dagger/runs/{run_id}/evaluations", status_code=202, tags=["dagger"])
+    def add_dagger_evaluation(run_id: str, req: DaggerEvalRequest) -> JSONResponse:
+        """Evaluate finished iterations of a stopped run again (`reflectvlm dagger-eval` as a
+        process): more modes, tasks or seeds; the run's table grows. Poll ``GET /v1/dagger/runs/{id}``."""
+        return JSONResponse(found(dagger_runs.add_evaluation(run_id, req), "DAgger run", run_id), status_code=202)
 
     @app.get("/v1/dagger/runs/{run_id}", tags=["dagger"])
     def get_dagger_run(run_id: str) -> JSONResponse:

@@ -79,6 +79,7 @@ PHASES = ("enqueue", "rollouts", "aggregate", "train", "reload", "evaluate")
 STATE_FILE = "state.json"
 SUMMARY_FILE = "summary.json"
 TABLE_FILE = "table.md"
+EVAL_LOG = "dagger-eval.log"  # the log of an evaluation the API started
 STATE_VERSION = 1
 DEFAULT_EVAL_MODES = ("propose", "reflect-sim")
 
@@ -897,6 +898,26 @@ def _dynamics(spec: EvalSpec, calls: dict[str, Any]) -> Callable[[], Any]:
     return lambda: local
 
 
+def evaluation_target(state: dict, run_dir: Path, k: int) -> tuple[Path, str]:
+    """The checkpoint and version iteration k of a run (its ``state.json``) is
+    evaluated with: ``--init`` for 0, else the iteration's, once it has finished."""
+    from services.vlm_server.model import checkpoint_version
+
+    config = state["config"]
+    if k == 0:
+        checkpoint = Path(config["init"])
+        if not checkpoint.is_dir():
+            raise DaggerError(f"iteration 0's policy (the run's --init) {checkpoint} is not a directory")
+        return checkpoint, checkpoint_version(checkpoint)
+    if k < 0:
+        raise DaggerError(f"iterations are numbered 0 (the --init policy) to {config['iterations']}, got {k}")
+    phases = state["iterations"].get(str(k), {}).get("phases", {})
+    if PHASES[-1] not in phases:
+        raise DaggerError(f"iteration {k} of {run_dir} has not finished (phases done: {', '.join(phases) or 'none'}; "
+                          f"the run has {config['iterations']}): resume the run first")
+    return Path(phases["train"]["checkpoint"]), phases["train"]["model_version"]
+
+
 def add_evaluation(run_dir: Path, iterations: Sequence[int], spec: EvalSpec, settings: WorkerSettings,
                    progress: bool = True) -> dict:
     """Evaluate finished iterations of a DAgger run again, with more modes, tasks or
@@ -905,8 +926,6 @@ def add_evaluation(run_dir: Path, iterations: Sequence[int], spec: EvalSpec, set
     there are not run again); an iteration's evaluation becomes every episode in that
     directory, and its summary, the run's summary and ``table.md`` are rewritten.
     Returns the run summary."""
-    from services.vlm_server.model import checkpoint_version
-
     from .evaluate import load_results, markdown_table, summarize
 
     path = Path(run_dir) / STATE_FILE
@@ -916,20 +935,8 @@ def add_evaluation(run_dir: Path, iterations: Sequence[int], spec: EvalSpec, set
     if state.data.get("status") == "running" and _pid_alive(state.data):
         raise DaggerError(f"the DAgger run in {run_dir} is running (pid {state.data['pid']}); add evaluations once "
                           "it has stopped, so that neither writes over the other's state")
-    config = state.data["config"]
-    for k in iterations:
-        if k == 0:
-            checkpoint = Path(config["init"])
-            if not checkpoint.is_dir():
-                raise DaggerError(f"iteration 0's policy (the run's --init) {checkpoint} is not a directory")
-            version = checkpoint_version(checkpoint)
-        else:
-            phases = state.data["iterations"].get(str(k), {}).get("phases", {})
-            if "evaluate" not in phases:
-                raise DaggerError(f"iteration {k} of {run_dir} has not finished (phases done: "
-                                  f"{', '.join(phases) or 'none'}; the run has {config['iterations']}): resume the "
-                                  "run first")
-            checkpoint, version = Path(phases["train"]["checkpoint"]), phases["train"]["model_version"]
+    targets = {k: evaluation_target(state.data, Path(run_dir), k) for k in iterations}  # all checked first
+    for k, (checkpoint, version) in targets.items():
         out_dir = Path(run_dir) / f"iter_{k}" / "eval"
         logger.info("iteration %d: evaluating %s with %s on %d task(s)", k, checkpoint, ",".join(spec.modes),
                     spec.tasks)
@@ -1138,6 +1145,23 @@ class DaggerRunRequest(RequestModel):
         None, description="else this dynamics checkpoint in process (relative: repo root; default: the shipped one)")
 
 
+class DaggerEvalRequest(RequestModel):
+    """``POST /v1/dagger/runs/{run_id}/evaluations``: the ``reflectvlm dagger-eval``
+    options; episodes already in an iteration's evaluation are not run again."""
+
+    iterations: list[int] | None = Field(None, description="iterations to evaluate (0: the run's --init policy); "
+                                                            "default: the run's last")
+    modes: list[str] = Field(min_length=1, description="test modes, e.g. [\"reflect-diffusion\"]")
+    tasks: int = Field(100, ge=1, le=100, description="the first N tasks of eval100")
+    seeds: int = Field(1, ge=1, le=5)
+    max_steps: int = Field(50, ge=1, le=500)
+    concurrency: int = Field(1, ge=1, le=64, description="episodes at a time")
+    vlm_url: str | None = None
+    sim_urls: list[str] = Field(default_factory=list)
+    dynamics_urls: list[str] = Field(default_factory=list, description="dynamics servers for reflect-diffusion")
+    dynamics_checkpoint: str | None = Field(None, description="else this dynamics checkpoint in process")
+
+
 class DaggerRunner:
     """The orchestrator's side of ``POST /v1/dagger/runs``: each run is a
     ``reflectvlm dagger`` child process (so training never runs inside the API), in
@@ -1195,6 +1219,59 @@ class DaggerRunner:
         return {"run_id": req.name, "status": "running", "run_dir": config.out_dir, "pid": proc.process.pid,
                 "command": config.command()}
 
+    def add_evaluation(self, name: str, req: Any) -> dict | None:
+        """Start ``reflectvlm dagger-eval`` on a stopped run (None: no such run)."""
+        from services.common.http import ClientError
+
+        run_dir = self.run_dir(name)
+        state_file = run_dir / STATE_FILE
+        if not RUN_NAME.match(name) or not state_file.exists():
+            return None
+        state = json.loads(state_file.read_text())
+        if self._alive(name) or (state.get("status") == "running" and _pid_alive(state)):
+            raise ClientError(409, f"DAgger run {name!r} is running; add evaluations once it has stopped")
+        if self._alive(f"{name}/eval"):
+            raise ClientError(409, f"an evaluation of DAgger run {name!r} is running; poll GET /v1/dagger/runs/{name}")
+        iterations = req.iterations if req.iterations is not None else [state["config"]["iterations"]]
+        try:
+            EvalSpec(modes=tuple(req.modes), tasks=req.tasks, seeds=req.seeds, max_steps=req.max_steps,
+                     dynamics_checkpoint=self._path(req.dynamics_checkpoint) if req.dynamics_checkpoint else None)
+            for k in iterations:
+                evaluation_target(state, run_dir, k)
+        except (ValueError, DaggerError) as exc:
+            raise ClientError(422, str(exc)) from exc
+        argv = ["dagger-eval", str(run_dir), "--modes", ",".join(req.modes), "--tasks", str(req.tasks),
+                "--seeds", str(req.seeds), "--max-steps", str(req.max_steps), "--concurrency", str(req.concurrency),
+                "--quiet"]
+        for k in iterations:
+            argv += ["--iteration", str(k)]
+        for flag, values in (("--sim-url", req.sim_urls), ("--dynamics-url", req.dynamics_urls),
+                             ("--vlm-url", [req.vlm_url] if req.vlm_url else []),
+                             ("--dynamics-checkpoint",
+                              [self._path(req.dynamics_checkpoint)] if req.dynamics_checkpoint else [])):
+            for value in values:
+                argv += [flag, value]
+        from .processes import spawn_process
+
+        proc = spawn_process(f"dagger-eval-{name}", [sys.executable, "-m", "orchestrator.cli", *argv], "",
+                             run_dir / EVAL_LOG, dict(os.environ, **self.extra_env), new_session=True)
+        self._procs[f"{name}/eval"] = proc
+        return {"run_id": name, "status": "evaluating", "iterations": iterations, "pid": proc.process.pid,
+                "command": shlex.join(["reflectvlm", *argv])}
+
+    def _evaluation(self, name: str) -> dict | None:
+        """The last evaluation this API started on the run: running, or how it exited."""
+        from .processes import log_tail
+
+        proc = self._procs.get(f"{name}/eval")
+        if proc is None:
+            return None
+        if proc.alive:
+            return {"status": "running"}
+        code = proc.process.returncode
+        return {"status": "completed" if code == 0 else "failed", "returncode": code,
+                "log_tail": None if code == 0 else log_tail(proc.log_path, 30)}
+
     def _alive(self, name: str) -> bool:
         proc = self._procs.get(name)
         return proc is not None and proc.alive
@@ -1217,12 +1294,14 @@ class DaggerRunner:
         status = state.get("status", "running")
         if status == "running" and not self._alive(name) and not _pid_alive(state):
             status = "interrupted"  # POST the same body again to resume
-        iterations = {k: {"phases": sorted(v["phases"], key=PHASES.index)} for k, v in state["iterations"].items()}
+        iterations = {k: {"phases": sorted(v["phases"], key=PHASES.index)} for k, v in state["iterations"].items()
+                  if v["phases"]}
         table_file = run_dir / TABLE_FILE
         return {"run_id": name, "status": status, "error": state.get("error"), "run_dir": str(run_dir),
                 "command": state.get("command"), "iterations": iterations,
                 "iterations_total": state["config"]["iterations"], "updated_at": state.get("updated_at"),
                 "table": table_file.read_text() if table_file.exists() else None,
+                "evaluation": self._evaluation(name),
                 "log_tail": log_tail(run_dir / "dagger.log", 30) if status in ("failed", "interrupted") else None}
 
 
@@ -1239,6 +1318,7 @@ def _pid_alive(state: dict) -> bool:
 __all__ = [
     "DaggerConfig",
     "DaggerError",
+    "DaggerEvalRequest",
     "DaggerHooks",
     "DaggerInterrupted",
     "DaggerRunRequest",
@@ -1246,6 +1326,8 @@ __all__ = [
     "DaggerState",
     "PHASES",
     "VARIANTS",
+    "EvalSpec",
+    "add_evaluation",
     "load_run",
     "policy_checkpoint",
     "reload_vlm",

@@ -389,3 +389,35 @@ def test_a_table_cell_on_fewer_episodes_than_the_rest_says_how_many():
                            iteration(3, {"propose": (5.0, 100), "reflect-diffusion": (4.0, 100)})])
     assert table.splitlines()[2:] == ["| w/o reflect@test | 2.0 | 5.0 |",
                                       "| reflect w/ diffusion | 5.0 (n=20) | 4.0 |"]
+
+
+def test_api_adds_an_evaluation_to_a_stopped_run_as_a_process(tmp_path, checkpoint, monkeypatch, live_server):
+    import httpx
+
+    from orchestrator.api import create_orchestrator_app
+    from services.common.settings import OrchestratorSettings
+
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    finished_run(tmp_path / "runs" / "dagger" / "done", checkpoint)
+    settings = OrchestratorSettings(port=0, redis_url=REDIS_DB_URL, redis_prefix="test-dagger-eval",
+                                    runs_dir=str(tmp_path / "runs"))
+    base = live_server(create_orchestrator_app(settings))
+    url = f"{base}/v1/dagger/runs/done/evaluations"
+    body = {"iterations": [0, 1], "modes": ["propose"], "tasks": 1, "max_steps": 1}
+    assert httpx.post(f"{base}/v1/dagger/runs/nothing/evaluations", json=body).status_code == 404
+    bad = httpx.post(url, json={**body, "iterations": [2]})
+    assert bad.status_code == 422 and "iteration 2 of" in bad.json()["error"] and "has not finished" in bad.text
+    bad = httpx.post(url, json={**body, "modes": ["fly"]})
+    assert bad.status_code == 422 and "unknown eval mode(s) ['fly']" in bad.json()["error"]
+    assert httpx.post(url, json={**body, "tasks": 0}).status_code == 422
+    resp = httpx.post(url, json=body, timeout=10)
+    assert resp.status_code == 202, resp.text
+    assert "--iteration 0 --iteration 1" in resp.json()["command"]
+    assert httpx.post(url, json=body, timeout=10).status_code == 409  # one evaluation at a time
+    deadline = time.monotonic() + 180
+    while (doc := httpx.get(f"{base}/v1/dagger/runs/done", timeout=10).json())["evaluation"]["status"] == "running":
+        assert time.monotonic() < deadline, doc
+        time.sleep(0.5)
+    assert doc["evaluation"]["status"] == "completed", doc
+    assert doc["table"].splitlines()[0] == "| variant | iter 0 | iter 1 |"
+    assert doc["iterations"]["0"]["phases"] == ["evaluate"]
