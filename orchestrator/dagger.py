@@ -184,11 +184,7 @@ class DaggerConfig:
         for ok, message in checks:
             if not ok:
                 raise ValueError(message)
-        from .planners import PLANNERS
-
-        unknown = [m for m in self.modes if m not in PLANNERS]
-        if unknown:
-            raise ValueError(f"unknown eval mode(s) {unknown}; registered modes: {', '.join(sorted(PLANNERS))}")
+        _check_modes(self.modes)
         bad = [s for s in self.task_seeds() if s >= self.held_out_from]
         if bad:
             raise ValueError(f"--tasks {self.tasks} has seeds >= {self.held_out_from} ({bad[:3]}...): DAgger rolls "
@@ -307,11 +303,15 @@ class DaggerState:
     def iteration(self, k: int) -> dict:
         return self.data["iterations"].setdefault(str(k), {"phases": {}})
 
+    def phases(self, k: int) -> dict:
+        """Iteration k's finished phases (empty when none; the state is not changed)."""
+        return self.data["iterations"].get(str(k), {}).get("phases", {})
+
     def done(self, k: int, phase: str) -> bool:
-        return phase in self.iteration(k)["phases"]
+        return phase in self.phases(k)
 
     def info(self, k: int, phase: str) -> dict:
-        return self.iteration(k)["phases"][phase]
+        return self.phases(k)[phase]
 
     def mark(self, k: int, phase: str, **info: Any) -> None:
         self.iteration(k)["phases"][phase] = {"at": _now(), **info}
@@ -807,16 +807,12 @@ class EvalSpec:
     dynamics_checkpoint: str | None = None
 
     def __post_init__(self) -> None:
-        from .planners import PLANNERS
-
         object.__setattr__(self, "modes", tuple(self.modes))
         if self.dynamics_checkpoint is not None:
             object.__setattr__(self, "dynamics_checkpoint", _absolute(self.dynamics_checkpoint))
         if not self.modes:
             raise ValueError("at least one eval mode is needed")
-        unknown = [m for m in self.modes if m not in PLANNERS]
-        if unknown:
-            raise ValueError(f"unknown eval mode(s) {unknown}; registered modes: {', '.join(sorted(PLANNERS))}")
+        _check_modes(self.modes)
         if not 1 <= self.tasks <= 100:
             raise ValueError(f"eval tasks must be 1..100 (the first N tasks of eval100), got {self.tasks}")
         if not 1 <= self.seeds <= 5:
@@ -830,6 +826,14 @@ class EvalSpec:
                    concurrency=c.eval_concurrency, threads=c.train_threads, horizon=c.horizon, vlm_url=c.vlm_url,
                    sim_urls=c.sim_urls, dynamics_urls=(c.dynamics_url,) if c.dynamics_url else (),
                    dynamics_checkpoint=c.dynamics_checkpoint)
+
+
+def _check_modes(modes: Sequence[str]) -> None:
+    from .planners import PLANNERS
+
+    unknown = [m for m in modes if m not in PLANNERS]
+    if unknown:
+        raise ValueError(f"unknown eval mode(s) {unknown}; registered modes: {', '.join(sorted(PLANNERS))}")
 
 
 def evaluate_policy(checkpoint: Path, version: str, spec: EvalSpec, out_dir: Path, settings: WorkerSettings,
@@ -879,8 +883,12 @@ def evaluate_policy(checkpoint: Path, version: str, spec: EvalSpec, out_dir: Pat
     finally:
         for close in closers:
             close()
-    modes = {mode: {key: m[key] for key in MODE_FIELDS} for mode, m in summary["modes"].items()}
-    return {"modes": modes, "eval_dir": str(out_dir)}
+    return {"modes": kept_modes(summary), "eval_dir": str(out_dir)}
+
+
+def kept_modes(summary: dict) -> dict:
+    """The ``MODE_FIELDS`` of each mode of an :func:`orchestrator.evaluate.evaluate` summary."""
+    return {mode: {key: m[key] for key in MODE_FIELDS} for mode, m in summary["modes"].items()}
 
 
 def _dynamics(spec: EvalSpec, calls: dict[str, Any]) -> Callable[[], Any]:
@@ -911,7 +919,7 @@ def evaluation_target(state: dict, run_dir: Path, k: int) -> tuple[Path, str]:
         return checkpoint, checkpoint_version(checkpoint)
     if k < 0:
         raise DaggerError(f"iterations are numbered 0 (the --init policy) to {config['iterations']}, got {k}")
-    phases = state["iterations"].get(str(k), {}).get("phases", {})
+    phases = DaggerState(run_dir / STATE_FILE, state).phases(k)
     if PHASES[-1] not in phases:
         raise DaggerError(f"iteration {k} of {run_dir} has not finished (phases done: {', '.join(phases) or 'none'}; "
                           f"the run has {config['iterations']}): resume the run first")
@@ -926,7 +934,7 @@ def add_evaluation(run_dir: Path, iterations: Sequence[int], spec: EvalSpec, set
     there are not run again); an iteration's evaluation becomes every episode in that
     directory, and its summary, the run's summary and ``table.md`` are rewritten.
     Returns the run summary."""
-    from .evaluate import load_results, markdown_table, summarize
+    from .evaluate import SUMMARY, TABLE, load_results, markdown_table, summarize
 
     path = Path(run_dir) / STATE_FILE
     if not path.exists():
@@ -942,12 +950,11 @@ def add_evaluation(run_dir: Path, iterations: Sequence[int], spec: EvalSpec, set
                     spec.tasks)
         evaluate_policy(checkpoint, version, spec, out_dir, settings, progress)
         everything = summarize(list(load_results(out_dir).values()))  # the loop's episodes and these
-        (out_dir / "summary.json").write_text(json.dumps(everything, indent=2) + "\n")
-        (out_dir / "results.md").write_text(markdown_table(everything) + "\n")
-        record = state.iteration(k)["phases"].get("evaluate", {})
+        (out_dir / SUMMARY).write_text(json.dumps(everything, indent=2) + "\n")
+        (out_dir / TABLE).write_text(markdown_table(everything) + "\n")
+        record = state.phases(k).get("evaluate", {})
         added = record.get("added", []) + [{"at": _now(), **asdict(spec)}]
-        modes = {mode: {key: m[key] for key in MODE_FIELDS} for mode, m in everything["modes"].items()}
-        state.mark(k, "evaluate", modes=modes, eval_dir=str(out_dir), added=added)
+        state.mark(k, "evaluate", modes=kept_modes(everything), eval_dir=str(out_dir), added=added)
         write_iteration_summary(state, k)
     return write_run_summary(state)
 
@@ -961,7 +968,7 @@ def iteration_summary(state: DaggerState, k: int) -> dict:
     the evaluation."""
     config = state.data["config"]
     reflect_data = bool(config["reflect_data"])
-    phases = state.iteration(k)["phases"]
+    phases = state.phases(k)
     evaluation = phases.get("evaluate", {})
     variants = {}
     for mode, m in evaluation.get("modes", {}).items():
@@ -1004,8 +1011,8 @@ def write_run_summary(state: DaggerState) -> dict:
     """``summary.json`` and ``table.md`` of the run: every finished iteration, and
     iteration 0 when it was evaluated."""
     config = state.data["config"]
-    finished = [k for k in range(1, config["iterations"] + 1) if PHASES[-1] in state.iteration(k)["phases"]]
-    if "evaluate" in state.data["iterations"].get("0", {}).get("phases", {}):
+    finished = [k for k in range(1, config["iterations"] + 1) if state.done(k, PHASES[-1])]
+    if state.done(0, "evaluate"):
         finished.insert(0, 0)
     iterations = [iteration_summary(state, k) for k in finished]
     table = variant_table(iterations)
@@ -1294,8 +1301,7 @@ class DaggerRunner:
         status = state.get("status", "running")
         if status == "running" and not self._alive(name) and not _pid_alive(state):
             status = "interrupted"  # POST the same body again to resume
-        iterations = {k: {"phases": sorted(v["phases"], key=PHASES.index)} for k, v in state["iterations"].items()
-                  if v["phases"]}
+        iterations = {k: {"phases": sorted(v["phases"], key=PHASES.index)} for k, v in state["iterations"].items()}
         table_file = run_dir / TABLE_FILE
         return {"run_id": name, "status": status, "error": state.get("error"), "run_dir": str(run_dir),
                 "command": state.get("command"), "iterations": iterations,
