@@ -30,10 +30,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import httpx  # noqa: E402
 import numpy as np  # noqa: E402
+from _common import scene, serve_locally, stats_ms  # noqa: E402  (bench/ is this script's folder)
 
 from services.common.images import encode_image  # noqa: E402
-
-from _common import scene, serve_locally, stats_ms  # noqa: E402  (bench/ is this script's folder)
 
 CONCURRENCY = (1, 4, 16)
 ACTIONS = ["pick up red", "insert blue", "put down green", "reorient orange"]

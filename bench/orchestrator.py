@@ -92,7 +92,7 @@ def main() -> int:
         "http_over_in_process": round(per_step["http"] / per_step["in-process"], 3),
     }
     print(json.dumps(report, indent=2))
-    print(f"\n| path | time per step (ms) | steps |\n|---|---|---|")
+    print("\n| path | time per step (ms) | steps |\n|---|---|---|")
     for name in ("in-process", "http"):
         print(f"| {name} | {per_step[name] * 1000:.1f} | {steps[name]} |")
     print(f"\nHTTP / in-process = {report['http_over_in_process']:.3f} (target < 1.10); "

@@ -28,7 +28,8 @@ from services.sim_worker.assembly.tasksets import task_set  # noqa: E402
 
 def stats(values: list[float]) -> dict:
     ms = np.array(values) * 1000
-    return {"n": len(values), "median_ms": round(float(np.median(ms)), 2), "p95_ms": round(float(np.percentile(ms, 95)), 2)}
+    return {"n": len(values), "median_ms": round(float(np.median(ms)), 2),
+            "p95_ms": round(float(np.percentile(ms, 95)), 2)}
 
 
 def main() -> None:
@@ -78,7 +79,7 @@ def main() -> None:
         "expert_steps_mean": round(statistics.fmean(steps), 2),
     }
     print(json.dumps(result, indent=2))
-    print(f"\n| measure | n | median ms | p95 ms |\n|---|---|---|---|")
+    print("\n| measure | n | median ms | p95 ms |\n|---|---|---|---|")
     rows = [(f"primitive {k}", v) for k, v in result["primitive_incl_render"].items()]
     rows += [("render", result["render"]), ("reset", result["reset_incl_goal_and_first_render"]),
              ("scene build", result["scene_build_compile"]), ("expert episode", result["expert_episode"])]

@@ -7,8 +7,6 @@ import json
 import sys
 from pathlib import Path
 
-
-
 # service name -> (settings class in services.common.settings, app module, its app factory)
 SERVICE_APPS = {
     "sim-worker": ("SimWorkerSettings", "services.sim_worker.app", "create_sim_app"),

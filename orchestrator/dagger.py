@@ -61,7 +61,7 @@ import socket
 import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -800,7 +800,7 @@ class EvalSpec:
     max_steps: int = 50
     concurrency: int = 1
     threads: int = 1
-    horizon: int = 5
+    horizon: int | None = None  # None: the run's (add_evaluation), else the planners' default
     vlm_url: str | None = None
     sim_urls: tuple[str, ...] = ()
     dynamics_urls: tuple[str, ...] = ()  # reflect-diffusion: dynamics servers, else a checkpoint in process
@@ -844,6 +844,7 @@ def evaluate_policy(checkpoint: Path, version: str, spec: EvalSpec, out_dir: Pat
 
     from .evaluate import evaluate
     from .planners import create_planner
+    from .planners.vlm import DEFAULT_HORIZON
 
     closers: list[Callable[[], None]] = []
     calls = settings.client_options()  # the workers' timeout, retries and token
@@ -873,9 +874,11 @@ def evaluate_policy(checkpoint: Path, version: str, spec: EvalSpec, out_dir: Pat
             make_policy = lambda: local  # noqa: E731
         make_dynamics = _dynamics(spec, calls) if "reflect-diffusion" in spec.modes else (lambda: None)
 
+        horizon = DEFAULT_HORIZON if spec.horizon is None else spec.horizon
+
         def make_planner(mode: str):
             return create_planner(mode, sim=make_sim(), policy=make_policy(), dynamics=make_dynamics(),
-                                  horizon=spec.horizon, seed=0)
+                                  horizon=horizon, seed=0)
 
         summary = evaluate(list(spec.modes), eval_task_seeds(spec.tasks), list(EVAL_INIT_SEEDS[: spec.seeds]),
                            make_planner, make_sim, out_dir, concurrency=spec.concurrency, max_steps=spec.max_steps,
@@ -926,23 +929,33 @@ def evaluation_target(state: dict, run_dir: Path, k: int) -> tuple[Path, str]:
     return Path(phases["train"]["checkpoint"]), phases["train"]["model_version"]
 
 
-def add_evaluation(run_dir: Path, iterations: Sequence[int], spec: EvalSpec, settings: WorkerSettings,
-                   progress: bool = True) -> dict:
-    """Evaluate finished iterations of a DAgger run again, with more modes, tasks or
-    seeds (``reflectvlm dagger-eval``); iteration 0 is the run's ``--init`` policy (the
-    paper's BC column). Episodes go to ``iter_k/eval`` beside the loop's (those already
-    there are not run again); an iteration's evaluation becomes every episode in that
-    directory, and its summary, the run's summary and ``table.md`` are rewritten.
-    Returns the run summary."""
-    from .evaluate import SUMMARY, TABLE, load_results, markdown_table, summarize
-
+def read_run_state(run_dir: Path) -> dict:
+    """A DAgger run directory's ``state.json``, or a DaggerError saying it is none."""
     path = Path(run_dir) / STATE_FILE
     if not path.exists():
         raise DaggerError(f"{run_dir} holds no {STATE_FILE}: not a DAgger run directory")
-    state = DaggerState(path, json.loads(path.read_text()))
+    return json.loads(path.read_text())
+
+
+def add_evaluation(run_dir: Path, iterations: Sequence[int] | None, spec: EvalSpec, settings: WorkerSettings,
+                   progress: bool = True) -> dict:
+    """Evaluate finished iterations of a DAgger run again, with more modes, tasks or
+    seeds (``reflectvlm dagger-eval``); iteration 0 is the run's ``--init`` policy (the
+    paper's BC column), None the run's last. Episodes go to ``iter_k/eval`` beside the
+    loop's (those already there are not run again); an iteration's evaluation becomes
+    every episode in that directory, and its summary, the run's summary and
+    ``table.md`` are rewritten. The planners look ``spec.horizon`` steps ahead, else
+    the run's H. Returns the run summary."""
+    from .evaluate import SUMMARY, TABLE, load_results, markdown_table, summarize
+
+    state = DaggerState(Path(run_dir) / STATE_FILE, read_run_state(run_dir))
     if state.data.get("status") == "running" and _pid_alive(state.data):
         raise DaggerError(f"the DAgger run in {run_dir} is running (pid {state.data['pid']}); add evaluations once "
                           "it has stopped, so that neither writes over the other's state")
+    config = state.data["config"]
+    if spec.horizon is None:
+        spec = replace(spec, horizon=config["horizon"])
+    iterations = [config["iterations"]] if iterations is None else list(iterations)
     targets = {k: evaluation_target(state.data, Path(run_dir), k) for k in iterations}  # all checked first
     for k, (checkpoint, version) in targets.items():
         out_dir = Path(run_dir) / f"iter_{k}" / "eval"
@@ -1231,10 +1244,9 @@ class DaggerRunner:
         from services.common.http import ClientError
 
         run_dir = self.run_dir(name)
-        state_file = run_dir / STATE_FILE
-        if not RUN_NAME.match(name) or not state_file.exists():
+        if not RUN_NAME.match(name) or not (run_dir / STATE_FILE).exists():
             return None
-        state = json.loads(state_file.read_text())
+        state = read_run_state(run_dir)
         if self._alive(name) or (state.get("status") == "running" and _pid_alive(state)):
             raise ClientError(409, f"DAgger run {name!r} is running; add evaluations once it has stopped")
         if self._alive(f"{name}/eval"):
@@ -1334,6 +1346,7 @@ __all__ = [
     "VARIANTS",
     "EvalSpec",
     "add_evaluation",
+    "read_run_state",
     "load_run",
     "policy_checkpoint",
     "reload_vlm",

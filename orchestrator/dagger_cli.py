@@ -60,29 +60,22 @@ def _dagger(args: argparse.Namespace) -> int:
 
 
 def _dagger_eval(args: argparse.Namespace) -> int:
-    import json
-
     from orchestrator.cli import _modes
-    from orchestrator.dagger import STATE_FILE, DaggerError, EvalSpec, add_evaluation
+    from orchestrator.dagger import DaggerError, EvalSpec, add_evaluation
     from services.common.http import configure_logging
     from services.common.settings import SettingsError, WorkerSettings, load_settings
 
-    state_file = Path(args.run) / STATE_FILE
-    if not state_file.exists():
-        raise SystemExit(f"{args.run} holds no {STATE_FILE}: not a DAgger run directory")
-    config = json.loads(state_file.read_text())["config"]
     try:
         settings = load_settings(WorkerSettings)
         spec = EvalSpec(modes=tuple(_modes(args.modes)), tasks=args.tasks, seeds=args.seeds,
                         max_steps=args.max_steps, concurrency=args.concurrency, threads=args.torch_threads,
-                        horizon=config["horizon"], vlm_url=args.vlm_url, sim_urls=tuple(args.sim_url or ()),
+                        vlm_url=args.vlm_url, sim_urls=tuple(args.sim_url or ()),
                         dynamics_urls=tuple(args.dynamics_url or ()), dynamics_checkpoint=args.dynamics_checkpoint)
     except (SettingsError, ValueError) as exc:
         raise SystemExit(str(exc)) from exc
     configure_logging(settings.log_level, json_lines=False)
-    iterations = args.iteration if args.iteration is not None else [config["iterations"]]
-    try:
-        summary = add_evaluation(Path(args.run), iterations, spec, settings, progress=not args.quiet)
+    try:  # the run's own H and, without --iteration, its last iteration
+        summary = add_evaluation(Path(args.run), args.iteration, spec, settings, progress=not args.quiet)
     except DaggerError as exc:
         print(f"reflectvlm dagger-eval: {exc}", file=sys.stderr)
         return 2

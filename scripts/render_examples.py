@@ -35,7 +35,8 @@ def main() -> None:
         canvas.paste(pair, (0, 18))
         edges = ", ".join(f"{env.colors[a]}<{env.colors[b]}" for a, b in env.board.edges)
         ImageDraw.Draw(canvas).text(
-            (4, 3), f"board {seed}, init_seed {args.init_seed}: goal | initial   ({len(env.colors)} pieces)", fill="black"
+            (4, 3), f"board {seed}, init_seed {args.init_seed}: goal | initial   ({len(env.colors)} pieces)",
+            fill="black"
         )
         rows.append(canvas)
         print(f"board {seed}: colours {env.colors}; edges (first before second): {edges}")

@@ -289,7 +289,7 @@ class Batcher:
         self._last_batch_s = elapsed
         self.batches_run += 1
         self.metrics.batch_seconds.observe(elapsed)
-        for item, outcome in zip(batch, outcomes):
+        for item, outcome in zip(batch, outcomes, strict=True):
             if item.future.done():
                 continue
             if isinstance(outcome, BaseException):

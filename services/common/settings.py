@@ -61,7 +61,8 @@ class SimWorkerSettings(ServiceSettings):
 
     port: int = Field(8001, ge=0, le=65535, description="TCP port to listen on")
     model_cache_size: int = Field(
-        16, ge=1, description="compiled MuJoCo scenes kept in memory (LRU, keyed by task; each with its renderer is ~90 MB)"
+        16, ge=1,
+        description="compiled MuJoCo scenes kept in memory (LRU, keyed by task; each with its renderer is ~90 MB)"
     )
     default_image_size: int = Field(
         224,

@@ -145,7 +145,7 @@ def evaluate_transitions(model, transitions: Sequence[Transition], num_inference
         true = [read_frame(t.path("next_image")) for t in chunk]
         seeds = [seed + start + i for i in range(len(chunk))]
         imagined = model.imagine(current, [t.action for t in chunk], steps, seeds)
-        for tr, cur, im, nxt in zip(chunk, current, imagined, true):
+        for tr, cur, im, nxt in zip(chunk, current, imagined, true, strict=True):
             pixels = cur.shape[0] * cur.shape[1]
             imagined_rows.append({**frame_metrics(im, nxt, cur, threshold), "pixels": pixels})
             baseline_rows.append({**frame_metrics(cur, nxt, cur, threshold), "pixels": pixels})
@@ -177,7 +177,7 @@ def evaluate_chains(model, runs: Sequence[Sequence[Transition]], num_inference_s
         for k in range(length):
             seeds = [seed + 1000 * (start + i) + k for i in range(len(chunk))]
             now = model.imagine(now, [run[k].action for run in chunk], steps, seeds)
-            for run, origin, im in zip(chunk, first, now):
+            for run, origin, im in zip(chunk, first, now, strict=True):
                 true = read_frame(run[k].path("next_image"))
                 prev = read_frame(run[k].path("image"))
                 pixels = true.shape[0] * true.shape[1]
@@ -234,13 +234,13 @@ def write_examples(path: str | Path, examples: Sequence[tuple[np.ndarray, str, n
     if title:
         draw.text((pad, pad), title, fill=(0, 0, 0))
     x = pad
-    for name, w in zip(columns, widths):
+    for name, w in zip(columns, widths, strict=True):
         draw.text((x, top - header + 2), name, fill=(0, 0, 0))
         x += w + pad
     for row, (current, action, imagined, true) in enumerate(examples):
         y = top + row * (thumb + pad)
         x = pad
-        for name, w in zip(columns, widths):
+        for name, w in zip(columns, widths, strict=True):
             if name == "action":
                 draw.text((x + 4, y + thumb // 2 - 6), action, fill=(0, 0, 0))
             else:

@@ -228,7 +228,7 @@ def to_model_input(images: Sequence[np.ndarray], size: int) -> torch.Tensor:
 def from_model_output(images: np.ndarray, shapes: Sequence[tuple[int, int]]) -> list[np.ndarray]:
     """uint8 ``(H, W, 3)`` arrays at the requested ``(H, W)`` from float [0, 1] ``(B, S, S, 3)``."""
     out = []
-    for array, (height, width) in zip(images, shapes):
+    for array, (height, width) in zip(images, shapes, strict=True):
         pixels = np.clip(np.rint(np.asarray(array) * 255.0), 0, 255).astype(np.uint8)
         if pixels.shape[:2] != (height, width):
             pixels = np.asarray(Image.fromarray(pixels).resize((width, height), Image.Resampling.BICUBIC))

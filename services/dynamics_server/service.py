@@ -150,7 +150,7 @@ def run_steps(model: DynamicsModel, steps: Sequence[ImagineStep]) -> list[np.nda
     for (num_steps, guidance, image_guidance), members in groups.items():
         images = model.imagine([steps[i].image for i in members], [steps[i].action for i in members], num_steps,
                                [steps[i].seed for i in members], guidance, image_guidance)
-        for i, image in zip(members, images):
+        for i, image in zip(members, images, strict=True):
             out[i] = image
     return out  # type: ignore[return-value]
 

@@ -94,7 +94,7 @@ def create_sim_app(settings: SimWorkerSettings | None = None, simulator: Simulat
         result = call(fn, *args, **kwargs)
         elapsed = (time.perf_counter() - started) / max(1, len(verb_source))
         executed = result.executed if isinstance(result.executed, list) else [result.executed]
-        for text, done in zip(verb_source, executed):
+        for text, done in zip(verb_source, executed, strict=False):
             verb = parse_action(text).verb  # the simulator already accepted every action
             primitive_seconds.labels(verb).observe(elapsed)
             actions_total.labels(verb, str(done).lower()).inc()

@@ -268,12 +268,12 @@ class VLMPolicy:
         node_logprobs = torch.log_softmax(cont.logits.float(), dim=-1).cpu()  # read element by element below
 
         results: list[list[tuple[str, float]]] = []
-        for b, (request, tree) in enumerate(zip(requests, trees)):
+        for b, (request, tree) in enumerate(zip(requests, trees, strict=True)):
             ranked = []
-            for text, path in zip(request.candidates, tree.paths):
+            for text, path in zip(request.candidates, tree.paths, strict=False):
                 seq = self._candidate_ids(text)
                 total = float(last_logprobs[b, seq[0]])
-                for node, token in zip(path, seq[1:]):  # node k predicts token k+1
+                for node, token in zip(path, seq[1:], strict=False):  # node k predicts token k+1
                     total += float(node_logprobs[b, node, token])
                 ranked.append((text, total))
             results.append(sorted(ranked, key=lambda item: -item[1]))
@@ -287,7 +287,7 @@ class VLMPolicy:
         and rest) and the cache, or the inputs unchanged and ``None`` when the rows
         share no text prefix."""
         ids, mask = inputs["input_ids"].cpu(), inputs["attention_mask"].cpu()
-        rows = [row[m.bool()].tolist() for row, m in zip(ids, mask)]
+        rows = [row[m.bool()].tolist() for row, m in zip(ids, mask, strict=True)]
         image_id = self.model.config.image_token_id
         shared = 0
         first = rows[0]

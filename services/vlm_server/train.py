@@ -303,7 +303,7 @@ def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: in
         chunk = examples[start : start + batch_size]
         requests = [ScoreRequest(e.prompt, [np.asarray(_image(p)) for p in e.images], candidates_for(e.colors))
                     for e in chunk]
-        for example, ranked in zip(chunk, policy.score(requests)):
+        for example, ranked in zip(chunk, policy.score(requests), strict=True):
             best = ranked[0][0]
             verb = parse_action(example.answer).verb
             totals[verb] += 1

@@ -102,8 +102,7 @@ def test_env_var_names() -> None:
 
 def test_readme_documents_every_env_var() -> None:
     from orchestrator.planners.zero_shot import ZeroShotSettings
-    from services.common.settings import OrchestratorSettings, VLMServerSettings
-    from services.common.settings import WorkerSettings
+    from services.common.settings import OrchestratorSettings, VLMServerSettings, WorkerSettings
 
     documented = set(re.findall(r"`(REFLECTVLM_[A-Z0-9_]+)`", README.read_text()))
     for cls in (SimWorkerSettings, VLMServerSettings, OrchestratorSettings, ZeroShotSettings, WorkerSettings):

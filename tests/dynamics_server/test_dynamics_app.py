@@ -237,11 +237,11 @@ def test_concurrent_requests_are_batched_and_match_alone(tiny_checkpoint, model)
             text = http.get("/metrics").text
     print("pipeline calls for 6 concurrent requests:", counting.calls)
     assert sum(counting.calls) == 6 and len(counting.calls) < 6, counting.calls
-    for out, expected in zip(served, alone):
+    for out, expected in zip(served, alone, strict=True):
         assert np.abs(decode_image(out["image"]).astype(int) - expected).max() <= 2
     assert re.search(r"^reflectvlm_dyn_batch_size_count [1-9]", text, re.M), text
     assert re.search(r"^reflectvlm_dyn_imagined_images_total 6\.0$", text, re.M)
-    assert re.search(r'^reflectvlm_dyn_model_info\{version="%s"\} 1\.0$' % re.escape(model.model_version), text, re.M)
+    assert re.search(rf'^reflectvlm_dyn_model_info\{{version="{re.escape(model.model_version)}"\}} 1\.0$', text, re.M)
     assert 'reflectvlm_http_requests_total{method="POST",route="/v1/imagine",status="200"}' in text
     assert "reflectvlm_vlm_" not in text
 

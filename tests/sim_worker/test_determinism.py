@@ -91,7 +91,7 @@ def test_rollout_equals_stepping_one_by_one(workers, chain_in_a):
         assert out.image.data == reference[-1][1].image.data
         assert out.success == reference[-1][1].success
         assert out.frames is not None and len(out.frames) == len(actions)
-        for i, (frame, (_, ref)) in enumerate(zip(out.frames, reference)):
+        for i, (frame, (_, ref)) in enumerate(zip(out.frames, reference, strict=True)):
             assert frame.data == ref.image.data, f"frame {i} differs from the stepped image"
     # Without frames: the same end.
     out = a.rollout(TASK, start.state, actions)

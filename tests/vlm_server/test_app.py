@@ -333,7 +333,7 @@ def test_chat_rejects_streaming(http) -> None:
 def test_metrics(http, policy) -> None:
     post_ok(http, "/v1/propose", propose_body(4))
     text = http.get("/metrics").text
-    assert re.search(r'^reflectvlm_vlm_model_info\{version="%s"\} 1\.0$' % re.escape(policy.model_version),
+    assert re.search(rf'^reflectvlm_vlm_model_info\{{version="{re.escape(policy.model_version)}"\}} 1\.0$',
                      text, re.M), text
     assert re.search(r"^reflectvlm_vlm_batch_size_count [1-9]", text, re.M)
     assert re.search(r"^reflectvlm_vlm_queue_depth 0\.0$", text, re.M)
@@ -412,7 +412,7 @@ def test_concurrent_requests_are_batched_and_match_alone(checkpoints, policy) ->
                 served = list(pool.map(call, bodies))
     print("forward passes for 8 concurrent requests:", counting.calls)
     assert sum(counting.calls) == 8 and len(counting.calls) < 8, counting.calls
-    for out, expected in zip(served, alone):
+    for out, expected in zip(served, alone, strict=True):
         assert_same(out["candidates"], expected, 1e-4)
         assert out["action"] == expected[0][0]
 
@@ -468,7 +468,8 @@ def test_settings_defaults_env_and_paths(monkeypatch) -> None:
             monkeypatch.delenv(key)
     s = load_settings(VLMServerSettings)
     assert (s.port, s.checkpoint, s.max_batch_size, s.max_wait_ms, s.max_queue, s.torch_threads,
-            s.image_max_side, s.device, s.dtype) == (8002, "models/vlm-default", 16, 0.0, 256, 2, 1024, "cpu", "float32")
+            s.image_max_side, s.device, s.dtype) == (8002, "models/vlm-default", 16, 0.0, 256, 2, 1024, "cpu",
+                                                    "float32")
     assert s.checkpoint_path() == Path(__file__).resolve().parents[2] / "models" / "vlm-default"
     assert s.checkpoint_path("/abs/dir") == Path("/abs/dir")
     monkeypatch.setenv("REFLECTVLM_VLM_MAX_BATCH_SIZE", "4")

@@ -71,7 +71,7 @@ def reference_scores(policy: VLMPolicy, request: ScoreRequest) -> dict[str, floa
 def test_batched_scores_equal_one_forward_pass_per_candidate(policy):
     batch = requests()
     ranked = policy.score(batch)
-    for request, got in zip(batch, ranked):
+    for request, got in zip(batch, ranked, strict=True):
         want = reference_scores(policy, request)
         assert sorted(text for text, _ in got) == sorted(request.candidates)
         for text, value in got:
@@ -86,7 +86,7 @@ def test_scores_do_not_depend_on_the_batch_or_the_cached_prefix(policy):
     together = policy.score(batch)
     policy._prefix_cache.clear()
     alone = [policy.score([request])[0] for request in batch]
-    for a, b in zip(together, alone):
+    for a, b in zip(together, alone, strict=True):
         assert dict(a) == pytest.approx(dict(b), abs=1e-4)
 
 
@@ -116,7 +116,7 @@ def test_load_in_half_precision_scores_like_float32(policy, saved):
     assert half.model.dtype == torch.bfloat16
     assert half.device == torch.device("cuda" if torch.cuda.is_available() else "cpu")
     assert policy.model.dtype == torch.float32  # saving did not change the policy it saved
-    for want, got in zip(policy.score(requests()), half.score(requests())):
+    for want, got in zip(policy.score(requests()), half.score(requests()), strict=True):
         want, got = dict(want), dict(got)
         assert got.keys() == want.keys()
         spread = max(want.values()) - min(want.values())

@@ -331,7 +331,7 @@ class AssemblyEnv:
             self.state.gripper_open = opening
         rot = quat_to_mat(quat)
         half = self.state.gripper_open / 2
-        for mocap, side in zip(self._finger_mocaps, (1.0, -1.0)):
+        for mocap, side in zip(self._finger_mocaps, (1.0, -1.0), strict=True):
             d.mocap_pos[mocap] = pos + rot @ np.array([0.0, side * half, 0.0])
             d.mocap_quat[mocap] = quat
 
@@ -392,4 +392,4 @@ class AssemblyEnv:
 
 def _box_corners(piece: PieceGeometry) -> np.ndarray:
     signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
-    return np.concatenate([c + signs * h for c, h in zip(piece.box_centers, piece.box_halves)])
+    return np.concatenate([c + signs * h for c, h in zip(piece.box_centers, piece.box_halves, strict=True)])

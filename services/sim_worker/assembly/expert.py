@@ -83,7 +83,7 @@ def decide(
 ) -> ExpertDecision:
     statuses = piece_statuses(facts, predecessors, successors)
     overall = task_status(statuses)
-    by_color = dict(zip(colors, statuses))
+    by_color = dict(zip(colors, statuses, strict=True))
     if held is not None:
         color = colors[held]
         status = statuses[held]

@@ -225,8 +225,8 @@ def merge_boxes(mask: np.ndarray) -> list[Box]:
         start = np.unravel_index(int(np.argmax(remaining)), remaining.shape)
         lo, hi = _grow_box(remaining, start, order=(2, 0, 1))
         remaining[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] = False
-        boxes.append((tuple(int(c + o) for c, o in zip(lo, offset)),
-                      tuple(int(c + o) for c, o in zip(hi, offset))))
+        boxes.append((tuple(int(c + o) for c, o in zip(lo, offset, strict=True)),
+                      tuple(int(c + o) for c, o in zip(hi, offset, strict=True))))
     return boxes
 
 
@@ -477,7 +477,7 @@ def _is_connected(mask: np.ndarray) -> bool:
     for lower, upper in ((runs[:-1], runs[1:]), (runs[:, :-1], runs[:, 1:])):
         touching = (lower > 0) & (upper > 0)
         codes = np.unique(lower[touching].astype(np.int64) * (n_runs + 1) + upper[touching])
-        for a, b in zip((codes // (n_runs + 1)).tolist(), (codes % (n_runs + 1)).tolist()):
+        for a, b in zip((codes // (n_runs + 1)).tolist(), (codes % (n_runs + 1)).tolist(), strict=True):
             parent[root(a)] = root(b)
     return n_runs > 0 and len({root(i) for i in range(1, n_runs + 1)}) == 1
 

@@ -160,7 +160,7 @@ def build_scene_xml(board: Board, geometries: list[PieceGeometry]) -> str:
     for g in geometries:
         geoms = "".join(
             f'<geom type="box" pos="{_fmt(c)}" size="{_fmt(h)}" rgba="{_rgba(RGB[g.color])}" class="solid"/>'
-            for c, h in zip(g.box_centers, g.box_halves)
+            for c, h in zip(g.box_centers, g.box_halves, strict=True)
         )
         # Parked far away until reset places it; the pose comes from the state.
         piece_bodies.append(

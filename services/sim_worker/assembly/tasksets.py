@@ -8,7 +8,7 @@ Training uses seeds 0-999, all sizes, which never reach the evaluation range.
 from __future__ import annotations
 
 import re
-from functools import lru_cache
+from functools import cache
 
 from services.sim_worker.assembly.generator import generate_board
 
@@ -32,7 +32,7 @@ def eval_task_seeds(count: int = 100) -> list[int]:
     return list(_eval_task_seeds(count))
 
 
-@lru_cache(maxsize=None)
+@cache
 def _eval_task_seeds(count: int) -> tuple[int, ...]:
     seeds, seed = [], EVAL_SEED_START
     while len(seeds) < count:
