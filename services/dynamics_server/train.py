@@ -31,7 +31,6 @@ import hashlib
 import json
 import math
 import shutil
-import subprocess
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
@@ -43,6 +42,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from services.common.provenance import provenance
 from services.common.resume import (
     OPTIMIZER_PREFIX,
     optimizer_tensors,
@@ -477,20 +477,12 @@ def train(config: DynamicsTrainConfig, progress: bool = True) -> dict:
         "train_seconds": round(train_seconds, 1),
         "wall_seconds": round(time.time() - started, 1),
         "model_version": saved.model_version,
-        "git_commit": _git_commit(),
+        **provenance(),  # git_commit, libraries, machine
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     (out / "training_record.json").write_text(json.dumps(record, indent=2) + "\n")
     shutil.rmtree(resume, ignore_errors=True)
     return record
-
-
-def _git_commit() -> str | None:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                              cwd=Path(__file__).resolve().parents[2]).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
 
 
 __all__ = ["DynamicsTrainConfig", "PHASES", "PHASE_CHOICES", "decoder_loss", "train", "unet_loss", "vae_loss"]

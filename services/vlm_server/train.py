@@ -14,7 +14,6 @@ import math
 import random
 import re
 import shutil
-import subprocess
 import time
 from collections import Counter
 from collections.abc import Sequence
@@ -27,6 +26,7 @@ from PIL import Image
 from tqdm import tqdm
 
 from services.common.actions import parse_action
+from services.common.provenance import provenance
 from services.common.resume import optimizer_tensors, read_resume_point, restore_optimizer, write_resume_point
 
 from .model import (
@@ -245,7 +245,7 @@ def train(config: TrainConfig, progress: bool = True) -> dict:
         "train_seconds": round(train_seconds, 1),
         "held_out": metrics,
         "model_version": policy.model_version,
-        "git_commit": _git_commit(),
+        **provenance(),  # git_commit, libraries, machine
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     (out / "training_record.json").write_text(json.dumps(record, indent=2) + "\n")
@@ -319,9 +319,3 @@ def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: in
     }
 
 
-def _git_commit() -> str | None:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                              cwd=Path(__file__).resolve().parents[2]).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None

@@ -46,6 +46,7 @@ def test_training_lowers_the_losses_and_writes_a_record(transitions_dir, tmp_pat
     assert record["held_out_imagined"]["imagined"]["states"] == 2
     saved = json.loads((tmp_path / "model" / "training_record.json").read_text())
     assert saved["model_version"] == record["model_version"] and saved["config"]["phase"] == "both"
+    assert saved["libraries"]["diffusers"] and saved["machine"]["torch_cpu_capability"]
     assert not (tmp_path / "model" / "resume").exists()
     model = DynamicsModel.load(tmp_path / "model")
     assert model.pipeline.vae.config.scaling_factor == pytest.approx(phases["vae"]["scaling_factor"])

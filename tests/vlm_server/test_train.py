@@ -74,6 +74,10 @@ def test_record_and_checkpoint(trained):
     assert saved["steps"] == record["steps"] > 0
     assert saved["data"]["train_examples"] == 6 and saved["held_out"]["states"] == 6
     assert (out / "model.safetensors").exists() and saved["model_version"].startswith("vlm@")
+    # what the weights were computed with: they differ across CPU kernels and library versions
+    assert saved["libraries"]["torch"] == torch.__version__
+    assert saved["machine"]["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert "git_commit" in saved
 
 
 def test_reload_and_reload_through_the_server_give_identical_scores(trained):
