@@ -1103,7 +1103,7 @@ def variant_table(iterations: Sequence[dict], metric: str = "success") -> str:
             owners.setdefault(name, set()).add(summary.get("run", "?"))
     columns = sorted({int(s["iteration"]) for s in iterations})
     counts = [v.get("episodes") for s in iterations for v in s.get("variants", {}).values() if v.get("episodes")]
-    usual = max(set(counts), key=counts.count) if counts else None
+    usual = max(set(counts), key=lambda n: (counts.count(n), n)) if counts else None  # a tie: the larger
     for summary in iterations:
         for name, v in summary.get("variants", {}).items():
             label = name if len(owners[name]) == 1 else f"{name} ({summary.get('run', '?')})"

@@ -389,6 +389,9 @@ def test_a_table_cell_on_fewer_episodes_than_the_rest_says_how_many():
                            iteration(3, {"propose": (5.0, 100), "reflect-diffusion": (4.0, 100)})])
     assert table.splitlines()[2:] == ["| w/o reflect@test | 2.0 | 5.0 |",
                                       "| reflect w/ diffusion | 5.0 (n=20) | 4.0 |"]
+    # as many cells on 100 as on 91: the smaller count is the one marked
+    table = variant_table([iteration(1, {"propose": (5.0, 100), "reflect-diffusion": (5.5, 91)})])
+    assert table.splitlines()[2:] == ["| w/o reflect@test | 5.0 |", "| reflect w/ diffusion | 5.5 (n=91) |"]
 
 
 def test_api_adds_an_evaluation_to_a_stopped_run_as_a_process(tmp_path, checkpoint, monkeypatch, live_server):
