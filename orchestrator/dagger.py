@@ -937,6 +937,11 @@ def read_run_state(run_dir: Path) -> dict:
     return json.loads(path.read_text())
 
 
+def iterations_to_evaluate(state: dict, iterations: Sequence[int] | None) -> list[int]:
+    """The iterations asked for, else the run's last."""
+    return [state["config"]["iterations"]] if iterations is None else list(iterations)
+
+
 def add_evaluation(run_dir: Path, iterations: Sequence[int] | None, spec: EvalSpec, settings: WorkerSettings,
                    progress: bool = True) -> dict:
     """Evaluate finished iterations of a DAgger run again, with more modes, tasks or
@@ -952,10 +957,9 @@ def add_evaluation(run_dir: Path, iterations: Sequence[int] | None, spec: EvalSp
     if state.data.get("status") == "running" and _pid_alive(state.data):
         raise DaggerError(f"the DAgger run in {run_dir} is running (pid {state.data['pid']}); add evaluations once "
                           "it has stopped, so that neither writes over the other's state")
-    config = state.data["config"]
     if spec.horizon is None:
-        spec = replace(spec, horizon=config["horizon"])
-    iterations = [config["iterations"]] if iterations is None else list(iterations)
+        spec = replace(spec, horizon=state.data["config"]["horizon"])
+    iterations = iterations_to_evaluate(state.data, iterations)
     targets = {k: evaluation_target(state.data, Path(run_dir), k) for k in iterations}  # all checked first
     for k, (checkpoint, version) in targets.items():
         out_dir = Path(run_dir) / f"iter_{k}" / "eval"
@@ -1243,15 +1247,18 @@ class DaggerRunner:
         """Start ``reflectvlm dagger-eval`` on a stopped run (None: no such run)."""
         from services.common.http import ClientError
 
-        run_dir = self.run_dir(name)
-        if not RUN_NAME.match(name) or not (run_dir / STATE_FILE).exists():
+        if not RUN_NAME.match(name):
             return None
-        state = read_run_state(run_dir)
+        run_dir = self.run_dir(name)
+        try:
+            state = read_run_state(run_dir)
+        except DaggerError:  # no such run
+            return None
         if self._alive(name) or (state.get("status") == "running" and _pid_alive(state)):
             raise ClientError(409, f"DAgger run {name!r} is running; add evaluations once it has stopped")
         if self._alive(f"{name}/eval"):
             raise ClientError(409, f"an evaluation of DAgger run {name!r} is running; poll GET /v1/dagger/runs/{name}")
-        iterations = req.iterations if req.iterations is not None else [state["config"]["iterations"]]
+        iterations = iterations_to_evaluate(state, req.iterations)
         try:
             EvalSpec(modes=tuple(req.modes), tasks=req.tasks, seeds=req.seeds, max_steps=req.max_steps,
                      dynamics_checkpoint=self._path(req.dynamics_checkpoint) if req.dynamics_checkpoint else None)
