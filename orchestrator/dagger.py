@@ -34,7 +34,9 @@ tested with reflect-sim); the run writes ``summary.json`` and ``table.md``.
 :func:`variant_table` puts several runs (one with and one without ``--no-reflect-data``)
 into one table (``reflectvlm dagger-table``). :func:`add_evaluation` (``reflectvlm
 dagger-eval``) evaluates finished iterations again (more modes, tasks or seeds;
-iteration 0 is ``--init``) and rewrites the summaries and the table.
+iteration 0 is ``--init``) and rewrites the summaries and the table. :func:`export_run`
+(``reflectvlm dagger-export``) copies the checkpoints and evaluations of a run, small
+enough to keep in git, into a directory that ``dagger-eval`` and ``dagger-table`` take.
 
 Run directory::
 
@@ -282,6 +284,11 @@ class DaggerState:
                 data = json.loads(path.read_text())
             except json.JSONDecodeError as exc:
                 raise DaggerError(f"{path} is not valid JSON ({exc}); fix or delete it") from exc
+            if data.get("exported"):
+                raise DaggerError(f"{config.out_dir} is an export of the DAgger run {data['exported']['from']}: it "
+                                  "keeps the checkpoints and evaluations, not the rollouts and datasets, so it takes "
+                                  "more evaluations (reflectvlm dagger-eval), not more iterations; resume the run "
+                                  "itself instead")
             if data.get("fingerprint") != config.fingerprint():
                 before = data.get("config", {})
                 now = json.loads(json.dumps(config.to_json()))  # tuples as JSON lists, like the file
@@ -926,7 +933,15 @@ def evaluation_target(state: dict, run_dir: Path, k: int) -> tuple[Path, str]:
     if PHASES[-1] not in phases:
         raise DaggerError(f"iteration {k} of {run_dir} has not finished (phases done: {', '.join(phases) or 'none'}; "
                           f"the run has {config['iterations']}): resume the run first")
-    return Path(phases["train"]["checkpoint"]), phases["train"]["model_version"]
+    recorded, version = Path(phases["train"]["checkpoint"]), phases["train"]["model_version"]
+    beside = Path(run_dir) / f"iter_{k}" / "checkpoint"  # where an exported or moved run keeps it
+    if not beside.is_dir() or beside.resolve() == recorded.resolve():
+        return recorded, version
+    found = checkpoint_version(beside)
+    if found != version:
+        raise DaggerError(f"{beside} is not the checkpoint iteration {k} trained: its weights are {found}, "
+                          f"the run recorded {version}")
+    return beside, version
 
 
 def read_run_state(run_dir: Path) -> dict:
@@ -974,6 +989,51 @@ def add_evaluation(run_dir: Path, iterations: Sequence[int] | None, spec: EvalSp
         state.mark(k, "evaluate", modes=kept_modes(everything), eval_dir=str(out_dir), added=added)
         write_iteration_summary(state, k)
     return write_run_summary(state)
+
+
+def export_run(run_dir: Path, out_dir: Path) -> dict:
+    """Copy what a run's results stand on into ``out_dir`` (``reflectvlm dagger-export``):
+    ``state.json``, the summaries and, for every finished iteration, its checkpoint
+    (without the trainer's resume state) and its evaluation episodes. About 2 MB an
+    iteration with the shipped model's size, against hundreds for the rollouts and
+    datasets, which are left out. The export is a run directory that ``dagger-eval``
+    adds evaluations to (episodes already there are not run again) and that
+    ``dagger-table`` reads, so its cells can be checked and completed later, on
+    another machine; it cannot be resumed with more iterations. Exporting again
+    copies over the files of the earlier export. Returns what was copied."""
+    import shutil
+
+    run_dir, out_dir = Path(run_dir), Path(out_dir)
+    state = read_run_state(run_dir)
+    if state.get("status") == "running" and _pid_alive(state):
+        raise DaggerError(f"the DAgger run in {run_dir} is running (pid {state['pid']}); export it once it has "
+                          "stopped, so that the copy is of one state")
+    if out_dir.resolve() == run_dir.resolve():
+        raise DaggerError(f"the export must go to another directory than the run itself ({run_dir})")
+    whole = DaggerState(run_dir / STATE_FILE, state)
+    kept = [k for k in sorted(int(k) for k in state["iterations"]) if whole.done(k, PHASES[-1]) or
+            (k == 0 and whole.done(0, "evaluate"))]
+    files: list[Path] = [Path(SUMMARY_FILE), Path(TABLE_FILE)]
+    for k in kept:
+        iteration = Path(f"iter_{k}")
+        files.append(iteration / SUMMARY_FILE)
+        for part in ("checkpoint", "eval"):
+            source = run_dir / iteration / part
+            if source.is_dir():  # the checkpoint's own files; resume/ is the trainer's, not the model's
+                chosen = source.iterdir() if part == "checkpoint" else source.rglob("*")
+                files += [f.relative_to(run_dir) for f in sorted(chosen) if f.is_file()]
+    copied = 0
+    for name in files:
+        if (run_dir / name).is_file():
+            (out_dir / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(run_dir / name, out_dir / name)
+            copied += (out_dir / name).stat().st_size
+    exported = state.get("exported") or {"from": str(run_dir.resolve())}
+    exported = {**exported, "at": _now(), "iterations": kept}
+    _write_json(out_dir / STATE_FILE, {**state, "iterations": {str(k): state["iterations"][str(k)] for k in kept},
+                                       "status": "exported", "pid": None, "exported": exported})
+    return {"out": str(out_dir), "from": exported["from"], "iterations": kept, "files": len(files) + 1,
+            "bytes": copied + (out_dir / STATE_FILE).stat().st_size}
 
 
 # ---------------------------------------------------------------------- the summaries

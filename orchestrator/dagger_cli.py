@@ -84,6 +84,19 @@ def _dagger_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _dagger_export(args: argparse.Namespace) -> int:
+    from orchestrator.dagger import DaggerError, export_run
+
+    try:
+        done = export_run(Path(args.run), Path(args.out))
+    except DaggerError as exc:
+        print(f"reflectvlm dagger-export: {exc}", file=sys.stderr)
+        return 2
+    print(f"exported iterations {', '.join(map(str, done['iterations'])) or 'none'} of {done['from']} to "
+          f"{done['out']}: {done['files']} files, {done['bytes'] / 1e6:.1f} MB")
+    return 0
+
+
 def _dagger_table(args: argparse.Namespace) -> int:
     from orchestrator.dagger import load_run, variant_table
 
@@ -170,6 +183,12 @@ def add_dagger_commands(sub) -> None:
     de.add_argument("--dynamics-checkpoint", help="dynamics checkpoint in process (default: REFLECTVLM_DYN_CHECKPOINT)")
     de.add_argument("--quiet", action="store_true", help="no progress bars")
     de.set_defaults(func=_dagger_eval)
+
+    dx = sub.add_parser("dagger-export", help="copy a run's checkpoints and evaluations (not its rollouts or "
+                        "datasets) into a directory small enough for git, which dagger-eval and dagger-table take")
+    dx.add_argument("run", help="the run directory")
+    dx.add_argument("--out", required=True, help="the export directory, e.g. results/dagger/NAME")
+    dx.set_defaults(func=_dagger_export)
 
     dt = sub.add_parser("dagger-table", help="the paper's Table 1 from one or more DAgger run directories")
     dt.add_argument("runs", nargs="+", help="run directories (e.g. one trained with, one without reflect data)")

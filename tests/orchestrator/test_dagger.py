@@ -379,6 +379,57 @@ def test_dagger_eval_refuses_an_unfinished_iteration_a_running_run_and_a_directo
         EvalSpec(modes=("fly",), tasks=1)
 
 
+def test_an_export_keeps_checkpoints_and_episodes_takes_more_evaluations_elsewhere_and_cannot_be_resumed(
+        tmp_path, checkpoint, capsys):
+    import shutil
+
+    from orchestrator.cli import main
+    from services.vlm_server.model import checkpoint_version
+
+    run = tmp_path / "runs" / "run"
+    config = finished_run(run, checkpoint)
+    trained = run / "iter_1" / "checkpoint"
+    shutil.copytree(checkpoint, trained)
+    (trained / "resume").mkdir()
+    (trained / "resume" / "optimizer.pt").write_bytes(b"x" * 1000)
+    for bulky in ("rollouts/t3_s0", "dataset"):
+        (run / "iter_1" / bulky).mkdir(parents=True)
+        (run / "iter_1" / bulky / "llava.json").write_text("[]")
+    state = json.loads((run / "state.json").read_text())
+    state["iterations"]["1"]["phases"]["train"].update(checkpoint=str(trained),
+                                                       model_version=checkpoint_version(trained))
+    state["iterations"]["2"] = {"phases": {"enqueue": {"jobs": []}}}  # unfinished: not exported
+    (run / "state.json").write_text(json.dumps(state))
+    base = ["--tasks", "1", "--max-steps", "2", "--quiet"]
+    assert main(["dagger-eval", str(run), "--modes", "propose", *base]) == 0
+
+    export = tmp_path / "results" / "run"
+    assert main(["dagger-export", str(run), "--out", str(export)]) == 0
+    assert f"exported iterations 1 of {run.resolve()} to {export}" in capsys.readouterr().out
+    kept = sorted(str(f.relative_to(export)) for f in export.rglob("*") if f.is_file())
+    assert not [f for f in kept if "resume" in f or "rollouts" in f or "dataset" in f]
+    assert {"state.json", "summary.json", "table.md", "iter_1/summary.json", "iter_1/eval/results.jsonl",
+            "iter_1/checkpoint/model.safetensors"} <= set(kept)
+    exported = json.loads((export / "state.json").read_text())
+    assert exported["status"] == "exported" and list(exported["iterations"]) == ["1"]
+    assert exported["exported"]["from"] == str(run.resolve())
+
+    shutil.rmtree(run)  # the export stands alone: its own checkpoint, its episodes not run again
+    assert main(["dagger-eval", str(export), "--modes", "propose,reflect-sim", *base]) == 0
+    results = [json.loads(line) for line in (export / "iter_1" / "eval" / "results.jsonl").read_text().splitlines()]
+    assert sorted(r["mode"] for r in results) == ["propose", "reflect-sim"]
+    assert main(["dagger-table", str(export)]) == 0
+    assert "| reflect w/ sim |" in capsys.readouterr().out
+    with pytest.raises(DaggerError, match="is an export of the DAgger run .* not more iterations"):
+        DaggerState.open(dataclasses.replace(config, out_dir=str(export)))
+
+    (export / "iter_1" / "checkpoint" / "model.safetensors").write_bytes(b"other weights")
+    assert main(["dagger-eval", str(export), "--modes", "propose", *base]) == 2
+    assert "is not the checkpoint iteration 1 trained" in capsys.readouterr().err
+    assert main(["dagger-export", str(export), "--out", str(export)]) == 2
+    assert "another directory than the run itself" in capsys.readouterr().err
+
+
 def test_a_table_cell_on_fewer_episodes_than_the_rest_says_how_many():
     def iteration(k, rates):
         return {"run": "r", "iteration": k, "variants": {
