@@ -62,7 +62,8 @@ import shlex
 import socket
 import sys
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -79,6 +80,7 @@ logger = logging.getLogger("reflectvlm.dagger")
 
 PHASES = ("enqueue", "rollouts", "aggregate", "train", "reload", "evaluate")
 STATE_FILE = "state.json"
+STATE_LOCK_FILE = ".state.lock"
 SUMMARY_FILE = "summary.json"
 TABLE_FILE = "table.md"
 EVAL_LOG = "dagger-eval.log"  # the log of an evaluation the API started
@@ -981,14 +983,31 @@ def add_evaluation(run_dir: Path, iterations: Sequence[int] | None, spec: EvalSp
         logger.info("iteration %d: evaluating %s with %s on %d task(s)", k, checkpoint, ",".join(spec.modes),
                     spec.tasks)
         evaluate_policy(checkpoint, version, spec, out_dir, settings, progress)
-        everything = summarize(list(load_results(out_dir).values()))  # the loop's episodes and these
-        (out_dir / SUMMARY).write_text(json.dumps(everything, indent=2) + "\n")
-        (out_dir / TABLE).write_text(markdown_table(everything) + "\n")
-        record = state.phases(k).get("evaluate", {})
-        added = record.get("added", []) + [{"at": _now(), **asdict(spec)}]
-        state.mark(k, "evaluate", modes=kept_modes(everything), eval_dir=str(out_dir), added=added)
-        write_iteration_summary(state, k)
-    return write_run_summary(state)
+        with _state_lock(Path(run_dir)):  # another dagger-eval of the run may have recorded its own meanwhile
+            state = DaggerState(state.path, read_run_state(run_dir))
+            everything = summarize(list(load_results(out_dir).values()))  # the loop's episodes and these
+            (out_dir / SUMMARY).write_text(json.dumps(everything, indent=2) + "\n")
+            (out_dir / TABLE).write_text(markdown_table(everything) + "\n")
+            record = state.phases(k).get("evaluate", {})
+            added = record.get("added", []) + [{"at": _now(), **asdict(spec)}]
+            state.mark(k, "evaluate", modes=kept_modes(everything), eval_dir=str(out_dir), added=added)
+            write_iteration_summary(state, k)
+    with _state_lock(Path(run_dir)):
+        return write_run_summary(DaggerState(state.path, read_run_state(run_dir)))
+
+
+@contextmanager
+def _state_lock(run_dir: Path) -> Iterator[None]:
+    """Held while an evaluation reads, changes and writes the run's state, so that two
+    ``dagger-eval`` processes on one run (say, two iterations at once) keep both records."""
+    import fcntl
+
+    with open(run_dir / STATE_LOCK_FILE, "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def export_run(run_dir: Path, out_dir: Path) -> dict:

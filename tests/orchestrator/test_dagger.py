@@ -430,6 +430,30 @@ def test_an_export_keeps_checkpoints_and_episodes_takes_more_evaluations_elsewhe
     assert "another directory than the run itself" in capsys.readouterr().err
 
 
+def test_two_evaluations_of_one_run_at_once_keep_both_records(tmp_path, checkpoint, monkeypatch):
+    import orchestrator.dagger as dagger
+    from orchestrator.dagger import EvalSpec, add_evaluation
+
+    run = tmp_path / "run"
+    finished_run(run, checkpoint)
+    spec = EvalSpec(modes=("propose",), tasks=1, max_steps=1)
+    settings = settings_for("no-redis-needed")
+    evaluate_policy = dagger.evaluate_policy
+
+    def with_another_evaluation_meanwhile(checkpoint_, version, spec_, out_dir, *args):
+        if out_dir.parent.name == "iter_1":  # iteration 0's evaluation starts and ends while 1's runs
+            add_evaluation(run, [0], spec, settings, progress=False)
+        return evaluate_policy(checkpoint_, version, spec_, out_dir, *args)
+
+    monkeypatch.setattr(dagger, "evaluate_policy", with_another_evaluation_meanwhile)
+    summary = add_evaluation(run, [1], spec, settings, progress=False)
+    state = json.loads((run / "state.json").read_text())
+    assert "evaluate" in state["iterations"]["0"]["phases"] and "modes" in state["iterations"]["1"]["phases"][
+        "evaluate"]
+    assert [i["iteration"] for i in summary["iterations"]] == [0, 1]
+    assert (run / "table.md").read_text().startswith("| variant | iter 0 | iter 1 |")
+
+
 def test_a_table_cell_on_fewer_episodes_than_the_rest_says_how_many():
     def iteration(k, rates):
         return {"run": "r", "iteration": k, "variants": {
