@@ -1041,18 +1041,17 @@ def export_run(run_dir: Path, out_dir: Path) -> dict:
             if source.is_dir():  # the checkpoint's own files; resume/ is the trainer's, not the model's
                 chosen = source.iterdir() if part == "checkpoint" else source.rglob("*")
                 files += [f.relative_to(run_dir) for f in sorted(chosen) if f.is_file()]
-    copied = 0
+    files = [name for name in files if (run_dir / name).is_file()]
     for name in files:
-        if (run_dir / name).is_file():
-            (out_dir / name).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(run_dir / name, out_dir / name)
-            copied += (out_dir / name).stat().st_size
+        (out_dir / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(run_dir / name, out_dir / name)
     exported = state.get("exported") or {"from": str(run_dir.resolve())}
     exported = {**exported, "at": _now(), "iterations": kept}
     _write_json(out_dir / STATE_FILE, {**state, "iterations": {str(k): state["iterations"][str(k)] for k in kept},
                                        "status": "exported", "pid": None, "exported": exported})
-    return {"out": str(out_dir), "from": exported["from"], "iterations": kept, "files": len(files) + 1,
-            "bytes": copied + (out_dir / STATE_FILE).stat().st_size}
+    files.append(Path(STATE_FILE))
+    return {"out": str(out_dir), "from": exported["from"], "iterations": kept, "files": len(files),
+            "bytes": sum((out_dir / name).stat().st_size for name in files)}
 
 
 # ---------------------------------------------------------------------- the summaries

@@ -405,8 +405,9 @@ def test_an_export_keeps_checkpoints_and_episodes_takes_more_evaluations_elsewhe
 
     export = tmp_path / "results" / "run"
     assert main(["dagger-export", str(run), "--out", str(export)]) == 0
-    assert f"exported iterations 1 of {run.resolve()} to {export}" in capsys.readouterr().out
+    said = capsys.readouterr().out
     kept = sorted(str(f.relative_to(export)) for f in export.rglob("*") if f.is_file())
+    assert f"exported iterations 1 of {run.resolve()} to {export}: {len(kept)} files" in said
     assert not [f for f in kept if "resume" in f or "rollouts" in f or "dataset" in f]
     assert {"state.json", "summary.json", "table.md", "iter_1/summary.json", "iter_1/eval/results.jsonl",
             "iter_1/checkpoint/model.safetensors"} <= set(kept)
