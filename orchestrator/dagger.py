@@ -971,7 +971,7 @@ def add_evaluation(run_dir: Path, iterations: Sequence[int] | None, spec: EvalSp
     from .evaluate import SUMMARY, TABLE, load_results, markdown_table, summarize
 
     state = DaggerState(Path(run_dir) / STATE_FILE, read_run_state(run_dir))
-    if state.data.get("status") == "running" and _pid_alive(state.data):
+    if _loop_running(state.data):
         raise DaggerError(f"the DAgger run in {run_dir} is running (pid {state.data['pid']}); add evaluations once "
                           "it has stopped, so that neither writes over the other's state")
     if spec.horizon is None:
@@ -1024,14 +1024,13 @@ def export_run(run_dir: Path, out_dir: Path) -> dict:
 
     run_dir, out_dir = Path(run_dir), Path(out_dir)
     state = read_run_state(run_dir)
-    if state.get("status") == "running" and _pid_alive(state):
+    if _loop_running(state):
         raise DaggerError(f"the DAgger run in {run_dir} is running (pid {state['pid']}); export it once it has "
                           "stopped, so that the copy is of one state")
     if out_dir.resolve() == run_dir.resolve():
         raise DaggerError(f"the export must go to another directory than the run itself ({run_dir})")
     whole = DaggerState(run_dir / STATE_FILE, state)
-    kept = [k for k in sorted(int(k) for k in state["iterations"]) if whole.done(k, PHASES[-1]) or
-            (k == 0 and whole.done(0, "evaluate"))]
+    kept = [k for k in sorted(int(k) for k in state["iterations"]) if whole.done(k, PHASES[-1])]  # 0: evaluated
     files: list[Path] = [Path(SUMMARY_FILE), Path(TABLE_FILE)]
     for k in kept:
         iteration = Path(f"iter_{k}")
@@ -1332,7 +1331,7 @@ class DaggerRunner:
             state = read_run_state(run_dir)
         except DaggerError:  # no such run
             return None
-        if self._alive(name) or (state.get("status") == "running" and _pid_alive(state)):
+        if self._alive(name) or _loop_running(state):
             raise ClientError(409, f"DAgger run {name!r} is running; add evaluations once it has stopped")
         if self._alive(f"{name}/eval"):
             raise ClientError(409, f"an evaluation of DAgger run {name!r} is running; poll GET /v1/dagger/runs/{name}")
@@ -1406,6 +1405,11 @@ class DaggerRunner:
                 "table": table_file.read_text() if table_file.exists() else None,
                 "evaluation": self._evaluation(name),
                 "log_tail": log_tail(run_dir / "dagger.log", 30) if status in ("failed", "interrupted") else None}
+
+
+def _loop_running(state: dict) -> bool:
+    """Whether the DAgger loop of this state is running now (on this host)."""
+    return state.get("status") == "running" and _pid_alive(state)
 
 
 def _pid_alive(state: dict) -> bool:
