@@ -1018,10 +1018,10 @@ def export_run(run_dir: Path, out_dir: Path) -> dict:
     datasets, which are left out. The export is a run directory that ``dagger-eval``
     adds evaluations to (episodes already there are not run again) and that
     ``dagger-table`` reads, so its cells can be checked and completed later, on
-    another machine; it cannot be resumed with more iterations. Exporting again
-    copies over the files of the earlier export. Returns what was copied."""
-    import shutil
-
+    another machine; it cannot be resumed with more iterations. Exporting again into
+    an export of the same run adds the iterations it lacks and keeps those it holds as
+    they are, with the evaluations added to it there (their checkpoints must be the
+    same weights). Returns what was copied."""
     run_dir, out_dir = Path(run_dir), Path(out_dir)
     state = read_run_state(run_dir)
     if _loop_running(state):
@@ -1029,10 +1029,23 @@ def export_run(run_dir: Path, out_dir: Path) -> dict:
                           "stopped, so that the copy is of one state")
     if out_dir.resolve() == run_dir.resolve():
         raise DaggerError(f"the export must go to another directory than the run itself ({run_dir})")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with _state_lock(out_dir):  # a dagger-eval of an earlier export may be recording meanwhile
+        return _export_into(run_dir, state, out_dir)
+
+
+def _export_into(run_dir: Path, state: dict, out_dir: Path) -> dict:
+    import shutil
+
     whole = DaggerState(run_dir / STATE_FILE, state)
     kept = [k for k in sorted(int(k) for k in state["iterations"]) if whole.done(k, PHASES[-1])]  # 0: evaluated
-    files: list[Path] = [Path(SUMMARY_FILE), Path(TABLE_FILE)]
-    for k in kept:
+    earlier = _earlier_export(state, out_dir)
+    held = sorted(int(k) for k in earlier["iterations"]) if earlier else []
+    if earlier:
+        _check_same_weights(whole, DaggerState(out_dir / STATE_FILE, earlier), [k for k in held if k in kept])
+    added = [k for k in kept if k not in held]
+    files: list[Path] = []
+    for k in added:
         iteration = Path(f"iter_{k}")
         files.append(iteration / SUMMARY_FILE)
         for part in ("checkpoint", "eval"):
@@ -1044,13 +1057,43 @@ def export_run(run_dir: Path, out_dir: Path) -> dict:
     for name in files:
         (out_dir / name).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(run_dir / name, out_dir / name)
-    exported = state.get("exported") or {"from": str(run_dir.resolve())}
-    exported = {**exported, "at": _now(), "iterations": kept}
-    _write_json(out_dir / STATE_FILE, {**state, "iterations": {str(k): state["iterations"][str(k)] for k in kept},
-                                       "status": "exported", "pid": None, "exported": exported})
-    files.append(Path(STATE_FILE))
-    return {"out": str(out_dir), "from": exported["from"], "iterations": kept, "files": len(files),
-            "bytes": sum((out_dir / name).stat().st_size for name in files)}
+    iterations = {**{str(k): state["iterations"][str(k)] for k in added}, **(earlier or {}).get("iterations", {})}
+    iterations = dict(sorted(iterations.items(), key=lambda item: int(item[0])))
+    exported = (earlier or state).get("exported") or {"from": str(run_dir.resolve())}
+    exported = {**exported, "at": _now(), "iterations": [int(k) for k in iterations]}
+    merged = DaggerState(out_dir / STATE_FILE, {**state, "iterations": iterations, "status": "exported", "pid": None,
+                                                "exported": exported})
+    merged.save()
+    write_run_summary(merged)
+    files += [Path(STATE_FILE), Path(SUMMARY_FILE), Path(TABLE_FILE)]
+    return {"out": str(out_dir), "from": exported["from"], "iterations": added, "kept": held,
+            "files": len(files), "bytes": sum((out_dir / name).stat().st_size for name in files)}
+
+
+def _earlier_export(state: dict, out_dir: Path) -> dict | None:
+    """The state of the export already in ``out_dir``, None when there is none; a
+    DaggerError when the directory holds something else."""
+    if not (out_dir / STATE_FILE).exists():
+        return None
+    earlier = read_run_state(out_dir)
+    if not earlier.get("exported"):
+        raise DaggerError(f"{out_dir} holds a DAgger run, not an export: export to another directory")
+    if earlier.get("fingerprint") != state.get("fingerprint"):
+        raise DaggerError(f"{out_dir} is an export of another DAgger run ({earlier.get('command', '?')}): export "
+                          "to another directory")
+    return earlier
+
+
+def _check_same_weights(run: DaggerState, export: DaggerState, iterations: Sequence[int]) -> None:
+    """An iteration both hold must have trained the same weights in both, or the
+    export's evaluations would stand beside another checkpoint's."""
+    for k in iterations:
+        if k == 0:
+            continue
+        ours, theirs = run.info(k, "train")["model_version"], export.info(k, "train")["model_version"]
+        if ours != theirs:
+            raise DaggerError(f"iteration {k} of the run trained {ours}, the export's iteration {k} holds {theirs}: "
+                              "export this run to another directory")
 
 
 # ---------------------------------------------------------------------- the summaries

@@ -94,6 +94,9 @@ def _dagger_export(args: argparse.Namespace) -> int:
         return 2
     print(f"exported iterations {', '.join(map(str, done['iterations'])) or 'none'} of {done['from']} to "
           f"{done['out']}: {done['files']} files, {done['bytes'] / 1e6:.1f} MB")
+    if done["kept"]:
+        print(f"kept iterations {', '.join(map(str, done['kept']))} as the export holds them, with the evaluations "
+              "added there")
     return 0
 
 

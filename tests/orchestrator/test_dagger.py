@@ -406,7 +406,7 @@ def test_an_export_keeps_checkpoints_and_episodes_takes_more_evaluations_elsewhe
     export = tmp_path / "results" / "run"
     assert main(["dagger-export", str(run), "--out", str(export)]) == 0
     said = capsys.readouterr().out
-    kept = sorted(str(f.relative_to(export)) for f in export.rglob("*") if f.is_file())
+    kept = sorted(str(f.relative_to(export)) for f in export.rglob("*") if f.is_file() and f.name != ".state.lock")
     assert f"exported iterations 1 of {run.resolve()} to {export}: {len(kept)} files" in said
     assert not [f for f in kept if "resume" in f or "rollouts" in f or "dataset" in f]
     assert {"state.json", "summary.json", "table.md", "iter_1/summary.json", "iter_1/eval/results.jsonl",
@@ -429,6 +429,63 @@ def test_an_export_keeps_checkpoints_and_episodes_takes_more_evaluations_elsewhe
     assert "is not the checkpoint iteration 1 trained" in capsys.readouterr().err
     assert main(["dagger-export", str(export), "--out", str(export)]) == 2
     assert "another directory than the run itself" in capsys.readouterr().err
+
+
+def test_exporting_again_adds_the_new_iterations_and_keeps_what_was_evaluated_in_the_export(tmp_path, checkpoint,
+                                                                                         capsys):
+    import shutil
+
+    from orchestrator.cli import main
+    from services.vlm_server.model import checkpoint_version
+
+    run = tmp_path / "runs" / "run"
+    finished_run(run, checkpoint)
+    state = json.loads((run / "state.json").read_text())
+    for k in (1, 2):
+        trained = run / f"iter_{k}" / "checkpoint"
+        shutil.copytree(checkpoint, trained)
+        phases = json.loads(json.dumps(state["iterations"]["1"]["phases"]))
+        phases["train"].update(checkpoint=str(trained), model_version=checkpoint_version(trained))
+        state["iterations"][str(k)] = {"phases": phases}
+    done_2 = state["iterations"].pop("2")  # iteration 2 finishes after the first export
+    (run / "state.json").write_text(json.dumps(state))
+    base = ["--tasks", "1", "--max-steps", "2", "--quiet"]
+    export = tmp_path / "results" / "run"
+    assert main(["dagger-export", str(run), "--out", str(export)]) == 0
+    assert main(["dagger-eval", str(export), "--iteration", "1", "--modes", "reflect-sim", *base]) == 0
+    in_export = (export / "iter_1" / "eval" / "results.jsonl").read_text()
+    assert [json.loads(line)["mode"] for line in in_export.splitlines()] == ["reflect-sim"]
+
+    state["iterations"]["2"], state["config"]["iterations"] = done_2, 2
+    (run / "state.json").write_text(json.dumps(state))
+    assert main(["dagger-eval", str(run), "--iteration", "2", "--modes", "propose", *base]) == 0
+    capsys.readouterr()
+    assert main(["dagger-export", str(run), "--out", str(export)]) == 0
+    said = capsys.readouterr().out
+    assert "exported iterations 2 of" in said and "kept iterations 1 as the export holds them" in said
+    assert (export / "iter_1" / "eval" / "results.jsonl").read_text() == in_export  # not copied over
+    assert (export / "iter_2" / "checkpoint" / "model.safetensors").is_file()
+    merged = json.loads((export / "state.json").read_text())
+    assert list(merged["iterations"]) == ["1", "2"] and merged["exported"]["iterations"] == [1, 2]
+    assert set(merged["iterations"]["1"]["phases"]["evaluate"]["modes"]) == {"reflect-sim"}
+    assert merged["config"]["iterations"] == 2 and merged["status"] == "exported"
+    table = (export / "table.md").read_text()
+    assert table.startswith("| variant | iter 1 | iter 2 |") and "| reflect w/ sim |" in table
+    assert "| w/o reflect@test | - |" in table
+
+    state["iterations"]["1"]["phases"]["train"]["model_version"] = "other-weights"
+    (run / "state.json").write_text(json.dumps(state))
+    assert main(["dagger-export", str(run), "--out", str(export)]) == 2
+    assert "iteration 1 of the run trained other-weights" in capsys.readouterr().err
+    state["fingerprint"] = "another-run"
+    (run / "state.json").write_text(json.dumps(state))
+    assert main(["dagger-export", str(run), "--out", str(export)]) == 2
+    assert "is an export of another DAgger run" in capsys.readouterr().err
+    other = tmp_path / "runs" / "other"
+    finished_run(other, checkpoint)
+    assert main(["dagger-export", str(export), "--out", str(other)]) == 2
+    assert "holds a DAgger run, not an export" in capsys.readouterr().err
+    assert json.loads((export / "state.json").read_text()) == merged  # nothing written by the refusals
 
 
 def test_two_evaluations_of_one_run_at_once_keep_both_records(tmp_path, checkpoint, monkeypatch):
