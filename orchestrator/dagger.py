@@ -1040,7 +1040,8 @@ def _export_into(run_dir: Path, state: dict, out_dir: Path) -> dict:
     whole = DaggerState(run_dir / STATE_FILE, state)
     kept = [k for k in sorted(int(k) for k in state["iterations"]) if whole.done(k, PHASES[-1])]  # 0: evaluated
     earlier = _earlier_export(state, out_dir)
-    held = sorted(int(k) for k in earlier["iterations"]) if earlier else []
+    held_records = earlier["iterations"] if earlier else {}  # kept as they are, with their evaluations
+    held = sorted(int(k) for k in held_records)
     if earlier:
         _check_same_weights(whole, DaggerState(out_dir / STATE_FILE, earlier), [k for k in held if k in kept])
     added = [k for k in kept if k not in held]
@@ -1057,7 +1058,7 @@ def _export_into(run_dir: Path, state: dict, out_dir: Path) -> dict:
     for name in files:
         (out_dir / name).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(run_dir / name, out_dir / name)
-    iterations = {**{str(k): state["iterations"][str(k)] for k in added}, **(earlier or {}).get("iterations", {})}
+    iterations = {**{str(k): state["iterations"][str(k)] for k in added}, **held_records}
     iterations = dict(sorted(iterations.items(), key=lambda item: int(item[0])))
     exported = (earlier or state).get("exported") or {"from": str(run_dir.resolve())}
     exported = {**exported, "at": _now(), "iterations": [int(k) for k in iterations]}
