@@ -194,7 +194,8 @@ def _collect(args: argparse.Namespace) -> int:
     try:
         request = CollectRequest(out_dir=Path(args.out), tasks=args.tasks, inits=args.inits, limit=args.limit,
                                  workers=args.workers, horizon=args.horizon, image_size=args.image_size,
-                                 max_steps=args.max_steps, policy=args.policy, sim_urls=tuple(args.sim_url or ()))
+                                 max_steps=args.max_steps, policy=args.policy, sim_urls=tuple(args.sim_url or ()),
+                                 noise=args.noise)
         manifest = collect(request, progress=not args.quiet)
     except ValueError as exc:
         raise SystemExit(str(exc)) from exc
@@ -211,12 +212,19 @@ def _collect(args: argparse.Namespace) -> int:
 
 
 def _spec(values: list[str]) -> dict:
-    """--spec key=value pairs for TinyLlavaSpec (integers)."""
-    spec = {}
+    """--spec key=value pairs for TinyLlavaSpec: integers, and the vision tower's name."""
+    from services.vlm_server.model import VISION_TOWERS
+
+    spec: dict = {}
     for item in values or []:
         key, sep, value = item.partition("=")
+        if sep and key == "vision":
+            if value not in VISION_TOWERS:
+                raise SystemExit(f"--spec vision= expects one of {', '.join(sorted(VISION_TOWERS))}, got {value!r}")
+            spec[key] = value
+            continue
         if not sep or not value.isdigit():
-            raise SystemExit(f"--spec expects key=integer (e.g. text_hidden=160), got {item!r}")
+            raise SystemExit(f"--spec expects key=integer (e.g. text_hidden=160) or vision=<tower>, got {item!r}")
         spec[key] = int(value)
     return spec
 
@@ -228,7 +236,9 @@ def _train_vlm(args: argparse.Namespace) -> int:
                          epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, held_out_from=args.held_out_from,
                          eval_examples=args.eval_states, seed=args.seed, threads=args.threads,
                          max_examples=args.max_examples, spec=_spec(args.spec),
-                         checkpoint_every=args.checkpoint_every)
+                         checkpoint_every=args.checkpoint_every, perception_weight=args.perception_weight,
+                         readout_weight=args.readout_weight,
+                         kinds=[k.strip() for k in args.kinds.split(",") if k.strip()])
     record = train(config, progress=not args.quiet)
     print(json.dumps({k: record[k] for k in ("steps", "final_loss", "train_seconds", "held_out", "model_version")},
                      indent=2))
@@ -245,6 +255,25 @@ def _eval_vlm(args: argparse.Namespace) -> int:
     examples = [e for e in load_examples(args.data) if e.kind == args.kind and e.task >= args.held_out_from]
     metrics = evaluate_accuracy(VLMPolicy.load(args.checkpoint), examples[: args.states], progress=not args.quiet)
     print(json.dumps(metrics, indent=2))
+    return 0
+
+
+def _probe_vlm(args: argparse.Namespace) -> int:
+    import torch
+
+    from services.vlm_server.baselines import history_baseline_accuracy
+    from services.vlm_server.model import VLMPolicy
+    from services.vlm_server.perception import probe_perception
+
+    torch.set_num_threads(args.threads)
+    try:
+        report = probe_perception(VLMPolicy.load(args.checkpoint), args.train_data[0], args.data, args.held_out_from,
+                                  args.train_states, args.states)
+        report["history_only_baseline"] = history_baseline_accuracy(args.train_data, args.data, args.held_out_from,
+                                                                    args.states)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
+    print(json.dumps(report, indent=2))
     return 0
 
 
@@ -410,7 +439,10 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--image-size", type=int, default=224, help="square frame side in pixels")
     co.add_argument("--sim-url", action="append", help="sim worker URL(s); default: a simulator in each worker")
     co.add_argument("--limit", type=int, default=0, help="only the first N tasks of the set")
-    co.add_argument("--policy", default="expert", choices=["expert"], help="policy that acts")
+    co.add_argument("--policy", default="expert", choices=["expert", "noisy-expert"],
+                    help="policy that acts (every state is labelled by the expert either way)")
+    co.add_argument("--noise", type=float, default=0.25,
+                    help="noisy-expert: probability of a random action (not done) at each step")
     co.add_argument("--max-steps", type=int, default=50)
     co.add_argument("--quiet", action="store_true", help="no progress bar")
     co.set_defaults(func=_collect)
@@ -432,8 +464,26 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--threads", type=int, default=2, help="torch threads")
     tr.add_argument("--checkpoint-every", type=int, default=200,
                     help="steps between resume points in OUT/resume (a rerun with the same arguments continues)")
+    tr.add_argument("--kinds", default="propose,reflect",
+                    help="example kinds to train on (comma-separated: propose, reflect)")
+    tr.add_argument("--perception-weight", type=float, default=0.0,
+                    help="weight of the colour-slot read-out loss (piece facts, must-precede pairs); 0: off")
+    tr.add_argument("--readout-weight", type=float, default=0.0,
+                    help="weight of the read-out loss at the colour list's words (facts and expert status); 0: off")
     tr.add_argument("--quiet", action="store_true")
     tr.set_defaults(func=_train_vlm)
+
+    pv = sub.add_parser("probe-vlm", help="perception probes on a colour-slot checkpoint's frozen vision tower, "
+                        "and the history-only baseline's next-action accuracy")
+    pv.add_argument("--checkpoint", required=True)
+    pv.add_argument("--train-data", action="append", required=True,
+                    help="collect output dir(s) the history-only baseline is fitted on (the probes: the first)")
+    pv.add_argument("--data", required=True, help="collect output dir of held-out boards the probes are scored on")
+    pv.add_argument("--held-out-from", type=int, default=900)
+    pv.add_argument("--train-states", type=int, default=3000)
+    pv.add_argument("--states", type=int, default=2000)
+    pv.add_argument("--threads", type=int, default=2)
+    pv.set_defaults(func=_probe_vlm)
 
     ev_vlm = sub.add_parser("eval-vlm", help="next-action accuracy of a checkpoint against the expert")
     ev_vlm.add_argument("--checkpoint", required=True)

@@ -33,6 +33,7 @@ import binascii
 import json
 import multiprocessing
 import os
+import random
 import shlex
 import shutil
 import time
@@ -45,7 +46,7 @@ from typing import Any, Protocol
 
 from tqdm import tqdm
 
-from services.common.actions import DONE
+from services.common.actions import DONE, legal_actions
 from services.common.images import PNG_SIGNATURE
 from services.common.schemas import MAX_IMAGE_SIDE, MIN_IMAGE_SIDE, ExpertResponse, ImagePayload, TaskSpec
 from services.vlm_server.prompts import HISTORY_LENGTH, propose_prompt, reflect_prompt
@@ -109,7 +110,31 @@ class ExpertPolicy:
         return expert.action
 
 
-POLICIES: dict[str, Callable[[], Policy]] = {"expert": ExpertPolicy}
+class NoisyExpertPolicy:
+    """The expert's action, replaced with probability ``p`` by a uniformly random
+    legal action (never ``done``) of the board's colours; seeded. Every state is still
+    labelled with the expert's action, so the data shows states off the expert's path
+    and how to recover from them, and its reflect examples hold plans whose first
+    action is wrong beside the future they lead to: what reflection learns to revise
+    (paper Fig. 2 relabels the policy's own trajectories the same way)."""
+
+    def __init__(self, p: float, seed: str | int):
+        self.p = p
+        self.name = f"noisy-expert(p={p:g})"
+        self._rng = random.Random(seed)
+
+    def act(self, expert: ExpertResponse) -> str:
+        if self._rng.random() < self.p:
+            colors = sorted(expert.piece_status)
+            return self._rng.choice([a for a in legal_actions(colors) if a != DONE])
+        return expert.action
+
+
+# name -> (noise, episode) -> the policy of that episode (seeded from it)
+POLICIES: dict[str, Callable[[float, EpisodeKey], Policy]] = {
+    "expert": lambda noise, key: ExpertPolicy(),
+    "noisy-expert": lambda noise, key: NoisyExpertPolicy(noise, f"collect:{key.task_seed}:{key.init_seed}:{noise:g}"),
+}
 
 
 # --------------------------------------------------------------------------- request
@@ -129,6 +154,7 @@ class CollectRequest:
     max_steps: int = MAX_STEPS
     policy: str = "expert"
     sim_urls: tuple[str, ...] = ()
+    noise: float = 0.25  # noisy-expert: probability of a random action per step
 
     def __post_init__(self) -> None:
         checks = [
@@ -140,6 +166,7 @@ class CollectRequest:
             (MIN_IMAGE_SIDE <= self.image_size <= MAX_IMAGE_SIDE,
              f"image_size must be {MIN_IMAGE_SIDE}..{MAX_IMAGE_SIDE}, got {self.image_size}"),
             (self.policy in POLICIES, f"unknown policy {self.policy!r}; registered: {', '.join(sorted(POLICIES))}"),
+            (0.0 <= self.noise <= 1.0, f"noise must be in [0, 1], got {self.noise}"),
         ]
         for ok, message in checks:
             if not ok:
@@ -159,6 +186,8 @@ class CollectRequest:
         parts = ["reflectvlm", "collect", "--tasks", self.tasks, "--inits", str(self.inits), "--workers",
                  str(self.workers), "--out", str(self.out_dir), "--horizon", str(self.horizon), "--image-size",
                  str(self.image_size), "--max-steps", str(self.max_steps), "--policy", self.policy]
+        if self.policy == "noisy-expert":
+            parts += ["--noise", repr(self.noise)]
         if self.limit:
             parts += ["--limit", str(self.limit)]
         for url in self.sim_urls:
@@ -239,6 +268,7 @@ def collect_episode(sim: SimClient, policy: Policy, key: EpisodeKey, out_dir: Pa
             "reason": result.reason,
             "task_status": expert.task_status,
             "piece_status": dict(expert.piece_status),
+            "piece_facts": {color: facts.model_dump() for color, facts in expert.piece_facts.items()},
         })
         state, success = result.state, result.success
         if success or action == DONE:
@@ -270,7 +300,7 @@ def collect_episode(sim: SimClient, policy: Policy, key: EpisodeKey, out_dir: Pa
 _worker: dict[str, Any] = {}
 
 
-def _init_worker(sim_urls: tuple[str, ...], image_size: int, policy: str) -> None:
+def _init_worker(sim_urls: tuple[str, ...], image_size: int, policy: str, noise: float) -> None:
     """Runs once in each spawned worker: its own simulator, closed when the process exits."""
     if sim_urls:
         from .clients import HttpSimClient
@@ -281,13 +311,14 @@ def _init_worker(sim_urls: tuple[str, ...], image_size: int, policy: str) -> Non
 
         sim = Simulator(cache_size=4, default_image_size=(image_size, image_size))  # boards come once each
     mp_util.Finalize(None, sim.close, exitpriority=10)  # runs before the interpreter's thread shutdown
-    _worker.update(sim=sim, policy=POLICIES[policy]())
+    _worker.update(sim=sim, policy=policy, noise=noise)
 
 
 def _run_job(key: EpisodeKey, out_dir: Path, image_size: int, max_steps: int) -> EpisodeOutcome:
     started = time.perf_counter()
     try:
-        return collect_episode(_worker["sim"], _worker["policy"], key, out_dir, image_size, max_steps)
+        policy = POLICIES[_worker["policy"]](_worker["noise"], key)
+        return collect_episode(_worker["sim"], policy, key, out_dir, image_size, max_steps)
     except Exception as exc:  # one bad episode fails itself, not the batch; no JSON, so a rerun retries it
         return EpisodeOutcome(key, wall_s=time.perf_counter() - started, error=f"{type(exc).__name__}: {exc}")
 
@@ -336,7 +367,8 @@ def run_rollouts(request: CollectRequest, todo: Sequence[EpisodeKey], progress: 
     context = multiprocessing.get_context("spawn")
     workers = min(request.workers, len(todo))
     with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker,
-                             initargs=(tuple(request.sim_urls), request.image_size, request.policy)) as pool:
+                             initargs=(tuple(request.sim_urls), request.image_size, request.policy,
+                                       request.noise)) as pool:
         futures: dict[Future, EpisodeKey] = {
             pool.submit(_run_job, key, out_dir, request.image_size, request.max_steps): key for key in todo
         }
@@ -513,6 +545,7 @@ __all__ = [
     "EpisodeKey",
     "EpisodeOutcome",
     "ExpertPolicy",
+    "NoisyExpertPolicy",
     "POLICIES",
     "RunStats",
     "StoredEpisode",

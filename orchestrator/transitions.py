@@ -37,7 +37,15 @@ from services.common.schemas import MAX_IMAGE_SIDE, MIN_IMAGE_SIDE, ExpertRespon
 from services.dynamics_server.data import HELD_OUT_FROM, INDEX_FILE, Transition, split_name
 
 from . import collect
-from .collect import MAX_STEPS, EpisodeKey, EpisodeOutcome, frame_name, load_episodes, write_atomic
+from .collect import (
+    MAX_STEPS,
+    EpisodeKey,
+    EpisodeOutcome,
+    NoisyExpertPolicy,
+    frame_name,
+    load_episodes,
+    write_atomic,
+)
 
 MANIFEST_FILE = "manifest.json"
 DEFAULT_P = (0.2, 0.5, 0.7, 0.9, 1.0)
@@ -59,22 +67,6 @@ def parse_p(text: str) -> tuple[float, ...]:
     if len({p_dir(v) for v in values}) != len(values):
         raise ValueError(f"--p lists a probability twice: {text!r}")
     return values
-
-
-class NoisyExpertPolicy:
-    """The expert's action, replaced with probability ``p`` by a uniformly random
-    legal action (never ``done``) of the board's colours; seeded."""
-
-    def __init__(self, p: float, seed: str | int):
-        self.p = p
-        self.name = f"noisy-expert(p={p:g})"
-        self._rng = random.Random(seed)
-
-    def act(self, expert: ExpertResponse) -> str:
-        if self._rng.random() < self.p:
-            colors = sorted(expert.piece_status)
-            return self._rng.choice([a for a in legal_actions(colors) if a != DONE])
-        return expert.action
 
 
 def policy_seed(key: EpisodeKey, p: float) -> str:

@@ -164,6 +164,15 @@ class ExpertRequest(RequestModel):
     state: StateToken
 
 
+class PieceFactsModel(ResponseModel):
+    """What the simulator knows of one piece: the ground truth that perception is checked against."""
+
+    at_goal: bool = Field(description="at its goal pose in the board")
+    upright: bool = Field(description="standing as it stands in the goal (not lying on its side)")
+    held: bool = Field(description="in the gripper")
+    misplaced: bool = Field(description="in the board area but off its goal (only after failures)")
+
+
 class ExpertResponse(ResponseModel):
     action: str
     acceptable: list[str] = Field(default_factory=list, description="every action the expert would accept now")
@@ -174,6 +183,8 @@ class ExpertResponse(ResponseModel):
         description="steps the expert takes from here to the goal if every primitive succeeds (abstract rollout of "
         "Algorithm 3 over the piece facts; null beyond 50)",
     )
+    piece_facts: dict[str, PieceFactsModel] = Field(
+        default_factory=dict, description="per colour, the privileged facts the statuses are computed from")
 
 
 class DescribeRequest(RequestModel):

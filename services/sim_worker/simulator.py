@@ -18,6 +18,7 @@ from services.common.images import encode_image
 from services.common.schemas import (
     DescribeResponse,
     ExpertResponse,
+    PieceFactsModel,
     PieceInfo,
     ResetResponse,
     RolloutResponse,
@@ -213,6 +214,9 @@ class Simulator:
             piece_status=decision.piece_status,
             task_status=decision.task_status,
             steps_to_goal=env.expert_steps_to_goal(),
+            piece_facts={color: PieceFactsModel(at_goal=f.at_goal, upright=f.upright, held=f.held,
+                                                misplaced=f.misplaced)
+                         for color, f in zip(env.colors, env.facts(), strict=True)},
         )
 
     def _describe(self, task: TaskSpec) -> DescribeResponse:

@@ -15,18 +15,19 @@ import copy
 import hashlib
 import json
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from PIL import Image
+from transformers import PretrainedConfig
 
 from services.common.actions import COLORS, DONE, VERBS, legal_actions, sort_colors
 from services.common.devices import MODEL_LOADING, DeviceError, pick_device
 
-from . import prompts
+from . import prompts, vision  # noqa: F401  (vision registers its tower with the Auto classes)
 
 TOKENIZER_EXTRA_WORDS = (
     "[", "]", "obj", ",", ".", ":", "?", "<", ">", "none", *COLORS, DONE, *prompts.NUMBER_WORDS,
@@ -43,17 +44,68 @@ class ModelLoadError(RuntimeError):
 
 @dataclass(frozen=True)
 class TinyLlavaSpec:
-    """Sizes of the embedded default model (a few MB)."""
+    """Sizes of the embedded default model (a few MB). ``vision`` names its tower in
+    :data:`VISION_TOWERS`; ``patch_size`` is read by the ``clip`` tower only (the
+    colour-slot tower always makes 16 tokens an image)."""
 
+    vision: str = "color-slots"
     image_size: int = 112
     patch_size: int = 16
     vision_hidden: int = 128
-    vision_layers: int = 3
+    vision_layers: int = 2
     vision_heads: int = 4
-    text_hidden: int = 256
+    text_hidden: int = 192
     text_layers: int = 4
     text_heads: int = 4
     max_positions: int = 512
+
+    def __post_init__(self) -> None:
+        if self.vision not in VISION_TOWERS:
+            raise ValueError(f"unknown vision tower {self.vision!r}; registered: {', '.join(sorted(VISION_TOWERS))}")
+
+
+@dataclass(frozen=True)
+class VisionTower:
+    """How one kind of vision tower is configured and how the processor feeds it."""
+
+    config: Callable[[TinyLlavaSpec], PretrainedConfig]
+    processor_kwargs: Callable[[TinyLlavaSpec], dict]  # LlavaProcessor token count and image normalisation
+    select_strategy: str  # LLaVA's vision_feature_select_strategy
+    initialise: Callable[[object, int], object] | None = None  # (tower, seed): a start better than random
+
+
+def _pretrain_color_slots(tower, seed: int) -> float:
+    from .vision import pretrain_pixel_classifier
+
+    return pretrain_pixel_classifier(tower, seed=seed)
+
+
+def _clip_config(spec: TinyLlavaSpec):
+    from transformers import CLIPVisionConfig
+
+    return CLIPVisionConfig(hidden_size=spec.vision_hidden, intermediate_size=2 * spec.vision_hidden,
+                            num_hidden_layers=spec.vision_layers, num_attention_heads=spec.vision_heads,
+                            image_size=spec.image_size, patch_size=spec.patch_size)
+
+
+def _color_slot_config(spec: TinyLlavaSpec):
+    from .vision import ColorSlotVisionConfig
+
+    return ColorSlotVisionConfig(image_size=spec.image_size, hidden_size=spec.vision_hidden,
+                                 num_hidden_layers=spec.vision_layers, num_attention_heads=spec.vision_heads)
+
+
+VISION_TOWERS: dict[str, VisionTower] = {
+    # the first default: a ViT from scratch (CLS token dropped by the "default" strategy)
+    "clip": VisionTower(_clip_config, lambda spec: {"patch_size": spec.patch_size, "num_additional_image_tokens": 1},
+                        "default"),
+    # vision.py: per-colour slots over full-resolution soft masks; pixels in [0, 1], no CLS token
+    "color-slots": VisionTower(
+        _color_slot_config,
+        lambda spec: {"patch_size": spec.image_size // 4, "num_additional_image_tokens": 0,
+                      "image_mean": [0.0, 0.0, 0.0], "image_std": [1.0, 1.0, 1.0]},
+        "full", _pretrain_color_slots),
+}
 
 
 @dataclass
@@ -96,33 +148,31 @@ def build_tokenizer():
 def build_processor(tokenizer, spec: TinyLlavaSpec):
     from transformers import CLIPImageProcessorPil, LlavaProcessor
 
+    tower = VISION_TOWERS[spec.vision]
+    kwargs = tower.processor_kwargs(spec)
+    normalisation = {k: kwargs.pop(k) for k in ("image_mean", "image_std") if k in kwargs}
     image_processor = CLIPImageProcessorPil(
         size={"shortest_edge": spec.image_size},
         crop_size={"height": spec.image_size, "width": spec.image_size},
         do_center_crop=True,
+        **normalisation,
     )
     return LlavaProcessor(
         image_processor=image_processor,
         tokenizer=tokenizer,
-        patch_size=spec.patch_size,
-        vision_feature_select_strategy="default",
-        num_additional_image_tokens=1,  # the CLS token, dropped by the "default" strategy
+        vision_feature_select_strategy=tower.select_strategy,
         image_token=prompts.IMAGE_TOKEN,
+        **kwargs,
     )
 
 
 def build_tiny_model(spec: TinyLlavaSpec, tokenizer, seed: int = 0):
-    from transformers import CLIPVisionConfig, LlamaConfig, LlavaConfig, LlavaForConditionalGeneration
+    from transformers import LlamaConfig, LlavaConfig, LlavaForConditionalGeneration
 
+    tower = VISION_TOWERS[spec.vision]
+    torch.manual_seed(seed)
     config = LlavaConfig(
-        vision_config=CLIPVisionConfig(
-            hidden_size=spec.vision_hidden,
-            intermediate_size=2 * spec.vision_hidden,
-            num_hidden_layers=spec.vision_layers,
-            num_attention_heads=spec.vision_heads,
-            image_size=spec.image_size,
-            patch_size=spec.patch_size,
-        ),
+        vision_config=tower.config(spec),
         text_config=LlamaConfig(
             vocab_size=len(tokenizer),
             hidden_size=spec.text_hidden,
@@ -136,12 +186,14 @@ def build_tiny_model(spec: TinyLlavaSpec, tokenizer, seed: int = 0):
             eos_token_id=tokenizer.eos_token_id,
         ),
         image_token_id=tokenizer.convert_tokens_to_ids(prompts.IMAGE_TOKEN),
-        vision_feature_select_strategy="default",
+        vision_feature_select_strategy=tower.select_strategy,
         vision_feature_layer=-1,
         pad_token_id=tokenizer.pad_token_id,
     )
-    torch.manual_seed(seed)
-    return LlavaForConditionalGeneration(config)
+    model = LlavaForConditionalGeneration(config)
+    if tower.initialise is not None:
+        tower.initialise(model.model.vision_tower, seed)
+    return model
 
 
 def _to_pil(image: np.ndarray) -> Image.Image:

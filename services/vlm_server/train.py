@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch import nn
 from PIL import Image
 from tqdm import tqdm
 
@@ -65,6 +66,13 @@ class TrainConfig:
     replay_examples: int = 0  # 0: replay_data used whole
     spec: dict = field(default_factory=dict)
     checkpoint_every: int = 200  # steps between resume points (a rerun continues from the last)
+    # perception.py: weight of the slot read-out loss (facts per colour, must-precede pairs)
+    # beside the answer loss; 0 trains on the answers alone. Colour-slot towers only.
+    perception_weight: float = 0.0
+    # perception.ColorListReadout: weight of the read-out loss at the colour list's
+    # words (each piece's facts and expert status, from the language model); 0: off
+    readout_weight: float = 0.0
+    kinds: list[str] = field(default_factory=lambda: ["propose", "reflect"])  # example kinds trained on
 
     def fingerprint(self) -> str:
         """What a resume point must agree on (threads and checkpoint spacing may change)."""
@@ -80,6 +88,9 @@ class Example:
     kind: str
     task: int
     acceptable: list[str]
+    init_seed: int = -1
+    t: int = -1
+    root: str = ""  # the dataset directory (its episodes/ hold the perception labels)
 
     @property
     def colors(self) -> list[str]:
@@ -103,7 +114,8 @@ def load_examples(data_dirs: Sequence[str | Path]) -> list[Example]:
             answer = next(c["value"] for c in row["conversations"] if c["from"] == "gpt")
             examples.append(
                 Example(human, [str(root / p) for p in row["image"]], answer, row.get("kind", "propose"),
-                        int(row.get("task", -1)), list(row.get("acceptable", [answer])))
+                        int(row.get("task", -1)), list(row.get("acceptable", [answer])),
+                        int(row.get("init_seed", -1)), int(row.get("t", -1)), str(root))
             )
     return examples
 
@@ -136,12 +148,57 @@ def _image(path: str) -> Image.Image:
         return im.convert("RGB")
 
 
-def collate(processor, batch: list[Example]) -> dict:
-    """Right-padded inputs with labels on the answer tokens and end-of-sequence only."""
+class FrameCache:
+    """Every frame read, resized and normalised by the processor once, then kept as
+    uint8 (the processor's pixels are k/255 at the model's size, so exactly): a frame
+    is seen by about three examples (goal and current of propose, plus reflect) and
+    epochs repeat them, and decoding PNGs was a third of a training step."""
+
+    def __init__(self, processor) -> None:
+        self.processor = processor
+        self.frames: dict[str, torch.Tensor] = {}
+        self.tokens_per_image = _tokens_per_image(processor)
+        self._uint8 = _processor_is_plain_rescale(processor)
+
+    def pixels(self, paths: Sequence[str]) -> torch.Tensor:
+        missing = [p for p in dict.fromkeys(paths) if p not in self.frames]
+        if missing:
+            fresh = self.processor.image_processor([_image(p) for p in missing], return_tensors="pt")["pixel_values"]
+            for path, frame in zip(missing, fresh, strict=True):
+                self.frames[path] = (frame * 255).round().to(torch.uint8) if self._uint8 else frame
+        stacked = torch.stack([self.frames[p] for p in paths])
+        return stacked.float() / 255 if self._uint8 else stacked
+
+
+def _tokens_per_image(processor) -> int:
+    """How many placeholders the processor writes for one image of the model's size."""
+    side = processor.image_processor.crop_size["height"]
+    blank = Image.new("RGB", (side, side))
+    image_token = processor.tokenizer.convert_tokens_to_ids(processor.image_token)
+    ids = processor(text=[processor.image_token], images=[[blank]], return_tensors="pt")["input_ids"]
+    return int((ids == image_token).sum())
+
+
+def _processor_is_plain_rescale(processor) -> bool:
+    """Pixels are k/255 (no mean/std normalisation): uint8 storage is exact."""
+    ip = processor.image_processor
+    return not getattr(ip, "do_normalize", True) or (list(ip.image_mean) == [0.0] * 3 and list(ip.image_std) == [1.0] * 3)
+
+
+def collate(processor, batch: list[Example], frames: FrameCache | None = None) -> dict:
+    """Right-padded inputs with labels on the answer tokens and end-of-sequence only.
+    With ``frames`` the images come from that cache and the text is tokenised with its
+    placeholders expanded as the processor expands them (the same tensors)."""
     tok = processor.tokenizer
     texts = [f"{e.prompt} {e.answer}" for e in batch]
-    inputs = processor(text=texts, images=[[_image(p) for p in e.images] for e in batch], return_tensors="pt",
-                       padding=True, padding_side="right")
+    if frames is None:
+        inputs = processor(text=texts, images=[[_image(p) for p in e.images] for e in batch], return_tensors="pt",
+                           padding=True, padding_side="right")
+    else:
+        marker = processor.image_token
+        expanded = [t.replace(marker, marker * frames.tokens_per_image) for t in texts]
+        inputs = dict(tok(expanded, return_tensors="pt", padding=True, padding_side="right"))
+        inputs["pixel_values"] = frames.pixels([p for e in batch for p in e.images])
     ids, mask = inputs["input_ids"], inputs["attention_mask"]
     lengths = mask.sum(dim=1)
     eos = torch.full((ids.shape[0], 1), tok.pad_token_id, dtype=ids.dtype)
@@ -156,6 +213,33 @@ def collate(processor, batch: list[Example]) -> dict:
         labels[row, end - n : end + 1] = ids[row, end - n : end + 1]
     inputs["input_ids"], inputs["attention_mask"], inputs["labels"] = ids, mask, labels
     return inputs
+
+
+SHARED_PREFIX_MIN_TOKENS = 8
+
+
+def loss_sharing_prefix(model, inputs: dict, hidden: bool = False):
+    """The answer loss of a right-padded batch, with the text every row starts with
+    (the template's preamble up to the first image, about half of a propose prompt)
+    run once and its keys/values repeated for the batch: the same loss and gradients
+    as one forward over the whole batch, for about half the language model's work."""
+    ids, mask = inputs["input_ids"], inputs["attention_mask"]
+    image_id = model.config.image_token_id
+    shared, first = 0, ids[0]
+    while (shared < ids.shape[1] - 1 and int(first[shared]) != image_id and bool((ids[:, shared] == first[shared]).all())
+           and bool(mask[:, shared].all())):
+        shared += 1
+    if shared < SHARED_PREFIX_MIN_TOKENS:
+        out = model(**inputs, output_hidden_states=hidden)
+        return (out.loss, out.hidden_states[-1], 0) if hidden else out.loss
+    out = model(input_ids=ids[:1, :shared], use_cache=True)
+    cache = getattr(out, "cache", None) or out.past_key_values
+    cache.batch_repeat_interleave(ids.shape[0])
+    rest = dict(inputs)
+    rest["input_ids"], rest["labels"] = ids[:, shared:], inputs["labels"][:, shared:]
+    positions = torch.arange(shared, ids.shape[1]).unsqueeze(0).expand(ids.shape[0], -1)
+    out = model(**rest, position_ids=positions, cache=cache, use_cache=True, output_hidden_states=hidden)
+    return (out.loss, out.hidden_states[-1], shared) if hidden else out.loss
 
 
 def build_model(config: TrainConfig):
@@ -182,13 +266,23 @@ def train(config: TrainConfig, progress: bool = True) -> dict:
     torch.set_flush_denormal(True)  # denormal activations made elementwise ops ~3x slower on CPU
     torch.manual_seed(config.seed)
     train_set, held_out = training_sets(config)
+    unknown_kinds = sorted(set(config.kinds) - {"propose", "reflect"})
+    if unknown_kinds or not config.kinds:
+        raise ValueError(f"kinds must be a non-empty subset of propose, reflect; got {config.kinds}")
+    train_set = [e for e in train_set if e.kind in config.kinds]
     if config.max_examples:
         train_set = random.Random(config.seed).sample(train_set, min(config.max_examples, len(train_set)))
     if not train_set:
         raise ValueError(f"no training examples with task seed < {config.held_out_from} in {config.data}")
     model, processor = build_model(config)
     model.train()
+    perception = _perception(config, model)
+    readout = _readout(config, model)
     params = [p for p in model.parameters() if p.requires_grad]
+    if perception is not None:
+        params += list(perception[0].parameters())
+    if readout is not None:
+        params += list(readout.parameters())
     optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
     steps_per_epoch = math.ceil(len(train_set) / config.batch_size)
     total = max(1, int(steps_per_epoch * config.epochs))
@@ -202,15 +296,30 @@ def train(config: TrainConfig, progress: bool = True) -> dict:
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_at)
     out = Path(config.out)
     resume = out / RESUME_DIR
-    first_step, losses, elapsed = _load_progress(resume, config, model, optimizer, scheduler)
+    heads = nn.ModuleDict({name: module for name, module in (
+        ("tower", perception[0] if perception is not None else None), ("readout", readout)) if module is not None})
+    first_step, losses, elapsed = _load_progress(resume, config, model, optimizer, scheduler, heads)
     batches = _batches(train_set, config.batch_size, config.seed)
+    frames = FrameCache(processor)
     for _ in range(first_step):  # replay the data order up to the resume point
         next(batches)
     session_started = time.time()
     bar = tqdm(range(first_step, total), desc="train-vlm", unit="step", disable=not progress,
                initial=first_step, total=total)
     for step in bar:
-        loss = model(**collate(processor, next(batches))).loss
+        batch = next(batches)
+        inputs = collate(processor, batch, frames)
+        if readout is None:
+            loss = loss_sharing_prefix(model, inputs)
+        else:
+            loss, hidden, offset = loss_sharing_prefix(model, inputs, hidden=True)
+            extra = _readout_loss(readout, processor.tokenizer, inputs["input_ids"], hidden, offset, batch)
+            if extra is not None:
+                loss = loss + config.readout_weight * extra
+        if perception is not None:
+            extra = _perception_loss(*perception, batch)
+            if extra is not None:
+                loss = loss + config.perception_weight * extra
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
         optimizer.step()
@@ -221,8 +330,10 @@ def train(config: TrainConfig, progress: bool = True) -> dict:
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}", lr=f"{scheduler.get_last_lr()[0]:.2e}")
         if config.checkpoint_every and (step + 1) % config.checkpoint_every == 0 and step + 1 < total:
             _save_progress(resume, config, model, optimizer, scheduler, step + 1, losses,
-                           elapsed + time.time() - session_started)
+                           elapsed + time.time() - session_started, heads)
     bar.close()
+    if perception is not None:
+        perception[1].close()
     train_seconds = elapsed + time.time() - session_started
 
     out = Path(config.out)
@@ -269,17 +380,67 @@ def _batches(train_set: list[Example], batch_size: int, seed: int):
         yield batch
 
 
+def _perception(config: TrainConfig, model):
+    """(heads, capture) when the perception loss is on, else None."""
+    if config.perception_weight <= 0:
+        return None
+    from .perception import PerceptionHeads, TowerCapture
+    from .vision import ColorSlotVisionModel
+
+    tower = model.get_base_model().model.vision_tower if hasattr(model, "get_base_model") else model.model.vision_tower
+    if not isinstance(tower, ColorSlotVisionModel):
+        raise ValueError(f"perception_weight needs the colour-slot vision tower, this model has {type(tower).__name__}")
+    torch.manual_seed(config.seed + 1)
+    return PerceptionHeads(tower.config.hidden_size), TowerCapture(tower)
+
+
+def _readout(config: TrainConfig, model):
+    if config.readout_weight <= 0:
+        return None
+    from .perception import ColorListReadout
+
+    torch.manual_seed(config.seed + 2)
+    base = model.get_base_model() if hasattr(model, "get_base_model") else model
+    return ColorListReadout(base.config.text_config.hidden_size)
+
+
+def _readout_loss(readout, tokenizer, ids, hidden, offset: int, batch: list[Example]):
+    """The colour-list read-out loss; ``hidden`` covers the tokens from ``offset`` on."""
+    from .perception import color_list_positions, state_labels
+
+    positions = []
+    for row in ids.tolist():
+        found = color_list_positions(row, tokenizer)
+        positions.append({c: i - offset for c, i in found.items() if i >= offset})
+    labels = [state_labels(e.root, e.task, e.init_seed, e.t) if e.root and e.t >= 0 else None for e in batch]
+    return readout.loss(hidden, positions, labels)
+
+
+def _perception_loss(heads, capture, batch: list[Example]):
+    """The read-out loss on the goal and current frames of every labelled example
+    (the tower ran on the batch's images in prompt order)."""
+    from .perception import state_labels
+
+    tokens = capture.tokens
+    first = np.cumsum([0] + [len(e.images) for e in batch])[:-1]
+    labels = [state_labels(e.root, e.task, e.init_seed, e.t) if e.root and e.t >= 0 else None for e in batch]
+    return heads.loss(tokens[first], tokens[first + 1], labels)
+
+
 def _save_progress(resume: Path, config: TrainConfig, model, optimizer, scheduler, step: int,
-                   losses: list[float], elapsed: float) -> None:
+                   losses: list[float], elapsed: float, heads=None) -> None:
     """Weights and optimizer moments as safetensors, the rest as JSON."""
     tensors = {f"model.{k}": v.detach().contiguous() for k, v in model.state_dict().items()}
+    if heads is not None:
+        tensors.update({f"perception.{k}": v.detach().contiguous() for k, v in heads.state_dict().items()})
     moments, param_groups = optimizer_tensors(optimizer)
     write_resume_point(resume, {**tensors, **moments},
                        {"fingerprint": config.fingerprint(), "step": step, "losses": losses, "elapsed_s": elapsed,
                         "param_groups": param_groups, "scheduler": scheduler.state_dict()})
 
 
-def _load_progress(resume: Path, config: TrainConfig, model, optimizer, scheduler) -> tuple[int, list[float], float]:
+def _load_progress(resume: Path, config: TrainConfig, model, optimizer, scheduler, heads=None
+                   ) -> tuple[int, list[float], float]:
     """(first step, losses so far, seconds trained so far); (0, [], 0) when there is
     no resume point. A point written for another configuration is refused."""
     point = read_resume_point(resume, config.fingerprint())
@@ -287,6 +448,8 @@ def _load_progress(resume: Path, config: TrainConfig, model, optimizer, schedule
         return 0, [], 0.0
     meta, tensors = point
     model.load_state_dict({k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")})
+    if heads is not None:
+        heads.load_state_dict({k[len("perception."):]: v for k, v in tensors.items() if k.startswith("perception.")})
     restore_optimizer(optimizer, tensors, meta["param_groups"])
     scheduler.load_state_dict(meta["scheduler"])
     return int(meta["step"]), list(meta["losses"]), float(meta["elapsed_s"])

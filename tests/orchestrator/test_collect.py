@@ -207,3 +207,43 @@ def test_request_errors_say_what_was_expected(tmp_path):
         CollectRequest(tmp_path, policy="vlm")
     with pytest.raises(SystemExit, match="unknown task set 'bogus'"):
         main(["collect", "--tasks", "bogus", "--out", str(tmp_path)])
+
+
+def test_steps_record_the_piece_facts_behind_the_statuses(collected):
+    out, _ = collected
+    ep = episode(out, NAMES[0])
+    for step in ep["steps"]:
+        facts = step["piece_facts"]
+        assert set(facts) == set(ep["colors"])
+        for color, status in step["piece_status"].items():
+            assert set(facts[color]) == {"at_goal", "upright", "held", "misplaced"}
+            if status == "DONE":
+                assert facts[color]["at_goal"] and not facts[color]["held"]
+            if status == "BAD_D":
+                assert not facts[color]["upright"]
+
+
+def test_noisy_expert_collection_labels_every_state_with_the_expert(tmp_path):
+    manifest = collect(tmp_path, 1, "--policy", "noisy-expert", "--noise", "0.5")
+    assert "--policy noisy-expert --noise 0.5" in manifest["command"]
+    steps = [s for name in NAMES for s in episode(tmp_path, name)["steps"]]
+    off_path = [s for s in steps if s["action"] != s["expert_action"]]
+    assert off_path, "with noise 0.5 some executed actions must differ from the expert's"
+    assert all(s["action"] != "done" for s in off_path)
+    assert all(episode(tmp_path, name)["policy"] == "noisy-expert(p=0.5)" for name in NAMES)
+    rows = json.loads((tmp_path / LLAVA_FILE).read_text())
+    labels = {(r["task"], r["t"], r["kind"]): r["conversations"][1]["value"] for r in rows}
+    for name in NAMES:
+        for step in episode(tmp_path, name)["steps"]:
+            task = int(name.split("_")[0])
+            assert labels[(task, step["t"], "propose")] == step["expert_action"]
+            assert labels[(task, step["t"], "reflect")] == step["expert_action"]
+    again = tmp_path / "again"
+    collect(again, 1, "--policy", "noisy-expert", "--noise", "0.5")
+    assert [s["action"] for s in episode(again, NAMES[0])["steps"]] == \
+        [s["action"] for s in episode(tmp_path, NAMES[0])["steps"]]
+
+
+def test_noise_outside_zero_to_one_is_refused(tmp_path):
+    with pytest.raises(ValueError, match=r"noise must be in \[0, 1\], got 1.5"):
+        CollectRequest(out_dir=tmp_path, policy="noisy-expert", noise=1.5)

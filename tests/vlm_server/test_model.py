@@ -21,7 +21,10 @@ from services.vlm_server.model import (
     candidates_for,
 )
 
-SPEC = TinyLlavaSpec(image_size=32, vision_hidden=32, vision_layers=1, text_hidden=32, text_layers=2, text_heads=2)
+# The scoring machinery is the same for every tower; the ViT keeps these tests small
+# (the colour-slot tower has its own in test_vision.py).
+SPEC = TinyLlavaSpec(vision="clip", image_size=32, vision_hidden=32, vision_layers=1, text_hidden=32, text_layers=2,
+                     text_heads=2)
 
 
 @pytest.fixture(scope="module")

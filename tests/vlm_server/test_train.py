@@ -18,7 +18,15 @@ from services.common.settings import VLMServerSettings
 from services.vlm_server import prompts
 from services.vlm_server.app import create_vlm_app
 from services.vlm_server.model import ScoreRequest, VLMPolicy, candidates_for
-from services.vlm_server.train import TrainConfig, collate, evaluate_accuracy, load_examples, train, training_sets
+from services.vlm_server.train import (
+    TrainConfig,
+    collate,
+    evaluate_accuracy,
+    load_examples,
+    loss_sharing_prefix,
+    train,
+    training_sets,
+)
 from tests.helpers import serve_app
 
 SPEC = dict(image_size=32, vision_hidden=32, vision_layers=1, text_hidden=32, text_layers=1, text_heads=2)
@@ -68,6 +76,22 @@ def test_labels_cover_the_answer_and_end_of_sequence_only(trained):
         assert supervised[-1] == tok.eos_token_id
 
 
+def test_sharing_the_prompt_prefix_gives_the_plain_loss_and_gradients(trained):
+    data, out, _ = trained
+    policy = VLMPolicy.load(out)
+    model = policy.model.train()
+    inputs = collate(policy.processor, load_examples([data])[:4])
+    plain = model(**inputs).loss
+    plain.backward()
+    plain_grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+    model.zero_grad()
+    shared = loss_sharing_prefix(model, inputs)
+    shared.backward()
+    assert abs(float(shared) - float(plain)) < 1e-4
+    for name, grad in plain_grads.items():
+        assert torch.allclose(model.get_parameter(name).grad, grad, atol=1e-5), name
+
+
 def test_record_and_checkpoint(trained):
     _, out, record = trained
     saved = json.loads((out / "training_record.json").read_text())
@@ -87,7 +111,7 @@ def test_reload_and_reload_through_the_server_give_identical_scores(trained):
     request = ScoreRequest(example.prompt, images, candidates_for(COLORS))
     first = VLMPolicy.load(out).score([request])[0]
     second = VLMPolicy.load(out).score([request])[0]
-    assert first == second
+    assert_same_scores(first, second)
     settings = VLMServerSettings(checkpoint=str(out), max_wait_ms=0)
     with serve_app(create_vlm_app(settings)) as url:
         deadline = time.monotonic() + 30
@@ -96,7 +120,33 @@ def test_reload_and_reload_through_the_server_give_identical_scores(trained):
         body = {"goal_image": encode_image(images[0]).model_dump(), "image": encode_image(images[1]).model_dump(),
                 "history": ["pick up red"], "colors": COLORS}
         served = httpx.post(f"{url}/v1/propose", json=body, timeout=30).json()
-    assert [(c["action"], c["logprob"]) for c in served["candidates"]] == first
+    assert_same_scores([(c["action"], c["logprob"]) for c in served["candidates"]], first)
+
+
+# Two correct runs differ in the last bits (the server and this process use other
+# thread counts, so other reduction orders: a 1-ulp gap at -13.2 was seen on an AMD
+# EPYC). Another checkpoint or prompt moves the scores by far more than this.
+SCORE_TOLERANCE = 1e-4
+
+
+def assert_same_scores(got: list[tuple[str, float]], expected: list[tuple[str, float]]) -> None:
+    """The same candidates with the same log-probabilities to SCORE_TOLERANCE (the
+    order may differ only between candidates whose scores are that close)."""
+    assert sorted(a for a, _ in got) == sorted(a for a, _ in expected)
+    expected_by_action = dict(expected)
+    gaps = {action: abs(score - expected_by_action[action]) for action, score in got}
+    assert max(gaps.values()) <= SCORE_TOLERANCE, gaps
+    ranked = [score for _, score in got]
+    assert all(a >= b - SCORE_TOLERANCE for a, b in zip(ranked, ranked[1:], strict=False)), got
+
+
+def test_score_comparison_tolerates_last_bits_and_catches_real_differences():
+    scores = [("insert red", -0.5), ("pick up blue", -13.211354732513428)]
+    assert_same_scores([("insert red", -0.5), ("pick up blue", -13.211355209350586)], scores)
+    with pytest.raises(AssertionError):
+        assert_same_scores([("insert red", -0.5), ("pick up blue", -13.2)], scores)
+    with pytest.raises(AssertionError):
+        assert_same_scores([("insert red", -0.5)], scores)
 
 
 def test_accuracy_counts_acceptable_and_exact(trained):
@@ -137,11 +187,11 @@ def test_an_interrupted_run_resumes_to_the_same_weights(trained, tmp_path, monke
     calls = {"n": 0}
     real_collate = train_module.collate
 
-    def crash_at_step_eight(processor, batch):
+    def crash_at_step_eight(processor, batch, frames=None):
         calls["n"] += 1
         if calls["n"] == 8:
             raise KeyboardInterrupt("killed")
-        return real_collate(processor, batch)
+        return real_collate(processor, batch, frames)
 
     monkeypatch.setattr(train_module, "collate", crash_at_step_eight)
     with pytest.raises(KeyboardInterrupt):
@@ -154,8 +204,13 @@ def test_an_interrupted_run_resumes_to_the_same_weights(trained, tmp_path, monke
     straight = load_file(str(tmp_path / "straight" / "model.safetensors"))
     resumed = load_file(str(tmp_path / "resumed" / "model.safetensors"))
     assert straight.keys() == resumed.keys()
-    for key in straight:
-        assert torch.equal(straight[key], resumed[key]), key
+    # The same weights up to the last bit of fp16 (seen: 1 ulp in a few weights, the
+    # colour-slot tower's kernels rounding differently in a fresh process). A resume
+    # that lost or repeated a step moves weights by about a learning rate (1e-3 here)
+    # whatever their size; this allows 1e-5 plus 2 ulp of each weight.
+    differ = {k: float(((straight[k].float() - resumed[k].float()).abs()
+                        - 2e-3 * straight[k].float().abs()).max()) for k in straight}
+    assert max(differ.values()) < 1e-5, {k: v for k, v in differ.items() if v >= 1e-5}
 
     with pytest.raises(ValueError, match="another training configuration"):
         (tmp_path / "other").mkdir()

@@ -1,0 +1,104 @@
+"""A policy that sees no image: the yardstick for "does the VLM use its eyes".
+
+It predicts the next action from the executed history and the colour list alone,
+by counting on the training boards: colours are replaced by their rank in the
+prompt's colour list (boards share no colours otherwise), and the most frequent
+expert action after the longest history suffix seen in training wins (backing off
+to shorter suffixes, down to "the board has n colours"). It is scored exactly as
+the VLM is: right when the action is in the expert's acceptable set.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections import Counter, defaultdict
+from collections.abc import Sequence
+from pathlib import Path
+
+from services.common.actions import parse_action, sort_colors
+
+from .prompts import HISTORY_LENGTH
+
+_HISTORY_IN_PROMPT = re.compile(r"The most recently executed actions are: (.*?)\. (?:What|The next)")
+_COLORS_IN_PROMPT = re.compile(r"following list: ([a-z, ]+)\.")
+SUFFIXES = (HISTORY_LENGTH, 6, 4, 3, 2, 1, 0)
+
+
+def _state(prompt: str) -> tuple[list[str], list[str]]:
+    history_text = _HISTORY_IN_PROMPT.search(prompt).group(1)
+    history = [] if history_text == "none" else [a.strip() for a in history_text.split(",")]
+    colors = sort_colors([c.strip() for c in _COLORS_IN_PROMPT.search(prompt).group(1).split(",")])
+    return history, colors
+
+
+def _abstract(action: str, colors: list[str]) -> str:
+    parsed = parse_action(action)
+    return parsed.verb if parsed.color is None else f"{parsed.verb} #{colors.index(parsed.color)}"
+
+
+def _concrete(abstract: str, colors: list[str]) -> str | None:
+    verb, _, rank = abstract.partition(" #")
+    if not rank:
+        return verb
+    return f"{verb} {colors[int(rank)]}" if int(rank) < len(colors) else None
+
+
+class HistoryOnlyPolicy:
+    """Counts of the expert's abstract action per (number of colours, history suffix)."""
+
+    def __init__(self) -> None:
+        self.counts: dict[tuple, Counter] = defaultdict(Counter)
+
+    def fit(self, prompts_and_answers) -> HistoryOnlyPolicy:
+        for prompt, answer in prompts_and_answers:
+            history, colors = _state(prompt)
+            target = _abstract(answer, colors)
+            abstract = tuple(_abstract(a, colors) for a in history)
+            for k in SUFFIXES:
+                self.counts[(len(colors), abstract[len(abstract) - k:] if k else ())][target] += 1
+        return self
+
+    def predict(self, prompt: str) -> str | None:
+        history, colors = _state(prompt)
+        abstract = tuple(_abstract(a, colors) for a in history)
+        for k in SUFFIXES:
+            if k > len(abstract) and k:
+                continue
+            counter = self.counts.get((len(colors), abstract[len(abstract) - k:] if k else ()))
+            if counter:
+                for candidate, _ in counter.most_common():
+                    action = _concrete(candidate, colors)
+                    if action is not None:
+                        return action
+        return None
+
+
+def _propose_rows(data: str | Path) -> list[dict]:
+    rows = json.loads((Path(data) / "llava.json").read_text())
+    return [r for r in rows if r.get("kind", "propose") == "propose"]
+
+
+def _conversation(row: dict) -> tuple[str, str]:
+    human = next(c["value"] for c in row["conversations"] if c["from"] == "human")
+    answer = next(c["value"] for c in row["conversations"] if c["from"] == "gpt")
+    return human, answer
+
+
+def history_baseline_accuracy(train_data: Sequence[str | Path], held_out_data: str | Path,
+                              held_out_from: int = 900, states: int = 2000) -> dict:
+    """Fit on the training boards of every ``train_data`` directory; score the first
+    ``states`` held-out propose states of ``held_out_data`` (the order eval-vlm
+    scores), by verb."""
+    fitted = HistoryOnlyPolicy().fit(_conversation(r) for data in train_data for r in _propose_rows(data)
+                                     if int(r["task"]) < held_out_from)
+    scored = [r for r in _propose_rows(held_out_data) if int(r["task"]) >= held_out_from][:states]
+    right, totals = Counter(), Counter()
+    for row in scored:
+        prompt, answer = _conversation(row)
+        verb = parse_action(answer).verb
+        totals[verb] += 1
+        right[verb] += fitted.predict(prompt) in row.get("acceptable", [answer])
+    n = sum(totals.values())
+    return {"states": n, "accuracy": round(sum(right.values()) / max(1, n), 4),
+            "by_verb": {v: {"states": totals[v], "accuracy": round(right[v] / totals[v], 4)} for v in sorted(totals)}}

@@ -1,0 +1,246 @@
+"""The embedded default's vision tower: colour slots.
+
+A ViT that starts from nothing cannot see these frames at our data scale: at 224 px
+a piece on the table covers about 218 pixels, less than one 16 px patch of the
+112 px input the first default used (docs/vlm.md). The scene gives a prior that a
+web-scale encoder would have to learn: every piece has one colour of a fixed
+palette, and the prompt names the colours. So this tower
+
+1. classifies every pixel at full resolution into the palette's colours plus the
+   scene's other surfaces (table, fixture, gripper) with a small per-pixel network
+   (learned; :func:`pretrain_pixel_classifier` starts it from the scene's palette
+   under its lights),
+2. pools, per class, the soft mask's moments (area, centre, spread, extent, with
+   Fourier features so positions compare precisely), a coarse occupancy grid and
+   the mask-weighted features of a small convolutional network (shape, shading,
+   the gripper around a held piece),
+3. turns each class into one token (a learned slot embedding tells which colour it
+   is), adds a few global tokens from the feature map, and lets the tokens attend
+   to each other in a few transformer layers (which piece lies on which).
+
+The output is ``num_tokens`` tokens per image (``NUM_CLASSES`` slots plus
+``global_tokens``); the LLaVA processor makes the same number of ``<image>``
+placeholders from ``patch_size`` = ``image_size / 4`` (16 tokens in a 4 x 4 "grid").
+Registered with transformers' Auto classes, so ``LlavaForConditionalGeneration``
+builds and loads it from ``config.json`` like any vision tower.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+from transformers import AutoConfig, AutoModel, PretrainedConfig, PreTrainedModel
+from transformers.modeling_outputs import BaseModelOutputWithPooling
+
+from services.common.actions import COLORS
+from services.sim_worker.assembly.scene import FIXTURE_RGB, RGB, TABLE_RGB
+
+MODEL_TYPE = "reflectvlm_color_slots"
+GRIPPER_RGB = (0.30, 0.30, 0.33)  # the gripper's visual geoms (scene.py): 0.25-0.35 grey
+SURFACES = ("table", "fixture", "gripper")
+CLASS_NAMES: tuple[str, ...] = (*COLORS, *SURFACES)
+NUM_CLASSES = len(CLASS_NAMES)
+CLASS_RGB: tuple[tuple[float, float, float], ...] = (
+    *(RGB[c] for c in COLORS), TABLE_RGB, FIXTURE_RGB, GRIPPER_RGB)
+TOKEN_GRID = 4  # the processor counts (image_size / patch_size) ** 2 placeholders per image
+MOMENTS = 8  # log area, centre x/y, spread x/y, covariance, top and bottom extent
+FOURIER_BANDS = 4
+
+
+class ColorSlotVisionConfig(PretrainedConfig):
+    model_type = MODEL_TYPE
+
+    def __init__(self, image_size: int = 112, hidden_size: int = 128, num_hidden_layers: int = 2,
+                 num_attention_heads: int = 4, conv_channels: int = 16, pixel_hidden: int = 16,
+                 occupancy_grid: int = 8, global_tokens: int = 4, mask_pool: int = 1, **kwargs) -> None:
+        super().__init__(**kwargs)
+        if image_size % (TOKEN_GRID * 4):
+            raise ValueError(f"image_size must be a multiple of {TOKEN_GRID * 4}, got {image_size}")
+        if NUM_CLASSES + global_tokens != TOKEN_GRID * TOKEN_GRID:
+            raise ValueError(f"global_tokens must be {TOKEN_GRID * TOKEN_GRID - NUM_CLASSES} "
+                             f"({TOKEN_GRID}x{TOKEN_GRID} tokens minus {NUM_CLASSES} colour slots), got {global_tokens}")
+        self.image_size = image_size
+        self.hidden_size = hidden_size
+        self.num_hidden_layers = num_hidden_layers
+        self.num_attention_heads = num_attention_heads
+        self.conv_channels = conv_channels
+        self.pixel_hidden = pixel_hidden
+        self.occupancy_grid = occupancy_grid
+        self.global_tokens = global_tokens
+        self.mask_pool = mask_pool  # masks at image_size / mask_pool (1: every input pixel)
+
+    @property
+    def patch_size(self) -> int:
+        return self.image_size // TOKEN_GRID
+
+    @property
+    def num_tokens(self) -> int:
+        return NUM_CLASSES + self.global_tokens
+
+
+def pixel_features(pixels: torch.Tensor) -> torch.Tensor:
+    """[B, 3, H, W] RGB in [0, 1] -> [B, 7, H, W]: RGB, chromaticity (invariant to
+    the shading of a face) and brightness."""
+    brightness = pixels.sum(1, keepdim=True)
+    chroma = pixels / (brightness + 0.05)
+    return torch.cat([pixels, chroma, brightness / 3], 1)
+
+
+class PixelClassifier(nn.Module):
+    """Per-pixel class logits (1x1 convolutions: no neighbourhood, full resolution)."""
+
+    def __init__(self, hidden: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Conv2d(7, hidden, 1), nn.GELU(), nn.Conv2d(hidden, NUM_CLASSES, 1))
+
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        return _float32(self.net, pixel_features(pixels.float()))
+
+
+def _float32(layers: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """Run conv/activation layers in float32 whatever dtype their weights were loaded
+    in: the masks and moments decide where a piece is, and bfloat16 moves them."""
+    for layer in layers:
+        if isinstance(layer, nn.Conv2d):
+            bias = None if layer.bias is None else layer.bias.float()
+            x = nn.functional.conv2d(x, layer.weight.float(), bias, layer.stride, layer.padding)
+        else:
+            x = layer(x)
+    return x
+
+
+def fourier(values: torch.Tensor, bands: int = FOURIER_BANDS) -> torch.Tensor:
+    """[..., k] in about [-1, 1] -> [..., k * 2 * bands]."""
+    freqs = (2.0 ** torch.arange(bands, device=values.device, dtype=values.dtype)) * math.pi
+    angles = values.unsqueeze(-1) * freqs
+    return torch.cat([angles.sin(), angles.cos()], -1).flatten(-2)
+
+
+class ColorSlotVisionModel(PreTrainedModel):
+    config_class = ColorSlotVisionConfig
+    main_input_name = "pixel_values"
+    base_model_prefix = "color_slots"
+    _no_split_modules: list[str] = []
+
+    def __init__(self, config: ColorSlotVisionConfig) -> None:
+        super().__init__(config)
+        c, d = config.conv_channels, config.hidden_size
+        self.classifier = PixelClassifier(config.pixel_hidden)
+        self.conv = nn.Sequential(  # on pixels and masks at a quarter of the mask side
+            nn.Conv2d(3 + NUM_CLASSES, c, 3, padding=1), nn.GELU(),
+            nn.Conv2d(c, c, 3, padding=1), nn.GELU(),
+        )
+        g = config.occupancy_grid
+        slot_in = MOMENTS + 6 * 2 * FOURIER_BANDS + g * g + c + 3
+        self.slot_mlp = nn.Sequential(nn.Linear(slot_in, d), nn.GELU(), nn.Linear(d, d))
+        self.slot_embedding = nn.Parameter(torch.randn(NUM_CLASSES, d) * 0.02)
+        self.global_proj = nn.Linear(c, d)
+        self.global_embedding = nn.Parameter(torch.randn(config.global_tokens, d) * 0.02)
+        layer = nn.TransformerEncoderLayer(d, config.num_attention_heads, 2 * d, dropout=0.0,
+                                           activation="gelu", batch_first=True, norm_first=True)
+        self.mixer = nn.TransformerEncoder(layer, config.num_hidden_layers, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(d)
+        self.post_init()
+
+    @property
+    def patch_size(self) -> int:  # LLaVA reads it to split features by image size
+        return self.config.patch_size
+
+    def _init_weights(self, module: nn.Module) -> None:
+        if isinstance(module, (nn.Linear, nn.Conv2d)):
+            nn.init.normal_(module.weight, std=0.02 if isinstance(module, nn.Linear) else 0.1)
+            if module.bias is not None:
+                nn.init.zeros_(module.bias)
+
+    def masks(self, pixels: torch.Tensor) -> torch.Tensor:
+        """[B, 3, H, W] in [0, 1] -> [B, NUM_CLASSES, H / pool, W / pool] soft class masks."""
+        if self.config.mask_pool > 1:
+            pixels = nn.functional.avg_pool2d(pixels, self.config.mask_pool)
+        return self.classifier(pixels).softmax(1)
+
+    def slot_inputs(self, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-class pooled features [B, K, F] and the feature map [B, C, h, w].
+        Moments come from the masks' row and column sums (no [B, K, H, W] products)."""
+        # Moments in float32 whatever the weights' dtype: in bfloat16 a centre moves by
+        # whole pixels and the extent thresholds flip.
+        masks = self.masks(pixels).float()
+        pixels = pixels.float()
+        b, k, h, w = masks.shape
+        if self.config.mask_pool > 1:
+            pixels = nn.functional.avg_pool2d(pixels, self.config.mask_pool)
+        small = nn.functional.avg_pool2d(masks, 4)  # the feature map's grid
+        dtype = self.slot_embedding.dtype
+        features = _float32(self.conv, torch.cat([nn.functional.avg_pool2d(pixels, 4), small], 1))
+        ys = torch.linspace(-1, 1, h, device=pixels.device, dtype=pixels.dtype)
+        xs = torch.linspace(-1, 1, w, device=pixels.device, dtype=pixels.dtype)
+        rows, cols = masks.sum(3), masks.sum(2)  # [B, K, H], [B, K, W]
+        mass = rows.sum(2) + 1e-3  # [B, K] pixels
+        cy, cx = (rows @ ys) / mass, (cols @ xs) / mass
+        sy = ((rows @ (ys * ys)) / mass - cy * cy).clamp(min=1e-6).sqrt()
+        sx = ((cols @ (xs * xs)) / mass - cx * cx).clamp(min=1e-6).sqrt()
+        exy = ((masks @ xs) @ ys) / mass  # sum of x * y over the mask, without the full product
+        sxy = (exy - cx * cy) / (sx * sy)
+        cumulative = (rows / mass[..., None]).cumsum(2)  # where the class starts and ends vertically
+        top = (cumulative < 0.1).to(pixels.dtype).mean(2) * 2 - 1
+        bottom = (cumulative < 0.9).to(pixels.dtype).mean(2) * 2 - 1
+        log_area = torch.log(mass / (h * w))
+        moments = torch.stack([log_area / 5, cx, cy, sx, sy, sxy, top, bottom], -1)
+        positions = fourier(torch.stack([cx, cy, sx, sy, top, bottom], -1))
+        g = self.config.occupancy_grid
+        occupancy = nn.functional.adaptive_avg_pool2d(small, g).flatten(2)  # [B, K, g*g] covered fraction
+        pool = nn.functional.adaptive_avg_pool2d(small, features.shape[-2:]).flatten(2)
+        pool = pool / (pool.sum(2, keepdim=True) + 1e-3)
+        pooled = pool @ features.flatten(2).transpose(1, 2)  # [B, K, C]
+        colours = pixels.flatten(2)
+        mean_rgb = (masks.flatten(2) / mass[..., None]) @ colours.transpose(1, 2)
+        return torch.cat([moments, positions, occupancy * 4, pooled, mean_rgb], -1).to(dtype), features.to(dtype)
+
+    def forward(self, pixel_values: torch.Tensor, output_hidden_states: bool | None = None,
+                return_dict: bool | None = True, **kwargs) -> BaseModelOutputWithPooling:
+        pixels = pixel_values.to(self.slot_embedding.dtype)
+        slots, features = self.slot_inputs(pixels)
+        slot_tokens = self.slot_mlp(slots) + self.slot_embedding
+        g = int(math.isqrt(self.config.global_tokens))
+        pooled = nn.functional.adaptive_avg_pool2d(features, (g, self.config.global_tokens // g))
+        global_tokens = self.global_proj(pooled.flatten(2).transpose(1, 2)) + self.global_embedding
+        tokens = self.norm(self.mixer(torch.cat([slot_tokens, global_tokens], 1)))
+        return BaseModelOutputWithPooling(last_hidden_state=tokens, pooler_output=tokens.mean(1),
+                                          hidden_states=(tokens,))
+
+
+AutoConfig.register(MODEL_TYPE, ColorSlotVisionConfig)
+AutoModel.register(ColorSlotVisionConfig, ColorSlotVisionModel)
+
+
+def palette_pixels(n: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """``n`` pixels of every class as the scene's lights render them: the surface
+    colour times a shading factor (ambient 0.3 plus the diffuse share a face gets),
+    a little specular white and noise. Returns ([n * K, 3], [n * K] class ids)."""
+    base = torch.tensor(CLASS_RGB).repeat_interleave(n, 0)
+    labels = torch.arange(NUM_CLASSES).repeat_interleave(n)
+    shade = 0.3 + 0.75 * torch.rand(base.shape[0], 1, generator=generator)
+    specular = 0.05 * torch.rand(base.shape[0], 1, generator=generator)
+    noise = 0.01 * torch.randn(base.shape, generator=generator)
+    return (base * shade + specular + noise).clamp(0, 1), labels
+
+
+def pretrain_pixel_classifier(model: ColorSlotVisionModel, steps: int = 300, seed: int = 0) -> float:
+    """Start the per-pixel classifier from the palette under the scene's lights
+    (seconds on a CPU); training then refines it on real frames through the loss.
+    Returns the accuracy on fresh palette pixels."""
+    generator = torch.Generator().manual_seed(seed)
+    classifier = model.classifier
+    optimizer = torch.optim.Adam(classifier.parameters(), lr=1e-2)
+    for _ in range(steps):
+        pixels, labels = palette_pixels(64, generator)
+        logits = classifier(pixels.T.reshape(1, 3, -1, 1))[0, :, :, 0].T
+        loss = nn.functional.cross_entropy(logits, labels)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    with torch.no_grad():
+        pixels, labels = palette_pixels(256, generator)
+        logits = classifier(pixels.T.reshape(1, 3, -1, 1))[0, :, :, 0].T
+        return float((logits.argmax(1) == labels).float().mean())
