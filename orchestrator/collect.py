@@ -300,7 +300,7 @@ def collect_episode(sim: SimClient, policy: Policy, key: EpisodeKey, out_dir: Pa
 _worker: dict[str, Any] = {}
 
 
-def _init_worker(sim_urls: tuple[str, ...], image_size: int, policy: str, noise: float) -> None:
+def _init_worker(sim_urls: tuple[str, ...], image_size: int, policy: str, noise: float = 0.0) -> None:
     """Runs once in each spawned worker: its own simulator, closed when the process exits."""
     if sim_urls:
         from .clients import HttpSimClient

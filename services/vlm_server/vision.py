@@ -103,7 +103,12 @@ def _float32(layers: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
     """Run conv/activation layers in float32 whatever dtype their weights were loaded
     in: the masks and moments decide where a piece is, and bfloat16 moves them."""
     for layer in layers:
-        if isinstance(layer, nn.Conv2d):
+        if isinstance(layer, nn.Conv2d) and layer.kernel_size == (1, 1):
+            # a 1x1 convolution is a matrix product over channels (no oneDNN primitive to set up)
+            x = torch.einsum("oc,bchw->bohw", layer.weight.float()[:, :, 0, 0], x)
+            if layer.bias is not None:
+                x = x + layer.bias.float().view(1, -1, 1, 1)
+        elif isinstance(layer, nn.Conv2d):
             bias = None if layer.bias is None else layer.bias.float()
             x = nn.functional.conv2d(x, layer.weight.float(), bias, layer.stride, layer.padding)
         else:
@@ -240,6 +245,7 @@ def pretrain_pixel_classifier(model: ColorSlotVisionModel, steps: int = 300, see
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
+    optimizer.zero_grad(set_to_none=True)  # or the first training step adds these gradients to its own
     with torch.no_grad():
         pixels, labels = palette_pixels(256, generator)
         logits = classifier(pixels.T.reshape(1, 3, -1, 1))[0, :, :, 0].T

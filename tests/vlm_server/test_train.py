@@ -87,7 +87,7 @@ def test_sharing_the_prompt_prefix_gives_the_plain_loss_and_gradients(trained):
     model.zero_grad()
     shared = loss_sharing_prefix(model, inputs)
     shared.backward()
-    assert abs(float(shared) - float(plain)) < 1e-4
+    assert abs(shared.item() - plain.item()) < 1e-4
     for name, grad in plain_grads.items():
         assert torch.allclose(model.get_parameter(name).grad, grad, atol=1e-5), name
 
@@ -204,10 +204,10 @@ def test_an_interrupted_run_resumes_to_the_same_weights(trained, tmp_path, monke
     straight = load_file(str(tmp_path / "straight" / "model.safetensors"))
     resumed = load_file(str(tmp_path / "resumed" / "model.safetensors"))
     assert straight.keys() == resumed.keys()
-    # The same weights up to the last bit of fp16 (seen: 1 ulp in a few weights, the
-    # colour-slot tower's kernels rounding differently in a fresh process). A resume
-    # that lost or repeated a step moves weights by about a learning rate (1e-3 here)
-    # whatever their size; this allows 1e-5 plus 2 ulp of each weight.
+    # The same weights up to the last bit of fp16 (seen: 1 ulp in a few weights). A
+    # resume that lost or repeated a step, or a gradient left over from building the
+    # model (the pixel classifier's start once did), moves weights by about a learning
+    # rate (1e-3 here) whatever their size; this allows 1e-5 plus 2 ulp of each weight.
     differ = {k: float(((straight[k].float() - resumed[k].float()).abs()
                         - 2e-3 * straight[k].float().abs()).max()) for k in straight}
     assert max(differ.values()) < 1e-5, {k: v for k, v in differ.items() if v >= 1e-5}
