@@ -27,7 +27,7 @@ from transformers import PretrainedConfig
 from services.common.actions import COLORS, DONE, VERBS, legal_actions, sort_colors
 from services.common.devices import MODEL_LOADING, DeviceError, pick_device
 
-from . import prompts, vision  # noqa: F401  (vision registers its tower with the Auto classes)
+from . import prompts, vision  # importing vision registers its tower with the Auto classes
 
 TOKENIZER_EXTRA_WORDS = (
     "[", "]", "obj", ",", ".", ":", "?", "<", ">", "none", *COLORS, DONE, *prompts.NUMBER_WORDS,
@@ -74,12 +74,6 @@ class VisionTower:
     initialise: Callable[[object, int], object] | None = None  # (tower, seed): a start better than random
 
 
-def _pretrain_color_slots(tower, seed: int) -> float:
-    from .vision import pretrain_pixel_classifier
-
-    return pretrain_pixel_classifier(tower, seed=seed)
-
-
 def _clip_config(spec: TinyLlavaSpec):
     from transformers import CLIPVisionConfig
 
@@ -89,10 +83,8 @@ def _clip_config(spec: TinyLlavaSpec):
 
 
 def _color_slot_config(spec: TinyLlavaSpec):
-    from .vision import ColorSlotVisionConfig
-
-    return ColorSlotVisionConfig(image_size=spec.image_size, hidden_size=spec.vision_hidden,
-                                 num_hidden_layers=spec.vision_layers, num_attention_heads=spec.vision_heads)
+    return vision.ColorSlotVisionConfig(image_size=spec.image_size, hidden_size=spec.vision_hidden,
+                                        num_hidden_layers=spec.vision_layers, num_attention_heads=spec.vision_heads)
 
 
 VISION_TOWERS: dict[str, VisionTower] = {
@@ -104,7 +96,7 @@ VISION_TOWERS: dict[str, VisionTower] = {
         _color_slot_config,
         lambda spec: {"patch_size": spec.image_size // 4, "num_additional_image_tokens": 0,
                       "image_mean": [0.0, 0.0, 0.0], "image_std": [1.0, 1.0, 1.0]},
-        "full", _pretrain_color_slots),
+        "full", lambda tower, seed: vision.pretrain_pixel_classifier(tower, seed=seed)),
 }
 
 

@@ -309,15 +309,16 @@ def train(config: TrainConfig, progress: bool = True) -> dict:
     for step in bar:
         batch = next(batches)
         inputs = collate(processor, batch, frames)
+        labels = _state_labels(batch) if readout is not None or perception is not None else None
         if readout is None:
             loss = loss_sharing_prefix(model, inputs)
         else:
             loss, hidden, offset = loss_sharing_prefix(model, inputs, hidden=True)
-            extra = _readout_loss(readout, processor.tokenizer, inputs["input_ids"], hidden, offset, batch)
+            extra = _readout_loss(readout, processor.tokenizer, inputs["input_ids"], hidden, offset, labels)
             if extra is not None:
                 loss = loss + config.readout_weight * extra
         if perception is not None:
-            extra = _perception_loss(*perception, batch)
+            extra = _perception_loss(*perception, batch, labels)
             if extra is not None:
                 loss = loss + config.perception_weight * extra
         loss.backward()
@@ -387,7 +388,7 @@ def _perception(config: TrainConfig, model):
     from .perception import PerceptionHeads, TowerCapture
     from .vision import ColorSlotVisionModel
 
-    tower = model.get_base_model().model.vision_tower if hasattr(model, "get_base_model") else model.model.vision_tower
+    tower = _base_model(model).model.vision_tower
     if not isinstance(tower, ColorSlotVisionModel):
         raise ValueError(f"perception_weight needs the colour-slot vision tower, this model has {type(tower).__name__}")
     torch.manual_seed(config.seed + 1)
@@ -400,30 +401,37 @@ def _readout(config: TrainConfig, model):
     from .perception import ColorListReadout
 
     torch.manual_seed(config.seed + 2)
-    base = model.get_base_model() if hasattr(model, "get_base_model") else model
-    return ColorListReadout(base.config.text_config.hidden_size)
+    return ColorListReadout(_base_model(model).config.text_config.hidden_size)
 
 
-def _readout_loss(readout, tokenizer, ids, hidden, offset: int, batch: list[Example]):
+def _base_model(model):
+    """The LLaVA model under a peft wrapper, or the model itself."""
+    return model.get_base_model() if hasattr(model, "get_base_model") else model
+
+
+def _state_labels(batch: list[Example]) -> list:
+    """Each example's perception labels (None where its episode records none)."""
+    from .perception import state_labels
+
+    return [state_labels(e.root, e.task, e.init_seed, e.t) if e.root and e.t >= 0 else None for e in batch]
+
+
+def _readout_loss(readout, tokenizer, ids, hidden, offset: int, labels: list):
     """The colour-list read-out loss; ``hidden`` covers the tokens from ``offset`` on."""
-    from .perception import color_list_positions, state_labels
+    from .perception import color_list_positions
 
     positions = []
     for row in ids.tolist():
         found = color_list_positions(row, tokenizer)
         positions.append({c: i - offset for c, i in found.items() if i >= offset})
-    labels = [state_labels(e.root, e.task, e.init_seed, e.t) if e.root and e.t >= 0 else None for e in batch]
     return readout.loss(hidden, positions, labels)
 
 
-def _perception_loss(heads, capture, batch: list[Example]):
+def _perception_loss(heads, capture, batch: list[Example], labels: list):
     """The read-out loss on the goal and current frames of every labelled example
     (the tower ran on the batch's images in prompt order)."""
-    from .perception import state_labels
-
     tokens = capture.tokens
     first = np.cumsum([0] + [len(e.images) for e in batch])[:-1]
-    labels = [state_labels(e.root, e.task, e.init_seed, e.t) if e.root and e.t >= 0 else None for e in batch]
     return heads.loss(tokens[first], tokens[first + 1], labels)
 
 

@@ -159,22 +159,23 @@ class ColorSlotVisionModel(PreTrainedModel):
             if module.bias is not None:
                 nn.init.zeros_(module.bias)
 
+    def _pooled(self, pixels: torch.Tensor) -> torch.Tensor:
+        """The pixels at the masks' resolution (image_size / mask_pool), in float32."""
+        pixels = pixels.float()
+        return nn.functional.avg_pool2d(pixels, self.config.mask_pool) if self.config.mask_pool > 1 else pixels
+
     def masks(self, pixels: torch.Tensor) -> torch.Tensor:
         """[B, 3, H, W] in [0, 1] -> [B, NUM_CLASSES, H / pool, W / pool] soft class masks."""
-        if self.config.mask_pool > 1:
-            pixels = nn.functional.avg_pool2d(pixels, self.config.mask_pool)
-        return self.classifier(pixels).softmax(1)
+        return self.classifier(self._pooled(pixels)).softmax(1)
 
     def slot_inputs(self, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-class pooled features [B, K, F] and the feature map [B, C, h, w].
         Moments come from the masks' row and column sums (no [B, K, H, W] products)."""
         # Moments in float32 whatever the weights' dtype: in bfloat16 a centre moves by
         # whole pixels and the extent thresholds flip.
-        masks = self.masks(pixels).float()
-        pixels = pixels.float()
+        pixels = self._pooled(pixels)
+        masks = self.classifier(pixels).softmax(1)
         b, k, h, w = masks.shape
-        if self.config.mask_pool > 1:
-            pixels = nn.functional.avg_pool2d(pixels, self.config.mask_pool)
         small = nn.functional.avg_pool2d(masks, 4)  # the feature map's grid
         dtype = self.slot_embedding.dtype
         features = _float32(self.conv, torch.cat([nn.functional.avg_pool2d(pixels, 4), small], 1))
