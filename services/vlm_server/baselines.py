@@ -10,7 +10,6 @@ the VLM is: right when the action is in the expert's acceptable set.
 
 from __future__ import annotations
 
-import json
 import re
 from collections import Counter, defaultdict
 from collections.abc import Sequence
@@ -19,9 +18,9 @@ from pathlib import Path
 from services.common.actions import parse_action, sort_colors
 
 from .prompts import HISTORY_LENGTH
+from .train import _COLORS_IN_PROMPT, load_examples
 
 _HISTORY_IN_PROMPT = re.compile(r"The most recently executed actions are: (.*?)\. (?:What|The next)")
-_COLORS_IN_PROMPT = re.compile(r"following list: ([a-z, ]+)\.")
 SUFFIXES = (HISTORY_LENGTH, 6, 4, 3, 2, 1, 0)
 
 
@@ -74,15 +73,8 @@ class HistoryOnlyPolicy:
         return None
 
 
-def _propose_rows(data: str | Path) -> list[dict]:
-    rows = json.loads((Path(data) / "llava.json").read_text())
-    return [r for r in rows if r.get("kind", "propose") == "propose"]
-
-
-def _conversation(row: dict) -> tuple[str, str]:
-    human = next(c["value"] for c in row["conversations"] if c["from"] == "human")
-    answer = next(c["value"] for c in row["conversations"] if c["from"] == "gpt")
-    return human, answer
+def _propose_examples(data: str | Path):
+    return [e for e in load_examples([data]) if e.kind == "propose"]
 
 
 def history_baseline_accuracy(train_data: Sequence[str | Path], held_out_data: str | Path,
@@ -90,15 +82,14 @@ def history_baseline_accuracy(train_data: Sequence[str | Path], held_out_data: s
     """Fit on the training boards of every ``train_data`` directory; score the first
     ``states`` held-out propose states of ``held_out_data`` (the order eval-vlm
     scores), by verb."""
-    fitted = HistoryOnlyPolicy().fit(_conversation(r) for data in train_data for r in _propose_rows(data)
-                                     if int(r["task"]) < held_out_from)
-    scored = [r for r in _propose_rows(held_out_data) if int(r["task"]) >= held_out_from][:states]
+    fitted = HistoryOnlyPolicy().fit((e.prompt, e.answer) for data in train_data for e in _propose_examples(data)
+                                     if e.task < held_out_from)
+    scored = [e for e in _propose_examples(held_out_data) if e.task >= held_out_from][:states]
     right, totals = Counter(), Counter()
-    for row in scored:
-        prompt, answer = _conversation(row)
-        verb = parse_action(answer).verb
+    for example in scored:
+        verb = parse_action(example.answer).verb
         totals[verb] += 1
-        right[verb] += fitted.predict(prompt) in row.get("acceptable", [answer])
+        right[verb] += fitted.predict(example.prompt) in example.acceptable
     n = sum(totals.values())
     return {"states": n, "accuracy": round(sum(right.values()) / max(1, n), 4),
             "by_verb": {v: {"states": totals[v], "accuracy": round(right[v] / totals[v], 4)} for v in sorted(totals)}}
