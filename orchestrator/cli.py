@@ -258,6 +258,23 @@ def _eval_vlm(args: argparse.Namespace) -> int:
     return 0
 
 
+def _pretrain_vision(args: argparse.Namespace) -> int:
+    import torch
+
+    from services.vlm_server.perception import TowerPretraining, pretrain_checkpoint
+
+    torch.set_num_threads(args.threads)
+    settings = TowerPretraining(data=args.data, held_out=args.held_out_data, steps=args.steps,
+                                batch_size=args.batch_size, lr=args.lr, max_states=args.max_states,
+                                held_out_from=args.held_out_from, held_out_states=args.states, seed=args.seed)
+    try:
+        record = pretrain_checkpoint(settings, args.out, args.init, _spec(args.spec), progress=not args.quiet)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
+    print(json.dumps({k: v for k, v in record.items() if k not in ("settings", "libraries", "machine")}, indent=2))
+    return 0
+
+
 def _probe_vlm(args: argparse.Namespace) -> int:
     import torch
 
@@ -472,6 +489,24 @@ def build_parser() -> argparse.ArgumentParser:
                     help="weight of the read-out loss at the colour list's words (facts and expert status); 0: off")
     tr.add_argument("--quiet", action="store_true")
     tr.set_defaults(func=_train_vlm)
+
+    pt = sub.add_parser("pretrain-vision", help="pre-train a colour-slot vision tower on the perception labels "
+                        "of collected frames (piece facts, must-precede pairs); writes a checkpoint for train-vlm --init")
+    pt.add_argument("--data", action="append", required=True, help="collect output dir(s) with piece_facts")
+    pt.add_argument("--held-out-data", required=True, help="collect output dir of held-out boards, scored at the end")
+    pt.add_argument("--out", required=True)
+    pt.add_argument("--init", help="start from this checkpoint (with --spec vision=NAME its tower is replaced)")
+    pt.add_argument("--spec", action="append", help="TinyLlavaSpec fields, key=value (e.g. vision=board-slots)")
+    pt.add_argument("--steps", type=int, default=1500)
+    pt.add_argument("--batch-size", type=int, default=32, help="states per step (goal and current frame each)")
+    pt.add_argument("--lr", type=float, default=2e-3)
+    pt.add_argument("--max-states", type=int, default=20000, help="training states drawn (their frames stay in memory)")
+    pt.add_argument("--held-out-from", type=int, default=900)
+    pt.add_argument("--states", type=int, default=1000, help="held-out states scored")
+    pt.add_argument("--seed", type=int, default=0)
+    pt.add_argument("--threads", type=int, default=2)
+    pt.add_argument("--quiet", action="store_true")
+    pt.set_defaults(func=_pretrain_vision)
 
     pv = sub.add_parser("probe-vlm", help="perception probes on a colour-slot checkpoint's frozen vision tower, "
                         "and the history-only baseline's next-action accuracy")

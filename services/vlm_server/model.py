@@ -87,16 +87,35 @@ def _color_slot_config(spec: TinyLlavaSpec):
                                         num_hidden_layers=spec.vision_layers, num_attention_heads=spec.vision_heads)
 
 
+def _board_slot_config(spec: TinyLlavaSpec):
+    if spec.image_size % 112:
+        raise ValueError(f"the board-slots tower needs image_size a multiple of 112 (224: the frames' own size), "
+                         f"got {spec.image_size}")
+    return vision.ColorSlotVisionConfig(
+        image_size=spec.image_size, hidden_size=spec.vision_hidden, num_hidden_layers=spec.vision_layers,
+        num_attention_heads=spec.vision_heads, mask_pool=spec.image_size // 112, shade_bins=8,
+        board_box=vision.board_window())
+
+
+def _color_slot_processor(spec: TinyLlavaSpec) -> dict:
+    return {"patch_size": spec.image_size // 4, "num_additional_image_tokens": 0,
+            "image_mean": [0.0, 0.0, 0.0], "image_std": [1.0, 1.0, 1.0]}
+
+
+def _pretrain_pixels(tower, seed: int):
+    return vision.pretrain_pixel_classifier(tower, seed=seed)
+
+
 VISION_TOWERS: dict[str, VisionTower] = {
     # the first default: a ViT from scratch (CLS token dropped by the "default" strategy)
     "clip": VisionTower(_clip_config, lambda spec: {"patch_size": spec.patch_size, "num_additional_image_tokens": 1},
                         "default"),
     # vision.py: per-colour slots over full-resolution soft masks; pixels in [0, 1], no CLS token
-    "color-slots": VisionTower(
-        _color_slot_config,
-        lambda spec: {"patch_size": spec.image_size // 4, "num_additional_image_tokens": 0,
-                      "image_mean": [0.0, 0.0, 0.0], "image_std": [1.0, 1.0, 1.0]},
-        "full", lambda tower, seed: vision.pretrain_pixel_classifier(tower, seed=seed)),
+    "color-slots": VisionTower(_color_slot_config, _color_slot_processor, "full", _pretrain_pixels),
+    # the same at the frames' full 224 px: the frame's masks at half resolution, the
+    # board's window at full resolution with its own statistics, and per class a
+    # histogram of face shades (issue 17: the goal's stacking order is read in the board)
+    "board-slots": VisionTower(_board_slot_config, _color_slot_processor, "full", _pretrain_pixels),
 }
 
 
@@ -186,6 +205,29 @@ def build_tiny_model(spec: TinyLlavaSpec, tokenizer, seed: int = 0):
     if tower.initialise is not None:
         tower.initialise(model.model.vision_tower, seed)
     return model
+
+
+def replace_vision_tower(model, processor, spec: TinyLlavaSpec, seed: int = 0):
+    """``model`` with a freshly built tower of ``spec`` in place of its own, and the
+    processor that feeds it; the projector and the language model are kept, so a
+    trained policy keeps what it learnt from the text while it learns a new way to
+    see. The new tower's width must match the projector's input."""
+    from transformers import AutoModel
+
+    kind = VISION_TOWERS[spec.vision]
+    config = kind.config(spec)
+    width = model.config.vision_config.hidden_size
+    if config.hidden_size != width:
+        raise ValueError(f"the projector takes vision features of width {width}; spec has vision_hidden "
+                         f"{config.hidden_size}")
+    torch.manual_seed(seed)
+    tower = AutoModel.from_config(config).to(model.dtype)
+    if kind.initialise is not None:
+        kind.initialise(tower, seed)
+    model.model.vision_tower = tower
+    model.config.vision_config = config
+    model.config.vision_feature_select_strategy = kind.select_strategy
+    return model, build_processor(processor.tokenizer, spec)
 
 
 def _to_pil(image: np.ndarray) -> Image.Image:

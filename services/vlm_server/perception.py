@@ -222,7 +222,7 @@ def _fit_linear(x: torch.Tensor, y: torch.Tensor, steps: int = 300, seed: int = 
     return head
 
 
-def _sample_states(root: Path, held_out_from: int, train: bool, limit: int, seed: int):
+def _sample_states(root: Path, held_out_from: int, train: bool, limit: int | None, seed: int):
     rows = json.loads((root / "llava.json").read_text())
     rows = [r for r in rows if r.get("kind", "propose") == "propose"
             and (int(r["task"]) < held_out_from) == train]
@@ -232,7 +232,7 @@ def _sample_states(root: Path, held_out_from: int, train: bool, limit: int, seed
         label = state_labels(root, int(row["task"]), int(row["init_seed"]), int(row["t"]))
         if label is not None:
             states.append(([str(root / p) for p in row["image"]], label))
-        if len(states) >= limit:
+        if limit is not None and len(states) >= limit:
             break
     return states
 
@@ -291,3 +291,138 @@ def _by_class(predicted: torch.Tensor, truth: torch.Tensor) -> dict:
         "by_class": {str(k): {"cases": counts[k], "accuracy": round(right[k] / counts[k], 4)}
                      for k in (True, False) if counts[k]},
     }
+
+
+# ----------------------------------------------------------- perception pre-training
+
+
+@dataclass
+class TowerPretraining:
+    """``pretrain_tower``'s settings: the tower and the read-out heads of
+    :class:`PerceptionHeads` trained alone on the perception labels of collected
+    frames (no language model in the loop, so a step costs a tenth of a VLM step)."""
+
+    data: list[str]
+    held_out: str  # a collect directory of boards >= held_out_from, scored at the end
+    steps: int = 1500
+    batch_size: int = 32  # states (two frames each: goal and current)
+    lr: float = 2e-3
+    max_states: int = 20000  # training states drawn from ``data`` (their frames are kept in memory)
+    held_out_from: int = 900
+    held_out_states: int = 1000
+    seed: int = 0
+
+
+def pretrain_tower(model, processor, settings: TowerPretraining, progress: bool = True) -> dict:
+    """Train ``model``'s colour-slot tower in place on every labelled state's facts
+    (current frame) and must-precede pairs (goal frame); returns the held-out
+    accuracies by fact (``upright`` scored on pieces off their goal, where it decides
+    reorient) and of must-precede."""
+    from tqdm import tqdm
+
+    from .train import FrameCache
+
+    tower = model.model.vision_tower
+    if not hasattr(tower, "slot_inputs"):
+        raise ValueError(f"pre-training needs a colour-slot vision tower, this model has {type(tower).__name__}")
+    states = []
+    for root in settings.data:
+        states += _sample_states(Path(root), settings.held_out_from, True, None, settings.seed)
+    random.Random(settings.seed).shuffle(states)
+    states = states[: settings.max_states]
+    scored = _sample_states(Path(settings.held_out), settings.held_out_from, False, settings.held_out_states,
+                            settings.seed)
+    if not states or not scored:
+        raise ValueError(f"no labelled states (episodes need piece_facts): {len(states)} training states in "
+                         f"{settings.data}, {len(scored)} held-out in {settings.held_out}")
+    heads = PerceptionHeads(tower.config.hidden_size)
+    params = list(tower.parameters()) + list(heads.parameters())
+    optimizer = torch.optim.AdamW(params, lr=settings.lr, weight_decay=0.01)
+    schedule = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda step: min(1.0, (step + 1) / 50) * 0.5 * (1 + np.cos(np.pi * step / max(1, settings.steps))))
+    frames = FrameCache(processor)
+
+    def tokens(batch):
+        pixels = frames.pixels([s[0][0] for s in batch] + [s[0][1] for s in batch]).to(tower.dtype)
+        out = tower(pixels).last_hidden_state
+        return out[: len(batch)], out[len(batch):]
+
+    rng = random.Random(settings.seed)
+    tower.train()
+    losses = []
+    bar = tqdm(range(settings.steps), desc="vision", disable=not progress)
+    for _ in bar:
+        batch = rng.sample(states, min(settings.batch_size, len(states)))
+        goal, current = tokens(batch)
+        loss = heads.loss(goal, current, [s[1] for s in batch])
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        schedule.step()
+        losses.append(loss.item())
+        bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
+    tower.eval()
+    with torch.no_grad():
+        report = _score_heads(heads, [tokens(scored[i:i + 64]) for i in range(0, len(scored), 64)], scored)
+    final = float(np.mean(losses[-50:])) if losses else None
+    return {"steps": settings.steps, "train_states": len(states), "final_loss": final,
+            **report}
+
+
+def _score_heads(heads: PerceptionHeads, tokens: list, states: list) -> dict:
+    predicted: dict[str, list[bool]] = {f: [] for f in (*FACTS, "upright_off_goal", "precedes")}
+    truth: dict[str, list[bool]] = {k: [] for k in predicted}
+    labels = iter(s[1] for s in states)
+    for goal, current in tokens:
+        for b in range(goal.shape[0]):
+            label = next(labels)
+            slots = [COLORS.index(c) for c in label.colors]
+            facts = (heads.facts(current[b, slots]) > 0).tolist()
+            for k, color in enumerate(label.colors):
+                for j, name in enumerate(FACTS):
+                    predicted[name].append(facts[k][j])
+                    truth[name].append(label.facts[color][name])
+                if not label.facts[color]["at_goal"]:
+                    predicted["upright_off_goal"].append(facts[k][2])
+                    truth["upright_off_goal"].append(label.facts[color]["upright"])
+            scores = heads.first(goal[b, slots]) @ heads.second(goal[b, slots]).T
+            for x, first in enumerate(label.colors):
+                for y, second in enumerate(label.colors):
+                    if x != y:
+                        predicted["precedes"].append(bool(scores[x, y] > 0))
+                        truth["precedes"].append(label.precedes[(first, second)])
+    return {name: _by_class(torch.tensor(predicted[name]), torch.tensor(truth[name])) for name in predicted}
+
+
+def pretrain_checkpoint(settings: TowerPretraining, out: str | Path, init: str | None = None,
+                        spec: dict | None = None, progress: bool = True) -> dict:
+    """Build (or load ``init``; with ``spec["vision"]`` its tower is replaced by a fresh
+    one of that kind), pre-train the tower, save a plain VLM checkpoint to ``out`` (the
+    start of ``train-vlm --init``) with ``vision_record.json`` beside it."""
+    import time
+
+    from services.common.provenance import provenance
+
+    from .model import (TinyLlavaSpec, VLMPolicy, build_processor, build_tiny_model, build_tokenizer,
+                        replace_vision_tower)
+
+    torch.manual_seed(settings.seed)
+    spec = dict(spec or {})
+    if init:
+        policy = VLMPolicy.load(init)
+        model, processor = policy.model, policy.processor
+        if "vision" in spec:
+            model, processor = replace_vision_tower(model, processor, TinyLlavaSpec(**spec), settings.seed)
+    else:
+        tiny = TinyLlavaSpec(**spec)
+        tokenizer = build_tokenizer()
+        processor, model = build_processor(tokenizer, tiny), build_tiny_model(tiny, tokenizer, seed=settings.seed)
+    started = time.time()
+    report = pretrain_tower(model, processor, settings, progress)
+    out = Path(out)
+    VLMPolicy(model.eval(), processor, "pretraining").save(out)
+    record = {"settings": {**settings.__dict__, "init": init, "spec": spec}, **report,
+              "train_seconds": round(time.time() - started, 1), **provenance(),
+              "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    (out / "vision_record.json").write_text(json.dumps(record, indent=2) + "\n")
+    return record

@@ -28,14 +28,18 @@ builds and loads it from ``config.json`` like any vision tower.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
+import numpy as np
 import torch
 from torch import nn
 from transformers import AutoConfig, AutoModel, PretrainedConfig, PreTrainedModel
 from transformers.modeling_outputs import BaseModelOutputWithPooling
 
 from services.common.actions import COLORS
-from services.sim_worker.assembly.scene import FIXTURE_RGB, RGB, TABLE_RGB
+from services.sim_worker.assembly.generator import FOOTPRINT_RANGE, VOXEL_SIZE
+from services.sim_worker.assembly.scene import (
+    BOARD_CENTER, CAMERA_FOVY, CAMERA_POS, FIXTURE_RGB, RGB, TABLE_RGB, camera_xyaxes)
 
 MODEL_TYPE = "reflectvlm_color_slots"
 GRIPPER_RGB = (0.30, 0.30, 0.33)  # the gripper's visual geoms (scene.py): 0.25-0.35 grey
@@ -54,7 +58,8 @@ class ColorSlotVisionConfig(PretrainedConfig):
 
     def __init__(self, image_size: int = 112, hidden_size: int = 128, num_hidden_layers: int = 2,
                  num_attention_heads: int = 4, conv_channels: int = 16, pixel_hidden: int = 16,
-                 occupancy_grid: int = 8, global_tokens: int = 4, mask_pool: int = 1, **kwargs) -> None:
+                 occupancy_grid: int = 8, global_tokens: int = 4, mask_pool: int = 1, shade_bins: int = 0,
+                 board_box: Sequence[float] | None = None, **kwargs) -> None:
         super().__init__(**kwargs)
         if image_size % (TOKEN_GRID * 4):
             raise ValueError(f"image_size must be a multiple of {TOKEN_GRID * 4}, got {image_size}")
@@ -70,6 +75,17 @@ class ColorSlotVisionConfig(PretrainedConfig):
         self.occupancy_grid = occupancy_grid
         self.global_tokens = global_tokens
         self.mask_pool = mask_pool  # masks at image_size / mask_pool (1: every input pixel)
+        # per class, a histogram of its pixels' brightness: a face's shade tells its slope,
+        # so the share of top and side faces tells whether a piece lies on its side
+        self.shade_bins = shade_bins
+        # (x0, y0, x1, y1) in [0, 1]: the frame's window on the board (it sits still in the
+        # fixed camera's view); per class, the same statistics again inside it, where a
+        # piece covers 4x the share of the window it covers of the frame
+        if board_box is not None and not (len(board_box) == 4 and 0 <= board_box[0] < board_box[2] <= 1
+                                          and 0 <= board_box[1] < board_box[3] <= 1):
+            raise ValueError(f"board_box must be (x0, y0, x1, y1) with 0 <= x0 < x1 <= 1 and 0 <= y0 < y1 <= 1, "
+                             f"got {board_box}")
+        self.board_box = list(board_box) if board_box is not None else None
 
     @property
     def patch_size(self) -> int:
@@ -78,6 +94,29 @@ class ColorSlotVisionConfig(PretrainedConfig):
     @property
     def num_tokens(self) -> int:
         return NUM_CLASSES + self.global_tokens
+
+
+BOARD_STACK_HEIGHT = 0.12  # metres: the highest a board with its pieces in stands (generator's headroom)
+
+
+def board_window(margin: float = 0.03) -> tuple[float, float, float, float]:
+    """(x0, y0, x1, y1) in [0, 1] of the frame: where the largest board and the tallest
+    stack on it can appear in the fixed observer camera's view, plus ``margin``."""
+    axes = camera_xyaxes()
+    right, up = axes[:3], axes[3:]
+    forward = np.cross(up, right)
+    focal = 0.5 / math.tan(math.radians(CAMERA_FOVY / 2))  # in frame heights
+    half = FOOTPRINT_RANGE[1] * VOXEL_SIZE / 2
+    xs, ys = [], []
+    for dx in (-half, half):
+        for dy in (-half, half):
+            for z in (0.0, BOARD_STACK_HEIGHT):
+                d = np.array([BOARD_CENTER[0] + dx, BOARD_CENTER[1] + dy, z]) - CAMERA_POS
+                depth = d @ forward
+                xs.append(0.5 + focal * (d @ right) / depth)
+                ys.append(0.5 - focal * (d @ up) / depth)
+    return (float(max(0.0, min(xs) - margin)), float(max(0.0, min(ys) - margin)),
+            float(min(1.0, max(xs) + margin)), float(min(1.0, max(ys) + margin)))
 
 
 def pixel_features(pixels: torch.Tensor) -> torch.Tensor:
@@ -123,6 +162,41 @@ def fourier(values: torch.Tensor, bands: int = FOURIER_BANDS) -> torch.Tensor:
     return torch.cat([angles.sin(), angles.cos()], -1).flatten(-2)
 
 
+def class_statistics(masks: torch.Tensor, pixels: torch.Tensor, occupancy: torch.Tensor, shade_bins: int = 0
+                     ) -> torch.Tensor:
+    """Per class of soft ``masks`` [B, K, H, W] over ``pixels`` [B, 3, H, W]: moments
+    (log area, centre, spread, covariance, vertical extent), their Fourier features,
+    the ``occupancy`` grid [B, K, g, g] (covered fraction per cell), the histogram of
+    the class's brightness in ``shade_bins`` bins (when > 0), and last the mean
+    colour: [B, K, F]. Moments come from the masks' row and column sums (no
+    [B, K, H, W] products)."""
+    b, k, h, w = masks.shape
+    ys = torch.linspace(-1, 1, h, device=pixels.device, dtype=pixels.dtype)
+    xs = torch.linspace(-1, 1, w, device=pixels.device, dtype=pixels.dtype)
+    rows, cols = masks.sum(3), masks.sum(2)  # [B, K, H], [B, K, W]
+    mass = rows.sum(2) + 1e-3  # [B, K] pixels
+    cy, cx = (rows @ ys) / mass, (cols @ xs) / mass
+    sy = ((rows @ (ys * ys)) / mass - cy * cy).clamp(min=1e-6).sqrt()
+    sx = ((cols @ (xs * xs)) / mass - cx * cx).clamp(min=1e-6).sqrt()
+    exy = ((masks @ xs) @ ys) / mass  # sum of x * y over the mask, without the full product
+    sxy = (exy - cx * cy) / (sx * sy)
+    cumulative = (rows / mass[..., None]).cumsum(2)  # where the class starts and ends vertically
+    top = (cumulative < 0.1).to(pixels.dtype).mean(2) * 2 - 1
+    bottom = (cumulative < 0.9).to(pixels.dtype).mean(2) * 2 - 1
+    log_area = torch.log(mass / (h * w))
+    moments = torch.stack([log_area / 5, cx, cy, sx, sy, sxy, top, bottom], -1)
+    positions = fourier(torch.stack([cx, cy, sx, sy, top, bottom], -1))
+    flat = masks.flatten(2) / mass[..., None]  # [B, K, HW], each class sums to 1
+    parts = [moments, positions, occupancy.flatten(2) * 4]
+    if shade_bins > 0:
+        brightness = pixels.mean(1).flatten(1)  # [B, HW] in [0, 1]
+        centres = torch.linspace(0, 1, shade_bins, device=pixels.device, dtype=pixels.dtype)
+        weights = (1 - (brightness[..., None] - centres).abs() * (shade_bins - 1)).clamp(min=0)  # [B, HW, bins]
+        parts.append(flat @ weights * 4)
+    parts.append(flat @ pixels.flatten(2).transpose(1, 2))  # mean colour
+    return torch.cat(parts, -1)
+
+
 class ColorSlotVisionModel(PreTrainedModel):
     config_class = ColorSlotVisionConfig
     main_input_name = "pixel_values"
@@ -138,7 +212,8 @@ class ColorSlotVisionModel(PreTrainedModel):
             nn.Conv2d(c, c, 3, padding=1), nn.GELU(),
         )
         g = config.occupancy_grid
-        slot_in = MOMENTS + 6 * 2 * FOURIER_BANDS + g * g + c + 3
+        stats = MOMENTS + 6 * 2 * FOURIER_BANDS + g * g + config.shade_bins + 3  # class_statistics
+        slot_in = c + stats * (2 if config.board_box is not None else 1)
         self.slot_mlp = nn.Sequential(nn.Linear(slot_in, d), nn.GELU(), nn.Linear(d, d))
         self.slot_embedding = nn.Parameter(torch.randn(NUM_CLASSES, d) * 0.02)
         self.global_proj = nn.Linear(c, d)
@@ -169,39 +244,30 @@ class ColorSlotVisionModel(PreTrainedModel):
         return self.classifier(self._pooled(pixels)).softmax(1)
 
     def slot_inputs(self, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-class pooled features [B, K, F] and the feature map [B, C, h, w].
-        Moments come from the masks' row and column sums (no [B, K, H, W] products)."""
-        # Moments in float32 whatever the weights' dtype: in bfloat16 a centre moves by
-        # whole pixels and the extent thresholds flip.
+        """Per-class pooled features [B, K, F] and the feature map [B, C, h, w]."""
+        # Masks and moments in float32 whatever the weights' dtype: in bfloat16 a centre
+        # moves by whole pixels and the extent thresholds flip.
+        full_pixels = pixels.float()
         pixels = self._pooled(pixels)
         masks = self.classifier(pixels).softmax(1)
-        b, k, h, w = masks.shape
         small = nn.functional.avg_pool2d(masks, 4)  # the feature map's grid
         dtype = self.slot_embedding.dtype
         features = _float32(self.conv, torch.cat([nn.functional.avg_pool2d(pixels, 4), small], 1))
-        ys = torch.linspace(-1, 1, h, device=pixels.device, dtype=pixels.dtype)
-        xs = torch.linspace(-1, 1, w, device=pixels.device, dtype=pixels.dtype)
-        rows, cols = masks.sum(3), masks.sum(2)  # [B, K, H], [B, K, W]
-        mass = rows.sum(2) + 1e-3  # [B, K] pixels
-        cy, cx = (rows @ ys) / mass, (cols @ xs) / mass
-        sy = ((rows @ (ys * ys)) / mass - cy * cy).clamp(min=1e-6).sqrt()
-        sx = ((cols @ (xs * xs)) / mass - cx * cx).clamp(min=1e-6).sqrt()
-        exy = ((masks @ xs) @ ys) / mass  # sum of x * y over the mask, without the full product
-        sxy = (exy - cx * cy) / (sx * sy)
-        cumulative = (rows / mass[..., None]).cumsum(2)  # where the class starts and ends vertically
-        top = (cumulative < 0.1).to(pixels.dtype).mean(2) * 2 - 1
-        bottom = (cumulative < 0.9).to(pixels.dtype).mean(2) * 2 - 1
-        log_area = torch.log(mass / (h * w))
-        moments = torch.stack([log_area / 5, cx, cy, sx, sy, sxy, top, bottom], -1)
-        positions = fourier(torch.stack([cx, cy, sx, sy, top, bottom], -1))
         g = self.config.occupancy_grid
-        occupancy = nn.functional.adaptive_avg_pool2d(small, g).flatten(2)  # [B, K, g*g] covered fraction
+        stats = [class_statistics(masks, pixels, nn.functional.adaptive_avg_pool2d(small, g), self.config.shade_bins)]
         pool = nn.functional.adaptive_avg_pool2d(small, features.shape[-2:]).flatten(2)
         pool = pool / (pool.sum(2, keepdim=True) + 1e-3)
-        pooled = pool @ features.flatten(2).transpose(1, 2)  # [B, K, C]
-        colours = pixels.flatten(2)
-        mean_rgb = (masks.flatten(2) / mass[..., None]) @ colours.transpose(1, 2)
-        return torch.cat([moments, positions, occupancy * 4, pooled, mean_rgb], -1).to(dtype), features.to(dtype)
+        stats.insert(0, pool @ features.flatten(2).transpose(1, 2))  # [B, K, C] mask-weighted features
+        if self.config.board_box is not None:  # at the input's full resolution, whatever mask_pool is
+            h, w = full_pixels.shape[-2:]
+            x0, y0, x1, y1 = self.config.board_box
+            window = full_pixels[:, :, round(y0 * h):round(y1 * h), round(x0 * w):round(x1 * w)]
+            board = self.classifier(window).softmax(1)
+            stats.append(class_statistics(board, window, nn.functional.adaptive_avg_pool2d(board, g),
+                                          self.config.shade_bins))
+        pooled, full, *board_stats = stats
+        # the full frame's layout as before board_box and shade_bins existed, so older checkpoints load unchanged
+        return torch.cat([full[..., :-3], pooled, full[..., -3:], *board_stats], -1).to(dtype), features.to(dtype)
 
     def forward(self, pixel_values: torch.Tensor, output_hidden_states: bool | None = None,
                 return_dict: bool | None = True, **kwargs) -> BaseModelOutputWithPooling:

@@ -69,3 +69,36 @@ def test_perception_weight_needs_the_colour_slot_tower(tmp_path):
     model, _ = build_model(config)
     with pytest.raises(ValueError, match="colour-slot vision tower"):
         _perception(config, model)
+
+
+def test_tower_pretraining_trains_the_tower_and_writes_a_checkpoint(tmp_path):
+    from orchestrator.cli import main
+    from services.vlm_server.model import VLMPolicy
+    from services.vlm_server.perception import TowerPretraining, pretrain_checkpoint
+
+    data = tmp_path / "data"
+    assert main(["collect", "--tasks", "seeds:3-4", "--inits", "1", "--image-size", "64", "--workers", "1",
+                 "--quiet", "--out", str(data)]) == 0
+    torch.set_num_threads(1)
+    spec = dict(vision="color-slots", image_size=32, vision_hidden=16, vision_layers=1, text_hidden=16,
+                text_layers=1, text_heads=2)
+    settings = TowerPretraining(data=[str(data)], held_out=str(data), steps=4, batch_size=4, held_out_from=4)
+    record = pretrain_checkpoint(settings, tmp_path / "out", spec=spec, progress=False)
+    held_out_states = sum(1 for r in json.loads((data / "llava.json").read_text())
+                          if r["kind"] == "propose" and r["task"] == 4)
+    n_colors = len(generate_board(4).pieces)
+    assert record["at_goal"]["cases"] == held_out_states * n_colors
+    assert record["precedes"]["cases"] == held_out_states * n_colors * (n_colors - 1)
+    assert 0 <= record["upright_off_goal"]["accuracy"] <= 1 and record["steps"] == 4
+    saved = json.loads((tmp_path / "out" / "vision_record.json").read_text())
+    assert saved["settings"]["spec"] == spec and "git_commit" in saved
+    # the saved tower is the trained one: a fresh build of the same spec differs from it
+    trained = VLMPolicy.load(tmp_path / "out").model.model.vision_tower.state_dict()
+    fresh = pretrain_checkpoint(TowerPretraining(data=[str(data)], held_out=str(data), steps=0, batch_size=4,
+                                                 held_out_from=4), tmp_path / "fresh", spec=spec, progress=False)
+    assert fresh["steps"] == 0
+    untrained = VLMPolicy.load(tmp_path / "fresh").model.model.vision_tower.state_dict()
+    assert any(not torch.allclose(trained[k].float(), untrained[k].float()) for k in trained)
+    with pytest.raises(ValueError, match="no labelled states"):
+        pretrain_checkpoint(TowerPretraining(data=[str(data)], held_out=str(data), steps=1, held_out_from=0),
+                            tmp_path / "none", spec=spec, progress=False)

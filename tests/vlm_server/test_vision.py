@@ -89,3 +89,89 @@ def _pil(image):
     from PIL import Image
 
     return Image.fromarray(image)
+
+
+def test_the_board_window_holds_the_board_as_the_camera_sees_it():
+    from services.sim_worker.assembly.scene import BOARD_CENTER, CAMERA_FOVY, CAMERA_POS, camera_xyaxes
+    from services.vlm_server.vision import board_window
+
+    x0, y0, x1, y1 = board_window(margin=0.0)
+    assert 0 <= x0 < x1 <= 1 and 0 <= y0 < y1 <= 1
+    assert (x1 - x0) * (y1 - y0) < 0.2  # a window: a fifth of the frame at most
+    axes = camera_xyaxes()
+    right, up = axes[:3], axes[3:]
+    forward = np.cross(up, right)
+    d = np.array([*BOARD_CENTER, 0.0]) - CAMERA_POS
+    focal = 0.5 / np.tan(np.radians(CAMERA_FOVY / 2))
+    u, v = 0.5 + focal * (d @ right) / (d @ forward), 0.5 - focal * (d @ up) / (d @ forward)
+    assert x0 < u < x1 and y0 < v < y1
+    wider = board_window(margin=0.05)
+    assert wider[0] < x0 and wider[2] > x1
+
+
+def test_board_statistics_see_what_lies_in_the_window_only():
+    from services.vlm_server.vision import class_statistics
+
+    box = [0.25, 0.25, 0.75, 0.75]
+    torch.manual_seed(0)
+    tower = ColorSlotVisionModel(ColorSlotVisionConfig(image_size=32, hidden_size=16, shade_bins=4,
+                                                       board_box=box)).eval()
+    pretrain_pixel_classifier(tower, steps=200)
+    table = torch.tensor(CLASS_RGB[CLASS_NAMES.index("table")]).view(1, 3, 1, 1).expand(3, 3, 32, 32).clone()
+    red = torch.tensor(CLASS_RGB[COLORS.index("red")]).view(3, 1, 1)
+    table[1, :, 12:18, 12:18] = red  # in the window
+    table[2, :, 0:6, 0:6] = red  # outside it
+    with torch.no_grad():
+        slots, _ = tower.slot_inputs(table)
+    g = tower.config.occupancy_grid
+    stats = 8 + 6 * 2 * 4 + g * g + 4 + 3  # class_statistics' width: the board's part comes last
+    assert slots.shape[-1] == tower.config.conv_channels + 2 * stats
+    board = slots[:, COLORS.index("red"), -stats:]
+    assert (board[1] - board[0]).abs().sum() > 10 * (board[2] - board[0]).abs().sum()
+    # the shade histogram: a class's pixels spread over the bins, in total 4 (its scale)
+    masks = torch.zeros(1, 1, 4, 4)
+    masks[0, 0, :2] = 1
+    pixels = torch.zeros(1, 3, 4, 4)
+    pixels[:, :, 0] = 1.0  # half the class bright, half dark
+    out = class_statistics(masks, pixels, torch.zeros(1, 1, 2, 2), shade_bins=3)
+    histogram = out[0, 0, -6:-3]
+    assert torch.allclose(histogram, torch.tensor([2.0, 0.0, 2.0]), atol=1e-2)
+
+
+def test_older_colour_slot_checkpoints_keep_their_slot_features():
+    """board_box and shade_bins are off by default: the first colour-slot checkpoints
+    (results/vlm/colorslots-run*) see the same features as when they were trained."""
+    torch.manual_seed(0)
+    tower = ColorSlotVisionModel(ColorSlotVisionConfig(image_size=32, hidden_size=16)).eval()
+    g, c = tower.config.occupancy_grid, tower.config.conv_channels
+    assert tower.slot_mlp[0].in_features == 8 + 6 * 2 * 4 + g * g + c + 3
+
+
+def test_a_trained_policy_gets_a_new_tower_and_keeps_its_language_model(tmp_path):
+    from services.vlm_server.model import replace_vision_tower
+
+    tok = build_tokenizer()
+    model = build_tiny_model(SPEC, tok, seed=1)
+    processor = build_processor(tok, SPEC)
+    before = {n: p.clone() for n, p in model.named_parameters() if "language_model" in n or "projector" in n}
+    wider = TinyLlavaSpec(vision="board-slots", image_size=112, vision_hidden=32, vision_layers=1, text_hidden=32,
+                          text_layers=1, text_heads=2)
+    model, processor = replace_vision_tower(model, processor, wider)
+    tower = model.model.vision_tower
+    assert tower.config.board_box is not None and tower.config.shade_bins > 0 and tower.config.image_size == 112
+    assert processor.image_processor.crop_size["height"] == 112
+    for name, value in before.items():
+        assert torch.equal(model.get_parameter(name), value), name
+    policy = VLMPolicy(model, processor, "test")
+    policy.save(tmp_path / "ckpt", dtype=torch.float32)
+    loaded = VLMPolicy.load(tmp_path / "ckpt")
+    assert loaded.model.model.vision_tower.config.board_box == tower.config.board_box
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 255, (224, 224, 3), dtype=np.uint8) for _ in range(2)]
+    request = ScoreRequest(prompts.propose_prompt([], ["red", "blue"]), images, candidates_for(["red", "blue"]))
+    ours, theirs = dict(policy.score([request])[0]), dict(loaded.score([request])[0])
+    assert max(abs(ours[a] - theirs[a]) for a in ours) < 1e-4
+    with pytest.raises(ValueError, match="projector takes vision features of width 32"):
+        replace_vision_tower(model, processor, TinyLlavaSpec(vision="board-slots", image_size=112, vision_hidden=64))
+    with pytest.raises(ValueError, match="multiple of 112"):
+        replace_vision_tower(model, processor, TinyLlavaSpec(vision="board-slots", image_size=64, vision_hidden=32))

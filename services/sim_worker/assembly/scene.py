@@ -196,7 +196,7 @@ def build_scene_xml(board: Board, geometries: list[PieceGeometry]) -> str:
     <geom name="fixture" type="box" pos="{_fmt((*FIXTURE_POS, FIXTURE_HALF[2]))}" size="{_fmt(FIXTURE_HALF)}"
           rgba="{_rgba(FIXTURE_RGB)}" class="solid"/>
     <camera name="observer" mode="fixed" pos="{_fmt(CAMERA_POS)}" fovy="{CAMERA_FOVY}"
-            xyaxes="{_fmt(_camera_xyaxes())}"/>
+            xyaxes="{_fmt(camera_xyaxes())}"/>
     <body name="board" mocap="true" pos="{_fmt((*BOARD_CENTER, 0))}">{"".join(board_geoms)}</body>
     <body name="gripper" mocap="true" pos="0 0 0.4">
       <geom type="box" size="0.012 0.035 0.01" pos="0 0 0.07" rgba="0.25 0.25 0.28 1" class="visual"/>
@@ -211,7 +211,7 @@ def build_scene_xml(board: Board, geometries: list[PieceGeometry]) -> str:
 """
 
 
-def _camera_xyaxes() -> np.ndarray:
+def camera_xyaxes() -> np.ndarray:
     """Camera axes looking from CAMERA_POS at CAMERA_TARGET with the table's x to the right."""
     forward = np.subtract(CAMERA_TARGET, CAMERA_POS)
     forward /= np.linalg.norm(forward)
