@@ -91,6 +91,14 @@ class PerceptionHeads(nn.Module):
         self.first = nn.Linear(hidden, hidden)
         self.second = nn.Linear(hidden, hidden)
 
+    def predict(self, goal_tokens: torch.Tensor, current_tokens: torch.Tensor, slots: list[int]
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """For one state's ``slots`` ([D] tokens of one image each, [T, D]): fact logits
+        [n, len(FACTS)] from the current frame, must-precede logits [n, n] (row before
+        column) from the goal frame."""
+        first, second = self.first(goal_tokens[slots]), self.second(goal_tokens[slots])
+        return self.facts(current_tokens[slots]), first @ second.T / first.shape[-1] ** 0.5
+
     def loss(self, goal_tokens: torch.Tensor, current_tokens: torch.Tensor, labels: Sequence[StateLabels | None]
              ) -> torch.Tensor | None:
         """Mean binary cross-entropy over every labelled (colour, fact) and ordered pair;
@@ -100,10 +108,9 @@ class PerceptionHeads(nn.Module):
             if label is None:
                 continue
             slots = [COLORS.index(c) for c in label.colors]
-            fact_logits.append(self.facts(current_tokens[b, slots]))
+            facts, scores = self.predict(goal_tokens[b], current_tokens[b], slots)
+            fact_logits.append(facts)
             fact_targets.append(torch.tensor([[float(label.facts[c][f]) for f in FACTS] for c in label.colors]))
-            first, second = self.first(goal_tokens[b, slots]), self.second(goal_tokens[b, slots])
-            scores = first @ second.T / first.shape[-1] ** 0.5
             n = len(slots)
             off_diagonal = ~torch.eye(n, dtype=torch.bool)
             pair_logits.append(scores[off_diagonal])
@@ -376,8 +383,8 @@ def _score_heads(heads: PerceptionHeads, tokens: list, states: list) -> dict:
     for goal, current in tokens:
         for b in range(goal.shape[0]):
             label = next(labels)
-            slots = [COLORS.index(c) for c in label.colors]
-            facts = (heads.facts(current[b, slots]) > 0).tolist()
+            fact_logits, scores = heads.predict(goal[b], current[b], [COLORS.index(c) for c in label.colors])
+            facts = (fact_logits > 0).tolist()
             for k, color in enumerate(label.colors):
                 for j, name in enumerate(FACTS):
                     predicted[name].append(facts[k][j])
@@ -385,7 +392,6 @@ def _score_heads(heads: PerceptionHeads, tokens: list, states: list) -> dict:
                 if not label.facts[color]["at_goal"]:
                     predicted["upright_off_goal"].append(facts[k][2])
                     truth["upright_off_goal"].append(label.facts[color]["upright"])
-            scores = heads.first(goal[b, slots]) @ heads.second(goal[b, slots]).T
             for x, first in enumerate(label.colors):
                 for y, second in enumerate(label.colors):
                     if x != y:
