@@ -8,7 +8,9 @@ Without ``--url`` the server runs in this process under uvicorn on loopback (the
 clients are threads in the same process, so they share its GIL; ``--url`` measures
 a separate server). Without ``--checkpoint`` the settings' checkpoint is served; if
 that directory does not exist yet, an untrained tiny model is built in a temporary
-directory (the output says so). Prints a JSON object and a table.
+directory (the output says so). Prints a JSON object and a table. Every request
+carries a frame of its own and every 10 share a goal frame, as an episode's steps
+do (the colour-slot towers compute each image once: ``vision.TOKEN_CACHE_ENTRIES``).
 """
 
 from __future__ import annotations
@@ -35,11 +37,19 @@ COLORS = ["blue", "orange", "green", "red"]
 CONCURRENCY = (1, 4, 16)
 
 
+EPISODE_STEPS = 10  # requests that share one goal frame, as the steps of an episode do
+BODIES = 400  # distinct requests: no run here sends one twice, so no image cache flatters the figures
+
+
 def make_bodies(n: int, side: int) -> list[bytes]:
+    """``n`` propose bodies, each with a frame of its own; every ``EPISODE_STEPS`` share
+    a goal frame (a server sees the same goal all through an episode)."""
     rng = np.random.default_rng(0)
     bodies = []
     for i in range(n):
-        goal, now = scene(rng, side), scene(rng, side)
+        if i % EPISODE_STEPS == 0:
+            goal = scene(rng, side)
+        now = scene(rng, side)
         body = {
             "goal_image": encode_image(goal).model_dump(),
             "image": encode_image(now).model_dump(),
@@ -76,7 +86,7 @@ def latency(url: str, bodies: list[bytes], calls: int) -> dict:
             resp = post(client, bodies[i % len(bodies)])
             times.append(time.perf_counter() - t0)
             resp.raise_for_status()
-        server = [post(client, bodies[0]).json()["latency_ms"] for _ in range(3)]
+        server = [post(client, body).json()["latency_ms"] for body in bodies[-6:-3]]
     return {**stats_ms(times), "server_latency_ms_median": round(statistics.median(server), 2)}
 
 
@@ -159,7 +169,7 @@ def main() -> None:
     parser.add_argument("--torch-threads", type=int, help="server setting (default from settings)")
     args = parser.parse_args()
 
-    bodies = make_bodies(16, args.image_size)
+    bodies = make_bodies(BODIES, args.image_size)
     notes = []
     result: dict = {"image_size": args.image_size, "colors": len(COLORS), "candidates": 4 * len(COLORS) + 1}
     with tempfile.TemporaryDirectory() as tmp:
@@ -186,11 +196,12 @@ def main() -> None:
         try:
             with httpx.Client(base_url=url, timeout=30) as client:
                 result["model_version"] = client.get("/v1/models").json()["data"][0]["id"]
-            for body in bodies[:3]:  # warm the path
+            for body in bodies[-3:]:  # warm the path
                 with httpx.Client(base_url=url, timeout=120) as client:
                     post(client, body).raise_for_status()
             result["latency_batch1"] = latency(url, bodies, args.latency_calls)
-            result["throughput"] = [throughput(url, bodies, c, args.duration, args.requests) for c in CONCURRENCY]
+            rest = bodies[args.latency_calls:-3]
+            result["throughput"] = [throughput(url, rest, c, args.duration, args.requests) for c in CONCURRENCY]
         finally:
             if server_cm is not None:
                 server_cm.__exit__(None, None, None)

@@ -249,10 +249,11 @@ def _eval_vlm(args: argparse.Namespace) -> int:
     import torch
 
     from services.vlm_server.model import VLMPolicy
+    from services.sim_worker.assembly.tasksets import is_held_out
     from services.vlm_server.train import evaluate_accuracy, load_examples
 
     torch.set_num_threads(args.threads)
-    examples = [e for e in load_examples(args.data) if e.kind == args.kind and e.task >= args.held_out_from]
+    examples = [e for e in load_examples(args.data) if e.kind == args.kind and is_held_out(e.task, args.held_out_from)]
     metrics = evaluate_accuracy(VLMPolicy.load(args.checkpoint), examples[: args.states], progress=not args.quiet)
     print(json.dumps(metrics, indent=2))
     return 0
@@ -268,7 +269,8 @@ def _pretrain_vision(args: argparse.Namespace) -> int:
                                 batch_size=args.batch_size, lr=args.lr, max_states=args.max_states,
                                 held_out_from=args.held_out_from, held_out_states=args.states, seed=args.seed)
     try:
-        record = pretrain_checkpoint(settings, args.out, args.init, _spec(args.spec), progress=not args.quiet)
+        record = pretrain_checkpoint(settings, args.out, args.init, _spec(args.spec), progress=not args.quiet,
+                                     grow=args.grow)
     except ValueError as exc:
         raise SystemExit(str(exc)) from exc
     print(json.dumps({k: v for k, v in record.items() if k not in ("settings", "libraries", "machine")}, indent=2))
@@ -497,6 +499,8 @@ def build_parser() -> argparse.ArgumentParser:
     pt.add_argument("--out", required=True)
     pt.add_argument("--init", help="start from this checkpoint (with --spec vision=NAME its tower is replaced)")
     pt.add_argument("--spec", action="append", help="TinyLlavaSpec fields, key=value (e.g. vision=board-slots)")
+    pt.add_argument("--grow", action="store_true", help="with --init and --spec vision=board-pairs: keep the "
+                    "checkpoint's board-slots tower and add the pair statistics (their weights start at zero)")
     pt.add_argument("--steps", type=int, default=1500)
     pt.add_argument("--batch-size", type=int, default=32, help="states per step (goal and current frame each)")
     pt.add_argument("--lr", type=float, default=2e-3)

@@ -72,6 +72,7 @@ from pydantic import Field
 
 from services.common.schemas import RequestModel
 from services.common.settings import WorkerSettings
+from services.sim_worker.assembly.tasksets import is_held_out
 
 from .collect import KINDS, LLAVA_FILE, write_atomic
 from .jobs import MISSING, TERMINAL_FAILURES, JobQueue, QueueUnavailable, RolloutJob
@@ -189,10 +190,11 @@ class DaggerConfig:
             if not ok:
                 raise ValueError(message)
         _check_modes(self.modes)
-        bad = [s for s in self.task_seeds() if s >= self.held_out_from]
+        bad = [s for s in self.task_seeds() if is_held_out(s, self.held_out_from)]
         if bad:
-            raise ValueError(f"--tasks {self.tasks} has seeds >= {self.held_out_from} ({bad[:3]}...): DAgger rolls "
-                             f"out on training boards only; those seeds are held out")
+            raise ValueError(f"--tasks {self.tasks} has held-out seeds ({bad[:3]}...; held out: "
+                             f"{self.held_out_from}-999 and the evaluation range): DAgger rolls out on training "
+                             f"boards only")
 
     @property
     def name(self) -> str:

@@ -25,7 +25,7 @@ import numpy as np
 from PIL import Image
 
 INDEX_FILE = "transitions.jsonl"
-HELD_OUT_FROM = 900  # task seeds >= this are held out (the VLM uses the same boundary)
+from services.sim_worker.assembly.tasksets import HELD_OUT_FROM, is_held_out  # the VLM uses the same split
 
 
 @dataclass(frozen=True)
@@ -54,7 +54,7 @@ class Transition:
 
 
 def split_name(task: int, held_out_from: int = HELD_OUT_FROM) -> str:
-    return "held_out" if task >= held_out_from else "train"
+    return "held_out" if is_held_out(task, held_out_from) else "train"
 
 
 def load_transitions(data_dirs: Sequence[str | Path] | str | Path) -> list[Transition]:
@@ -87,7 +87,7 @@ def split_by_board(transitions: Iterable[Transition], held_out_from: int = HELD_
                    ) -> tuple[list[Transition], list[Transition]]:
     train, held = [], []
     for tr in transitions:
-        (held if tr.task >= held_out_from else train).append(tr)
+        (held if is_held_out(tr.task, held_out_from) else train).append(tr)
     return train, held
 
 

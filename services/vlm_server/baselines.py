@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from services.common.actions import parse_action, sort_colors
+from services.sim_worker.assembly.tasksets import is_held_out
 
 from .prompts import HISTORY_LENGTH
 from .train import _COLORS_IN_PROMPT, load_examples
@@ -83,8 +84,8 @@ def history_baseline_accuracy(train_data: Sequence[str | Path], held_out_data: s
     ``states`` held-out propose states of ``held_out_data`` (the order eval-vlm
     scores), by verb."""
     fitted = HistoryOnlyPolicy().fit((e.prompt, e.answer) for data in train_data for e in _propose_examples(data)
-                                     if e.task < held_out_from)
-    scored = [e for e in _propose_examples(held_out_data) if e.task >= held_out_from][:states]
+                                     if not is_held_out(e.task, held_out_from))
+    scored = [e for e in _propose_examples(held_out_data) if is_held_out(e.task, held_out_from)][:states]
     right, totals = Counter(), Counter()
     for example in scored:
         verb = parse_action(example.answer).verb

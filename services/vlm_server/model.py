@@ -87,14 +87,18 @@ def _color_slot_config(spec: TinyLlavaSpec):
                                         num_hidden_layers=spec.vision_layers, num_attention_heads=spec.vision_heads)
 
 
-def _board_slot_config(spec: TinyLlavaSpec):
+def _board_slot_config(spec: TinyLlavaSpec, **options):
     if spec.image_size % 112:
-        raise ValueError(f"the board-slots tower needs image_size a multiple of 112 (224: the frames' own size), "
+        raise ValueError(f"the {spec.vision} tower needs image_size a multiple of 112 (224: the frames' own size), "
                          f"got {spec.image_size}")
     return vision.ColorSlotVisionConfig(
         image_size=spec.image_size, hidden_size=spec.vision_hidden, num_hidden_layers=spec.vision_layers,
         num_attention_heads=spec.vision_heads, mask_pool=spec.image_size // 112, shade_bins=8,
-        board_box=vision.board_window())
+        board_box=vision.board_window(), **options)
+
+
+def _board_pair_config(spec: TinyLlavaSpec):
+    return _board_slot_config(spec, pair_distances=(1, 3), pair_shade_bins=4)
 
 
 def _color_slot_processor(spec: TinyLlavaSpec) -> dict:
@@ -116,6 +120,9 @@ VISION_TOWERS: dict[str, VisionTower] = {
     # board's window at full resolution with its own statistics, and per class a
     # histogram of face shades (issue 17: the goal's stacking order is read in the board)
     "board-slots": VisionTower(_board_slot_config, _color_slot_processor, "full", _pretrain_pixels),
+    # board-slots plus, in the board's window, which colour borders which in each
+    # direction per shade (vision.pair_statistics): which piece covers which in the goal
+    "board-pairs": VisionTower(_board_pair_config, _color_slot_processor, "full", _pretrain_pixels),
 }
 
 
@@ -227,6 +234,50 @@ def replace_vision_tower(model, processor, spec: TinyLlavaSpec, seed: int = 0):
     model.model.vision_tower = tower
     model.config.vision_config = config
     model.config.vision_feature_select_strategy = kind.select_strategy
+    return model, build_processor(processor.tokenizer, spec)
+
+
+# what a grown tower must share with the tower it grows from (its pair features are new)
+_GROWN_FIELDS = ("image_size", "hidden_size", "num_hidden_layers", "num_attention_heads", "conv_channels",
+                 "pixel_hidden", "occupancy_grid", "global_tokens", "mask_pool", "shade_bins", "board_box")
+
+
+def _same_setting(old, new) -> bool:
+    """Equal, floats to 1e-9 (a window saved in config.json may differ in the last bit)."""
+    if isinstance(old, (list, tuple)) and isinstance(new, (list, tuple)):
+        return len(old) == len(new) and all(_same_setting(a, b) for a, b in zip(old, new, strict=True))
+    if isinstance(old, float) or isinstance(new, float):
+        return old is not None and new is not None and abs(old - new) <= 1e-9
+    return old == new
+
+
+def grow_vision_tower(model, processor, spec: TinyLlavaSpec):
+    """``model`` with its colour-slot tower grown into ``spec``'s, which adds the pair
+    statistics (``pair_distances``) to the same features: every trained weight is
+    kept and the slot MLP's weights on the new features start at zero, so the grown
+    tower gives the very tokens the language model was trained on until training
+    moves them. Returns (model, processor)."""
+    from transformers import AutoModel
+
+    old = model.model.vision_tower
+    if not isinstance(old, vision.ColorSlotVisionModel):
+        raise ValueError(f"growing a tower needs a colour-slot tower, this model has {type(old).__name__}")
+    config = VISION_TOWERS[spec.vision].config(spec)
+    differ = [f"{name}: {getattr(old.config, name)} -> {getattr(config, name)}" for name in _GROWN_FIELDS
+              if not _same_setting(getattr(old.config, name), getattr(config, name))]
+    config.board_box = old.config.board_box  # the window it was trained on, to the last bit
+    if differ or old.config.pair_distances or not config.pair_distances:
+        raise ValueError(f"a tower grows only by pair statistics (a tower without pair_distances to one with them, "
+                         f"everything else equal); {spec.vision!r} from this checkpoint's tower changes "
+                         f"{'; '.join(differ) or 'the pair distances ' + str(old.config.pair_distances)}")
+    tower = AutoModel.from_config(config).to(model.dtype)
+    weights = old.state_dict()
+    first = "slot_mlp.0.weight"
+    grown = torch.zeros_like(tower.state_dict()[first])
+    grown[:, : weights[first].shape[1]] = weights[first]  # the pair statistics are the last inputs
+    tower.load_state_dict({**weights, first: grown})
+    model.model.vision_tower = tower
+    model.config.vision_config = config
     return model, build_processor(processor.tokenizer, spec)
 
 

@@ -31,6 +31,7 @@ from torch import nn
 from services.common.actions import COLORS
 from services.sim_worker.assembly.expert import PIECE_STATUSES
 from services.sim_worker.assembly.generator import generate_board
+from services.sim_worker.assembly.tasksets import is_held_out
 
 FACTS = ("at_goal", "held", "upright")
 
@@ -79,6 +80,13 @@ def state_labels(root: str | Path, task: int, init_seed: int, t: int) -> StateLa
     return StateLabels(list(record["colors"]), steps[t]["piece_facts"],
                        must_precede(int(spec["seed"]), int(spec.get("min_pieces", 2)), int(spec.get("max_pieces", 8))),
                        dict(steps[t].get("piece_status", {})))
+
+
+def pick_up_regime(label: StateLabels) -> str:
+    """Which choice a pick-up state asks for (Algorithm 3): "build" when some piece can go
+    in (READY, or BAD_D: on its side), "remove" when none can and a piece sitting in
+    the board before its predecessor has to come out first."""
+    return "build" if any(label.status.get(c) in ("READY", "BAD_D") for c in label.colors) else "remove"
 
 
 class PerceptionHeads(nn.Module):
@@ -232,7 +240,7 @@ def _fit_linear(x: torch.Tensor, y: torch.Tensor, steps: int = 300, seed: int = 
 def _sample_states(root: Path, held_out_from: int, train: bool, limit: int | None, seed: int):
     rows = json.loads((root / "llava.json").read_text())
     rows = [r for r in rows if r.get("kind", "propose") == "propose"
-            and (int(r["task"]) < held_out_from) == train]
+            and is_held_out(int(r["task"]), held_out_from) != train]
     random.Random(seed).shuffle(rows)
     states = []
     for row in rows:
@@ -401,23 +409,28 @@ def _score_heads(heads: PerceptionHeads, tokens: list, states: list) -> dict:
 
 
 def pretrain_checkpoint(settings: TowerPretraining, out: str | Path, init: str | None = None,
-                        spec: dict | None = None, progress: bool = True) -> dict:
+                        spec: dict | None = None, progress: bool = True, grow: bool = False) -> dict:
     """Build (or load ``init``; with ``spec["vision"]`` its tower is replaced by a fresh
-    one of that kind), pre-train the tower, save a plain VLM checkpoint to ``out`` (the
-    start of ``train-vlm --init``) with ``vision_record.json`` beside it."""
+    one of that kind, or with ``grow`` grown into it keeping its weights,
+    :func:`model.grow_vision_tower`), pre-train the tower, save a plain VLM checkpoint
+    to ``out`` (the start of ``train-vlm --init``) with ``vision_record.json`` beside it."""
     import time
 
     from services.common.provenance import provenance
 
     from .model import (TinyLlavaSpec, VLMPolicy, build_processor, build_tiny_model, build_tokenizer,
-                        replace_vision_tower)
+                        grow_vision_tower, replace_vision_tower)
 
     torch.manual_seed(settings.seed)
     spec = dict(spec or {})
+    if grow and not (init and "vision" in spec):
+        raise ValueError("growing a tower needs --init (the checkpoint whose tower grows) and --spec vision=NAME")
     if init:
         policy = VLMPolicy.load(init)
         model, processor = policy.model, policy.processor
-        if "vision" in spec:
+        if grow:
+            model, processor = grow_vision_tower(model, processor, TinyLlavaSpec(**spec))
+        elif "vision" in spec:
             model, processor = replace_vision_tower(model, processor, TinyLlavaSpec(**spec), settings.seed)
     else:
         tiny = TinyLlavaSpec(**spec)
@@ -427,7 +440,7 @@ def pretrain_checkpoint(settings: TowerPretraining, out: str | Path, init: str |
     report = pretrain_tower(model, processor, settings, progress)
     out = Path(out)
     VLMPolicy(model.eval(), processor, "pretraining").save(out)
-    record = {"settings": {**settings.__dict__, "init": init, "spec": spec}, **report,
+    record = {"settings": {**settings.__dict__, "init": init, "spec": spec, "grow": grow}, **report,
               "train_seconds": round(time.time() - started, 1), **provenance(),
               "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     (out / "vision_record.json").write_text(json.dumps(record, indent=2) + "\n")

@@ -28,6 +28,7 @@ from tqdm import tqdm
 
 from services.common.actions import parse_action
 from services.common.provenance import provenance
+from services.sim_worker.assembly.tasksets import is_held_out
 from services.common.resume import optimizer_tensors, read_resume_point, restore_optimizer, write_resume_point
 
 from .model import (
@@ -121,8 +122,8 @@ def load_examples(data_dirs: Sequence[str | Path]) -> list[Example]:
 
 
 def split_by_board(examples: list[Example], held_out_from: int) -> tuple[list[Example], list[Example]]:
-    train = [e for e in examples if e.task < held_out_from]
-    held = [e for e in examples if e.task >= held_out_from]
+    train = [e for e in examples if not is_held_out(e.task, held_out_from)]
+    held = [e for e in examples if is_held_out(e.task, held_out_from)]
     return train, held
 
 
@@ -466,9 +467,14 @@ def _load_progress(resume: Path, config: TrainConfig, model, optimizer, schedule
 def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: int = 8,
                       progress: bool = True) -> dict:
     """A proposal is right when it is in the expert's acceptable set; exact match is
-    beside it; both broken down by the expert's verb."""
+    beside it; both broken down by the expert's verb. Where the states carry their
+    labels, the pick-up states also by regime (``perception.pick_up_regime``) with what
+    was picked when wrong (the picked piece's expert status, or the other verb)."""
+    from .perception import pick_up_regime, state_labels
+
     right, exact = Counter(), Counter()
     totals = Counter()
+    regimes: dict[str, Counter] = {}
     bar = tqdm(range(0, len(examples), batch_size), desc="eval", unit="batch", disable=not progress)
     for start in bar:
         chunk = examples[start : start + batch_size]
@@ -480,6 +486,14 @@ def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: in
             totals[verb] += 1
             right[verb] += best in example.acceptable
             exact[verb] += best == example.answer
+            label = state_labels(example.root, example.task, example.init_seed, example.t) \
+                if verb == "pick up" and example.root else None
+            if label is not None:
+                counts = regimes.setdefault(pick_up_regime(label), Counter())
+                counts["states"] += 1
+                chosen = parse_action(best)
+                counts["right" if best in example.acceptable else
+                       label.status.get(chosen.color, "?") if chosen.verb == "pick up" else chosen.verb] += 1
     n = sum(totals.values())
     return {
         "states": n,
@@ -487,6 +501,10 @@ def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: in
         "exact_match": sum(exact.values()) / max(1, n),
         "by_verb": {v: {"states": totals[v], "accuracy": right[v] / totals[v], "exact_match": exact[v] / totals[v]}
                     for v in sorted(totals)},
+        "pick_up_by_regime": {
+            regime: {"states": c["states"], "accuracy": c["right"] / c["states"],
+                     "wrong_picks": {k: v for k, v in c.most_common() if k not in ("states", "right")}}
+            for regime, c in sorted(regimes.items())},
     }
 
 

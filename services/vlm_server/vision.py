@@ -27,7 +27,9 @@ builds and loads it from ``config.json`` like any vision tower.
 
 from __future__ import annotations
 
+import hashlib
 import math
+from collections import OrderedDict
 from collections.abc import Sequence
 
 import numpy as np
@@ -48,6 +50,7 @@ CLASS_NAMES: tuple[str, ...] = (*COLORS, *SURFACES)
 NUM_CLASSES = len(CLASS_NAMES)
 CLASS_RGB: tuple[tuple[float, float, float], ...] = (
     *(RGB[c] for c in COLORS), TABLE_RGB, FIXTURE_RGB, GRIPPER_RGB)
+TOKEN_CACHE_ENTRIES = 64  # images whose tokens an eval-mode tower keeps (an episode's goal frame recurs every step)
 TOKEN_GRID = 4  # the processor counts (image_size / patch_size) ** 2 placeholders per image
 MOMENTS = 8  # log area, centre x/y, spread x/y, covariance, top and bottom extent
 FOURIER_BANDS = 4
@@ -59,7 +62,8 @@ class ColorSlotVisionConfig(PretrainedConfig):
     def __init__(self, image_size: int = 112, hidden_size: int = 128, num_hidden_layers: int = 2,
                  num_attention_heads: int = 4, conv_channels: int = 16, pixel_hidden: int = 16,
                  occupancy_grid: int = 8, global_tokens: int = 4, mask_pool: int = 1, shade_bins: int = 0,
-                 board_box: Sequence[float] | None = None, **kwargs) -> None:
+                 board_box: Sequence[float] | None = None, pair_distances: Sequence[int] = (),
+                 pair_shade_bins: int = 4, **kwargs) -> None:
         super().__init__(**kwargs)
         if image_size % (TOKEN_GRID * 4):
             raise ValueError(f"image_size must be a multiple of {TOKEN_GRID * 4}, got {image_size}")
@@ -86,6 +90,16 @@ class ColorSlotVisionConfig(PretrainedConfig):
             raise ValueError(f"board_box must be (x0, y0, x1, y1) with 0 <= x0 < x1 <= 1 and 0 <= y0 < y1 <= 1, "
                              f"got {board_box}")
         self.board_box = list(board_box) if board_box is not None else None
+        # in the board's window, per class and shade, which class lies next to it at these
+        # distances in each of the four directions (pair_statistics): which piece covers
+        # which, and so which went in before which
+        if pair_distances and board_box is None:
+            raise ValueError("pair_distances needs board_box: the pair statistics are taken in the board's window")
+        if any(int(d) < 1 for d in pair_distances) or pair_shade_bins < 1:
+            raise ValueError(f"pair_distances must be positive pixel distances and pair_shade_bins >= 1, "
+                             f"got {list(pair_distances)} and {pair_shade_bins}")
+        self.pair_distances = [int(d) for d in pair_distances]
+        self.pair_shade_bins = pair_shade_bins
 
     @property
     def patch_size(self) -> int:
@@ -189,12 +203,43 @@ def class_statistics(masks: torch.Tensor, pixels: torch.Tensor, occupancy: torch
     flat = masks.flatten(2) / mass[..., None]  # [B, K, HW], each class sums to 1
     parts = [moments, positions, occupancy.flatten(2) * 4]
     if shade_bins > 0:
-        brightness = pixels.mean(1).flatten(1)  # [B, HW] in [0, 1]
-        centres = torch.linspace(0, 1, shade_bins, device=pixels.device, dtype=pixels.dtype)
-        weights = (1 - (brightness[..., None] - centres).abs() * (shade_bins - 1)).clamp(min=0)  # [B, HW, bins]
-        parts.append(flat @ weights * 4)
+        parts.append(flat @ shade_weights(pixels, shade_bins).flatten(2).transpose(1, 2) * 4)  # [B, K, bins]
     parts.append(flat @ pixels.flatten(2).transpose(1, 2))  # mean colour
     return torch.cat(parts, -1)
+
+
+def shade_weights(pixels: torch.Tensor, bins: int) -> torch.Tensor:
+    """[B, 3, H, W] -> [B, bins, H, W]: each pixel's brightness spread over ``bins``
+    triangular bins (they sum to 1 per pixel)."""
+    brightness = pixels.mean(1, keepdim=True)
+    if bins == 1:
+        return torch.ones_like(brightness)
+    centres = torch.linspace(0, 1, bins, device=pixels.device, dtype=pixels.dtype).view(1, -1, 1, 1)
+    return (1 - (brightness - centres).abs() * (bins - 1)).clamp(min=0)
+
+
+def pair_offsets(distances: Sequence[int]) -> list[tuple[int, int]]:
+    """(dy, dx) per distance: up, down, left, right."""
+    return [(dy, dx) for d in distances for dy, dx in ((-d, 0), (d, 0), (0, -d), (0, d))]
+
+
+def pair_statistics(masks: torch.Tensor, pixels: torch.Tensor, distances: Sequence[int], shade_bins: int
+                    ) -> torch.Tensor:
+    """Directional co-occurrence of soft ``masks`` [B, K, H, W]: for class a, each shade
+    bin of a's pixels, class b and offset (dy, dx) of :func:`pair_offsets`, the share
+    of a's pixels whose neighbour at that offset is b: [B, K, bins * K * offsets].
+    Where a piece rests on another, its lit top face borders the lower piece on the far
+    side and its shaded front face on the near side; the shade split keeps that
+    asymmetry, which says which of two colours is on top."""
+    b, k, h, w = masks.shape
+    shaded = (masks[:, :, None] * shade_weights(pixels, shade_bins)[:, None]).flatten(1, 2)  # [B, K*bins, H, W]
+    parts = []
+    for dy, dx in pair_offsets(distances):
+        source = shaded[:, :, max(0, -dy):h - max(0, dy), max(0, -dx):w - max(0, dx)]
+        neighbour = masks[:, :, max(0, dy):h + min(0, dy), max(0, dx):w + min(0, dx)]
+        parts.append(source.flatten(2) @ neighbour.flatten(2).transpose(1, 2))  # [B, K*bins, K]
+    counts = torch.stack(parts, -1).view(b, k, shade_bins * k * len(parts))
+    return counts / (masks.flatten(2).sum(2)[..., None] + 1e-3) * 4
 
 
 class ColorSlotVisionModel(PreTrainedModel):
@@ -214,6 +259,7 @@ class ColorSlotVisionModel(PreTrainedModel):
         g = config.occupancy_grid
         stats = MOMENTS + 6 * 2 * FOURIER_BANDS + g * g + config.shade_bins + 3  # class_statistics
         slot_in = c + stats * (2 if config.board_box is not None else 1)
+        slot_in += config.pair_shade_bins * NUM_CLASSES * len(pair_offsets(config.pair_distances))
         self.slot_mlp = nn.Sequential(nn.Linear(slot_in, d), nn.GELU(), nn.Linear(d, d))
         self.slot_embedding = nn.Parameter(torch.randn(NUM_CLASSES, d) * 0.02)
         self.global_proj = nn.Linear(c, d)
@@ -222,7 +268,20 @@ class ColorSlotVisionModel(PreTrainedModel):
                                            activation="gelu", batch_first=True, norm_first=True)
         self.mixer = nn.TransformerEncoder(layer, config.num_hidden_layers, enable_nested_tensor=False)
         self.norm = nn.LayerNorm(d)
+        self._token_cache: OrderedDict[bytes, torch.Tensor] = OrderedDict()
         self.post_init()
+
+    def clear_token_cache(self) -> None:
+        """Forget the cached tokens (after changing weights in place)."""
+        self._token_cache.clear()
+
+    def train(self, mode: bool = True):
+        self.clear_token_cache()
+        return super().train(mode)
+
+    def _load_from_state_dict(self, *args, **kwargs):
+        self.clear_token_cache()
+        return super()._load_from_state_dict(*args, **kwargs)
 
     @property
     def patch_size(self) -> int:  # LLaVA reads it to split features by image size
@@ -265,21 +324,55 @@ class ColorSlotVisionModel(PreTrainedModel):
             board = self.classifier(window).softmax(1)
             stats.append(class_statistics(board, window, nn.functional.adaptive_avg_pool2d(board, g),
                                           self.config.shade_bins))
+            if self.config.pair_distances:
+                stats.append(pair_statistics(board, window, self.config.pair_distances, self.config.pair_shade_bins))
         pooled, full, *board_stats = stats
         # the full frame's layout as before board_box and shade_bins existed, so older checkpoints load unchanged
         return torch.cat([full[..., :-3], pooled, full[..., -3:], *board_stats], -1).to(dtype), features.to(dtype)
 
     def forward(self, pixel_values: torch.Tensor, output_hidden_states: bool | None = None,
                 return_dict: bool | None = True, **kwargs) -> BaseModelOutputWithPooling:
+        if self.training or torch.is_grad_enabled():
+            tokens = self._tokens(pixel_values)
+        else:
+            tokens = self._cached_tokens(pixel_values)
+        return BaseModelOutputWithPooling(last_hidden_state=tokens, pooler_output=tokens.mean(1),
+                                          hidden_states=(tokens,))
+
+    def _cached_tokens(self, pixel_values: torch.Tensor) -> torch.Tensor:
+        """Tokens per image, each image computed once while it stays among the last
+        ``TOKEN_CACHE_ENTRIES`` seen: scoring a step sends the episode's goal frame
+        again, and reflection the frame the proposal just saw."""
+        weights = self.slot_embedding  # a model moved to another device or dtype computes afresh
+        where = f"{weights.device}/{weights.dtype}".encode()
+        keys = [where + hashlib.blake2b(image.detach().float().cpu().contiguous().numpy().tobytes(),
+                                        digest_size=16).digest() for image in pixel_values]
+        missing = [i for i, key in enumerate(keys) if key not in self._token_cache]
+        fresh = {}
+        if missing:
+            computed = self._tokens(pixel_values[missing])
+            fresh = {keys[i]: tokens for i, tokens in zip(missing, computed, strict=True)}
+        rows = []
+        for key in keys:
+            tokens = fresh.get(key)
+            if tokens is None:
+                tokens = self._token_cache[key]
+                self._token_cache.move_to_end(key)
+            rows.append(tokens)
+        for key, tokens in fresh.items():
+            self._token_cache[key] = tokens
+        while len(self._token_cache) > TOKEN_CACHE_ENTRIES:
+            self._token_cache.popitem(last=False)
+        return torch.stack(rows)
+
+    def _tokens(self, pixel_values: torch.Tensor) -> torch.Tensor:
         pixels = pixel_values.to(self.slot_embedding.dtype)
         slots, features = self.slot_inputs(pixels)
         slot_tokens = self.slot_mlp(slots) + self.slot_embedding
         g = int(math.isqrt(self.config.global_tokens))
         pooled = nn.functional.adaptive_avg_pool2d(features, (g, self.config.global_tokens // g))
         global_tokens = self.global_proj(pooled.flatten(2).transpose(1, 2)) + self.global_embedding
-        tokens = self.norm(self.mixer(torch.cat([slot_tokens, global_tokens], 1)))
-        return BaseModelOutputWithPooling(last_hidden_state=tokens, pooler_output=tokens.mean(1),
-                                          hidden_states=(tokens,))
+        return self.norm(self.mixer(torch.cat([slot_tokens, global_tokens], 1)))
 
 
 AutoConfig.register(MODEL_TYPE, ColorSlotVisionConfig)

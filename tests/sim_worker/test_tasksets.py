@@ -11,6 +11,7 @@ from services.sim_worker.assembly.tasksets import (
     EVAL_SEED_START,
     TRAIN_SEEDS,
     eval_task_seeds,
+    is_held_out,
     task_set,
 )
 
@@ -77,3 +78,11 @@ def test_train_and_eval_do_not_overlap(eval100):
 
 def test_eval_init_seeds():
     assert EVAL_INIT_SEEDS == (0, 1, 2, 3, 4)
+
+
+def test_held_out_boards_are_the_top_of_the_training_range_and_the_evaluation_range(eval100):
+    assert not any(is_held_out(s) for s in range(900))
+    assert all(is_held_out(s) for s in range(900, 1000))
+    assert not is_held_out(1000) and not is_held_out(EVAL_SEED_START - 1)  # extra training boards
+    assert all(is_held_out(s) for s in eval100)
+    assert is_held_out(50, held_out_from=50) and not is_held_out(49, held_out_from=50)

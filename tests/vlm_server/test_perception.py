@@ -102,3 +102,18 @@ def test_tower_pretraining_trains_the_tower_and_writes_a_checkpoint(tmp_path):
     with pytest.raises(ValueError, match="no labelled states"):
         pretrain_checkpoint(TowerPretraining(data=[str(data)], held_out=str(data), steps=1, held_out_from=0),
                             tmp_path / "none", spec=spec, progress=False)
+    # collected states carry their labels: held-out pick-ups are broken down by regime
+    from services.vlm_server.train import evaluate_accuracy, load_examples
+
+    examples = [e for e in load_examples([data]) if e.kind == "propose"]
+    metrics = evaluate_accuracy(VLMPolicy.load(tmp_path / "out"), examples, progress=False)
+    regimes = metrics["pick_up_by_regime"]
+    assert set(regimes) <= {"build", "remove"} and regimes
+    assert sum(r["states"] for r in regimes.values()) == metrics["by_verb"]["pick up"]["states"]
+    for r in regimes.values():
+        assert r["accuracy"] == pytest.approx(1 - sum(r["wrong_picks"].values()) / r["states"])
+    with pytest.raises(ValueError, match="growing a tower needs --init"):
+        pretrain_checkpoint(settings, tmp_path / "grown", spec=spec, progress=False, grow=True)
+    with pytest.raises(ValueError, match="grows only by pair statistics"):  # a colour-slot tower has no board window
+        pretrain_checkpoint(settings, tmp_path / "grown", init=str(tmp_path / "out"), progress=False, grow=True,
+                            spec={**spec, "vision": "board-pairs", "image_size": 112})

@@ -156,6 +156,7 @@ def test_accuracy_counts_acceptable_and_exact(trained):
     assert metrics["states"] == len(examples)
     assert 0 <= metrics["exact_match"] <= metrics["accuracy"] <= 1
     assert set(metrics["by_verb"]) <= {"insert", "pick up"}
+    assert metrics["pick_up_by_regime"] == {}  # these states carry no perception labels (test_perception's do)
 
 
 def test_lora_fine_tune_saves_an_adapter_that_loads_over_its_base(trained, tmp_path):

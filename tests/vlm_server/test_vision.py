@@ -138,6 +138,34 @@ def test_board_statistics_see_what_lies_in_the_window_only():
     assert torch.allclose(histogram, torch.tensor([2.0, 0.0, 2.0]), atol=1e-2)
 
 
+def test_pair_statistics_tell_which_colour_borders_which_and_on_which_side():
+    from services.vlm_server.vision import pair_offsets, pair_statistics
+
+    # class 0 (bright) above class 1 (dark) in a 6x4 image: rows 0-2 and 3-5
+    masks = torch.zeros(1, 2, 6, 4)
+    masks[0, 0, :3], masks[0, 1, 3:] = 1, 1
+    pixels = torch.zeros(1, 3, 6, 4)
+    pixels[:, :, :3] = 1.0
+    out = pair_statistics(masks, pixels, [1], shade_bins=2).view(2, 2, 2, 4)  # [a, bin of a, b, offset]
+    offsets = pair_offsets([1])
+    down, up = offsets.index((1, 0)), offsets.index((-1, 0))
+    # a third of class 0's bright pixels have class 1 just below, none above; and the reverse
+    assert out[0, 1, 1, down] == pytest.approx(4 / 3, rel=1e-2) and out[0, 1, 1, up] == 0
+    assert out[1, 0, 0, up] == pytest.approx(4 / 3, rel=1e-2) and out[1, 0, 0, down] == 0
+    assert out[0, 0].abs().sum() == 0  # class 0 has no dark pixels
+    box = [0.25, 0.25, 0.75, 0.75]
+    tower = ColorSlotVisionModel(ColorSlotVisionConfig(image_size=32, hidden_size=16, board_box=box,
+                                                       pair_distances=(1, 3), pair_shade_bins=4))
+    slots, _ = tower.slot_inputs(torch.rand(2, 3, 32, 32))
+    assert slots.shape[-1] == tower.slot_mlp[0].in_features
+    without = ColorSlotVisionModel(ColorSlotVisionConfig(image_size=32, hidden_size=16, board_box=box))
+    assert tower.slot_mlp[0].in_features - without.slot_mlp[0].in_features == 4 * NUM_CLASSES * 8
+    with pytest.raises(ValueError, match="pair_distances needs board_box"):
+        ColorSlotVisionConfig(image_size=32, pair_distances=(1,))
+    with pytest.raises(ValueError, match="positive pixel distances"):
+        ColorSlotVisionConfig(image_size=32, board_box=[0.25, 0.25, 0.75, 0.75], pair_distances=(0,))
+
+
 def test_older_colour_slot_checkpoints_keep_their_slot_features():
     """board_box and shade_bins are off by default: the first colour-slot checkpoints
     (results/vlm/colorslots-run*) see the same features as when they were trained."""
@@ -175,3 +203,58 @@ def test_a_trained_policy_gets_a_new_tower_and_keeps_its_language_model(tmp_path
         replace_vision_tower(model, processor, TinyLlavaSpec(vision="board-slots", image_size=112, vision_hidden=64))
     with pytest.raises(ValueError, match="multiple of 112"):
         replace_vision_tower(model, processor, TinyLlavaSpec(vision="board-slots", image_size=64, vision_hidden=32))
+
+
+def test_a_grown_tower_keeps_every_score_until_training_moves_its_new_weights():
+    from services.vlm_server.model import grow_vision_tower
+
+    slots = TinyLlavaSpec(vision="board-slots", image_size=112, vision_hidden=32, vision_layers=1, text_hidden=32,
+                          text_layers=1, text_heads=2)
+    tok = build_tokenizer()
+    model, processor = build_tiny_model(slots, tok, seed=1), build_processor(tok, slots)
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 255, (224, 224, 3), dtype=np.uint8) for _ in range(2)]
+    request = ScoreRequest(prompts.propose_prompt([], ["red", "blue"]), images, candidates_for(["red", "blue"]))
+    before = dict(VLMPolicy(model, processor, "test").score([request])[0])
+    pairs = TinyLlavaSpec(**{**slots.__dict__, "vision": "board-pairs"})
+    saved_window = [v + 1e-12 for v in model.model.vision_tower.config.board_box]  # as config.json may round it
+    model.model.vision_tower.config.board_box = saved_window
+    model, processor = grow_vision_tower(model, processor, pairs)
+    assert model.model.vision_tower.config.pair_distances == [1, 3]
+    assert model.model.vision_tower.config.board_box == saved_window  # the window it was trained on
+    after = dict(VLMPolicy(model, processor, "test").score([request])[0])
+    assert max(abs(before[a] - after[a]) for a in before) < 1e-5
+    with torch.no_grad():  # the new inputs do reach the tokens once their weights move
+        model.model.vision_tower.slot_mlp[0].weight[:, -4 * NUM_CLASSES * 8:] = 0.5
+    model.model.vision_tower.clear_token_cache()
+    moved = dict(VLMPolicy(model, processor, "test").score([request])[0])
+    assert max(abs(before[a] - moved[a]) for a in before) > 1e-3
+    with pytest.raises(ValueError, match="grows only by pair statistics"):
+        grow_vision_tower(model, processor, pairs)  # it has them already
+    plain = build_tiny_model(SPEC, tok, seed=1)
+    with pytest.raises(ValueError, match="image_size: 32 -> 112"):
+        grow_vision_tower(plain, build_processor(tok, SPEC), pairs)
+
+
+def test_an_eval_tower_computes_each_image_once_and_gives_the_same_tokens():
+    from services.vlm_server import vision
+
+    torch.manual_seed(0)
+    tower = ColorSlotVisionModel(ColorSlotVisionConfig(image_size=32, hidden_size=16)).eval()
+    goal, a, b = torch.rand(3, 3, 32, 32).unbind(0)
+    with torch.no_grad():
+        plain = tower._tokens(torch.stack([goal, a, b]))
+        computed = []
+        original = tower._tokens
+        tower._tokens = lambda pixels: computed.append(len(pixels)) or original(pixels)
+        first = tower(torch.stack([goal, a])).last_hidden_state
+        second = tower(torch.stack([goal, b, goal])).last_hidden_state
+    assert computed == [2, 1]  # the goal frame once, however often it comes
+    assert torch.allclose(first, plain[:2], atol=1e-5) and torch.allclose(second, plain[[0, 2, 0]], atol=1e-5)
+    with torch.no_grad():
+        tower(torch.rand(vision.TOKEN_CACHE_ENTRIES + 5, 3, 32, 32))
+    assert len(tower._token_cache) == vision.TOKEN_CACHE_ENTRIES
+    tower.train()  # training computes every image with gradients, and forgets the cache
+    assert len(tower._token_cache) == 0
+    out = tower(torch.stack([goal])).last_hidden_state
+    assert out.requires_grad and computed[-1] == 1

@@ -2,7 +2,9 @@
 
 A task is a board seed (`generator.generate_board(seed)`). The evaluation set is the
 paper's: the first boards from seed 1000000 upward with at least 5 pieces ("hard").
-Training uses seeds 0-999, all sizes, which never reach the evaluation range.
+Training uses seeds 0-999, all sizes, which never reach the evaluation range (900-999
+held out for scoring, see `is_held_out`; seeds from 1000 up to the evaluation range
+may add training boards).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ EVAL_SEED_START = 1_000_000
 EVAL_MIN_PIECES = 5
 TRAIN_SEEDS = range(0, 1000)
 
+HELD_OUT_FROM = 900
 EVAL_INIT_SEEDS = (0, 1, 2, 3, 4)
 """Initial-state seeds of the five evaluation runs: seed run s (0-4) resets every
 task with init_seed = s, so run s of every method starts from the same table layouts."""
@@ -23,6 +26,14 @@ task with init_seed = s, so run s of every method starts from the same table lay
 _EVAL_NAME = re.compile(r"eval(\d+)")
 _RANGE_NAME = re.compile(r"seeds:(\d+)-(\d+)")
 VALID_NAMES = ("eval100", "eval<N>", "train", "seeds:<a>-<b>")
+
+
+def is_held_out(seed: int, held_out_from: int = HELD_OUT_FROM) -> bool:
+    """Does board ``seed`` stay out of training? The top of the training range
+    (``held_out_from`` to 999) is kept for scoring, and the evaluation range never
+    trains; the seeds between them (1000 to 999,999) are extra training boards, which
+    no task set evaluates."""
+    return held_out_from <= seed < TRAIN_SEEDS.stop or seed >= EVAL_SEED_START
 
 
 def eval_task_seeds(count: int = 100) -> list[int]:
