@@ -1,0 +1,98 @@
+"""Can a small CNN over the board window, given a pair's two masks, read must-precede?
+(issue 17 exploration; the learned counterpart of scripts/probe_pair_features.py)
+
+Per ordered pair of a board's colours the input is the goal frame's board window at
+full resolution (RGB) plus the two colours' soft masks from the checkpoint's window
+classifier (5 channels, 76 x 76); three 3x3 convolutions, max-pooled, then an MLP
+give the must-precede logit. Same boards and the same 80/20 split by board as
+probe_pair_features.py (so the accuracies compare); left-right mirroring as
+augmentation (the camera looks straight along the table's y axis).
+
+    python scripts/probe_pair_conv.py --checkpoint results/vlm/boardslots-run4 \
+        --data data/heldout --data data/expert --epochs 10
+"""
+
+from __future__ import annotations
+
+import argparse
+import random
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+
+from services.common.actions import COLORS
+from services.vlm_server.model import VLMPolicy
+from services.vlm_server.perception import must_precede
+
+sys.path.insert(0, str(Path(__file__).parent))
+from probe_pair_features import goal_frames  # noqa: E402  (this script's folder)
+
+
+def pair_inputs(tower, frames: dict[int, Path], seeds: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
+    x0, y0, x1, y1 = tower.config.board_box
+    inputs, labels = [], []
+    for seed in seeds:
+        pixels = torch.tensor(np.asarray(Image.open(frames[seed]).convert("RGB")), dtype=torch.float32)
+        pixels = pixels.permute(2, 0, 1)[None] / 255
+        h, w = pixels.shape[-2:]
+        window = pixels[:, :, round(y0 * h):round(y1 * h), round(x0 * w):round(x1 * w)]
+        with torch.no_grad():
+            masks = tower.classifier(window).softmax(1)[0]
+        for (first, second), before in must_precede(seed).items():
+            inputs.append(torch.cat([window[0], masks[COLORS.index(first)][None], masks[COLORS.index(second)][None]]))
+            labels.append(float(before))
+    return torch.stack(inputs), torch.tensor(labels)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--checkpoint", required=True, help="a board-slots or board-pairs checkpoint")
+    parser.add_argument("--data", action="append", required=True, help="collect output dir(s)")
+    parser.add_argument("--epochs", type=int, default=10)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    tower = VLMPolicy.load(args.checkpoint).model.model.vision_tower
+    if getattr(tower.config, "board_box", None) is None:
+        raise SystemExit(f"{args.checkpoint} has no board window (expected a board-slots or board-pairs tower)")
+    frames = goal_frames(args.data)
+    seeds = sorted(frames)
+    random.Random(args.seed).shuffle(seeds)
+    cut = int(len(seeds) * 0.8)
+    train_x, train_y = pair_inputs(tower, frames, seeds[:cut])
+    test_x, test_y = pair_inputs(tower, frames, seeds[cut:])
+    print(f"boards {len(seeds)} (train {cut}), pairs {len(train_y)} / {len(test_y)}", flush=True)
+    torch.manual_seed(args.seed)
+    rng = random.Random(args.seed)
+    net = torch.nn.Sequential(
+        torch.nn.Conv2d(5, 24, 3, padding=1), torch.nn.GELU(), torch.nn.MaxPool2d(2),
+        torch.nn.Conv2d(24, 32, 3, padding=1), torch.nn.GELU(), torch.nn.MaxPool2d(2),
+        torch.nn.Conv2d(32, 48, 3, padding=1), torch.nn.GELU(), torch.nn.AdaptiveMaxPool2d(1), torch.nn.Flatten(),
+        torch.nn.Linear(48, 64), torch.nn.GELU(), torch.nn.Linear(64, 1))
+    optimizer = torch.optim.AdamW(net.parameters(), 2e-3, weight_decay=1e-2)
+    started = time.time()
+    for epoch in range(args.epochs):
+        net.train()
+        order = torch.randperm(len(train_y))
+        for start in range(0, len(order), 128):
+            rows = order[start:start + 128]
+            x = train_x[rows].flip(-1) if rng.random() < 0.5 else train_x[rows]
+            loss = torch.nn.functional.binary_cross_entropy_with_logits(net(x)[:, 0], train_y[rows])
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+        net.eval()
+        with torch.no_grad():
+            right = torch.cat([(net(test_x[i:i + 512])[:, 0] > 0).float() == test_y[i:i + 512]
+                               for i in range(0, len(test_y), 512)])
+        print(f"epoch {epoch + 1}: held-out accuracy {right.float().mean():.3f} ({time.time() - started:.0f} s)",
+              flush=True)
+
+
+if __name__ == "__main__":
+    main()
