@@ -20,28 +20,20 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
-from PIL import Image
 
 from services.common.actions import COLORS
-from services.vlm_server.model import VLMPolicy
 from services.vlm_server.perception import must_precede
 
 sys.path.insert(0, str(Path(__file__).parent))
-from probe_pair_features import goal_frames  # noqa: E402  (this script's folder)
+from probe_pair_features import goal_frames, goal_window, load_board_tower, split_boards  # noqa: E402
 
 
 def pair_inputs(tower, frames: dict[int, Path], seeds: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
-    x0, y0, x1, y1 = tower.config.board_box
     inputs, labels = [], []
     for seed in seeds:
-        pixels = torch.tensor(np.asarray(Image.open(frames[seed]).convert("RGB")), dtype=torch.float32)
-        pixels = pixels.permute(2, 0, 1)[None] / 255
-        h, w = pixels.shape[-2:]
-        window = pixels[:, :, round(y0 * h):round(y1 * h), round(x0 * w):round(x1 * w)]
-        with torch.no_grad():
-            masks = tower.classifier(window).softmax(1)[0]
+        window, masks = goal_window(tower, frames[seed])
+        masks = masks[0]
         for (first, second), before in must_precede(seed).items():
             inputs.append(torch.cat([window[0], masks[COLORS.index(first)][None], masks[COLORS.index(second)][None]]))
             labels.append(float(before))
@@ -57,16 +49,12 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    tower = VLMPolicy.load(args.checkpoint).model.model.vision_tower
-    if getattr(tower.config, "board_box", None) is None:
-        raise SystemExit(f"{args.checkpoint} has no board window (expected a board-slots or board-pairs tower)")
+    tower = load_board_tower(args.checkpoint)
     frames = goal_frames(args.data)
-    seeds = sorted(frames)
-    random.Random(args.seed).shuffle(seeds)
-    cut = int(len(seeds) * 0.8)
-    train_x, train_y = pair_inputs(tower, frames, seeds[:cut])
-    test_x, test_y = pair_inputs(tower, frames, seeds[cut:])
-    print(f"boards {len(seeds)} (train {cut}), pairs {len(train_y)} / {len(test_y)}", flush=True)
+    fit, scored = split_boards(frames, args.seed)
+    train_x, train_y = pair_inputs(tower, frames, fit)
+    test_x, test_y = pair_inputs(tower, frames, scored)
+    print(f"boards {len(frames)} (train {len(fit)}), pairs {len(train_y)} / {len(test_y)}", flush=True)
     torch.manual_seed(args.seed)
     rng = random.Random(args.seed)
     net = torch.nn.Sequential(

@@ -34,6 +34,28 @@ from services.vlm_server.perception import must_precede
 from services.vlm_server.vision import ColorSlotVisionModel, class_statistics, pair_statistics
 
 
+def load_board_tower(checkpoint: str) -> ColorSlotVisionModel:
+    tower = VLMPolicy.load(checkpoint).model.model.vision_tower
+    if getattr(tower.config, "board_box", None) is None:
+        raise SystemExit(f"{checkpoint} has no board window (expected a board-slots or board-pairs tower)")
+    return tower
+
+
+def split_boards(frames: dict[int, Path], seed: int) -> tuple[list[int], list[int]]:
+    """80 % of the boards to fit, 20 % to score, shuffled with ``seed``."""
+    seeds = sorted(frames)
+    random.Random(seed).shuffle(seeds)
+    cut = int(len(seeds) * 0.8)
+    return seeds[:cut], seeds[cut:]
+
+
+def goal_window(tower: ColorSlotVisionModel, frame: Path) -> tuple[torch.Tensor, torch.Tensor]:
+    """The goal frame's board window and its soft class masks, as the tower sees them."""
+    pixels = torch.tensor(np.asarray(Image.open(frame).convert("RGB")), dtype=torch.float32).permute(2, 0, 1)[None]
+    with torch.no_grad():
+        return tower.board_masks(pixels / 255)
+
+
 def goal_frames(roots: list[str]) -> dict[int, Path]:
     frames = {}
     for root in roots:
@@ -57,13 +79,8 @@ def pair_kind(seed: int, first: str, second: str, closure: dict) -> str:
 
 
 def board_rows(tower: ColorSlotVisionModel, seed: int, frame: Path, distances: list[int]):
-    pixels = torch.tensor(np.asarray(Image.open(frame).convert("RGB")), dtype=torch.float32).permute(2, 0, 1)[None]
-    pixels = pixels / 255
-    h, w = pixels.shape[-2:]
-    x0, y0, x1, y1 = tower.config.board_box
-    window = pixels[:, :, round(y0 * h):round(y1 * h), round(x0 * w):round(x1 * w)]
+    window, masks = goal_window(tower, frame)
     with torch.no_grad():
-        masks = tower.classifier(window).softmax(1)
         stats = class_statistics(masks, window, torch.nn.functional.adaptive_avg_pool2d(masks, 8), 8)[0]
         pairs = pair_statistics(masks, window, distances, 4)[0].view(len(stats), 4, len(stats), -1)
     closure = must_precede(seed)
@@ -101,21 +118,17 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    tower = VLMPolicy.load(args.checkpoint).model.model.vision_tower
-    if getattr(tower.config, "board_box", None) is None:
-        raise SystemExit(f"{args.checkpoint} has no board window (expected a board-slots or board-pairs tower)")
+    tower = load_board_tower(args.checkpoint)
     frames = goal_frames(args.data)
-    seeds = sorted(frames)
-    random.Random(args.seed).shuffle(seeds)
-    cut = int(len(seeds) * 0.8)
+    fit, scored = split_boards(frames, args.seed)
     distances = [int(d) for d in args.distances.split(",")]
     splits = []
-    for part in (seeds[:cut], seeds[cut:]):
+    for part in (fit, scored):
         rows = [row for s in part for row in board_rows(tower, s, frames[s], distances)]
         splits.append((torch.stack([r[0] for r in rows]), torch.stack([r[1] for r in rows]),
                        torch.tensor([r[2] for r in rows]), [r[3] for r in rows]))
     (train_stats, train_pairs, train_y, _), (test_stats, test_pairs, test_y, kinds) = splits
-    print(f"boards {len(seeds)} (train {cut}), pairs {len(train_y)} / {len(test_y)}, "
+    print(f"boards {len(frames)} (train {len(fit)}), pairs {len(train_y)} / {len(test_y)}, "
           f"held-out share that must precede {test_y.mean():.3f}")
     for name, train_x, test_x in (("stats", train_stats, test_stats), ("pairs", train_pairs, test_pairs)):
         right = fit_and_score(train_x, train_y, test_x, test_y, seed=args.seed)

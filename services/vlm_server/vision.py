@@ -298,6 +298,14 @@ class ColorSlotVisionModel(PreTrainedModel):
         pixels = pixels.float()
         return nn.functional.avg_pool2d(pixels, self.config.mask_pool) if self.config.mask_pool > 1 else pixels
 
+    def board_masks(self, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The board's window of ``pixels`` [B, 3, H, W] (float32, at their full
+        resolution) and its soft class masks: ([B, 3, h, w], [B, NUM_CLASSES, h, w])."""
+        h, w = pixels.shape[-2:]
+        x0, y0, x1, y1 = self.config.board_box
+        window = pixels[:, :, round(y0 * h):round(y1 * h), round(x0 * w):round(x1 * w)]
+        return window, self.classifier(window).softmax(1)
+
     def masks(self, pixels: torch.Tensor) -> torch.Tensor:
         """[B, 3, H, W] in [0, 1] -> [B, NUM_CLASSES, H / pool, W / pool] soft class masks."""
         return self.classifier(self._pooled(pixels)).softmax(1)
@@ -318,10 +326,7 @@ class ColorSlotVisionModel(PreTrainedModel):
         pool = pool / (pool.sum(2, keepdim=True) + 1e-3)
         stats.insert(0, pool @ features.flatten(2).transpose(1, 2))  # [B, K, C] mask-weighted features
         if self.config.board_box is not None:  # at the input's full resolution, whatever mask_pool is
-            h, w = full_pixels.shape[-2:]
-            x0, y0, x1, y1 = self.config.board_box
-            window = full_pixels[:, :, round(y0 * h):round(y1 * h), round(x0 * w):round(x1 * w)]
-            board = self.classifier(window).softmax(1)
+            window, board = self.board_masks(full_pixels)
             stats.append(class_statistics(board, window, nn.functional.adaptive_avg_pool2d(board, g),
                                           self.config.shade_bins))
             if self.config.pair_distances:
