@@ -458,10 +458,14 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--image-size", type=int, default=224, help="square frame side in pixels")
     co.add_argument("--sim-url", action="append", help="sim worker URL(s); default: a simulator in each worker")
     co.add_argument("--limit", type=int, default=0, help="only the first N tasks of the set")
-    co.add_argument("--policy", default="expert", choices=["expert", "noisy-expert"],
+    from orchestrator.collect import POLICIES
+
+    co.add_argument("--policy", default="expert", choices=sorted(POLICIES),
                     help="policy that acts (every state is labelled by the expert either way)")
     co.add_argument("--noise", type=float, default=0.25,
-                    help="noisy-expert: probability of a random action (not done) at each step")
+                    help="noisy-expert: probability of a random action (not done) at each step; "
+                         "hasty-expert: of picking up and inserting a piece whose predecessor is missing "
+                         "where the expert picks up")
     co.add_argument("--max-steps", type=int, default=50)
     co.add_argument("--quiet", action="store_true", help="no progress bar")
     co.set_defaults(func=_collect)

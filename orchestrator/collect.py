@@ -46,7 +46,7 @@ from typing import Any, Protocol
 
 from tqdm import tqdm
 
-from services.common.actions import DONE, legal_actions
+from services.common.actions import DONE, format_action, legal_actions, parse_action
 from services.common.images import PNG_SIGNATURE
 from services.common.schemas import MAX_IMAGE_SIDE, MIN_IMAGE_SIDE, ExpertResponse, ImagePayload, TaskSpec
 from services.vlm_server.prompts import HISTORY_LENGTH, propose_prompt, reflect_prompt
@@ -130,10 +130,40 @@ class NoisyExpertPolicy:
         return expert.action
 
 
+class HastyExpertPolicy:
+    """The expert, except that where it picks up a piece, with probability ``p`` it
+    picks up instead a piece whose predecessor is not in yet (BLOCKED_P), stands it up
+    if it lies, and inserts it; seeded. This is the learned policy's commonest mistake
+    (issue 17: 255 of the 267 wrong pick-ups of run 4 while a piece was ready); the
+    piece then sits in the board blocking its predecessor, so the data holds what
+    random noise rarely reaches: the removal states (BAD_B) and the way out of them,
+    every state labelled by the expert."""
+
+    def __init__(self, p: float, seed: str | int):
+        self.p = p
+        self.name = f"hasty-expert(p={p:g})"
+        self._rng = random.Random(seed)
+        self._rushed: str | None = None  # the blocked piece picked up, until it is inserted
+
+    def act(self, expert: ExpertResponse) -> str:
+        if self._rushed is not None:
+            facts = expert.piece_facts[self._rushed]
+            if facts.held:
+                return format_action("insert" if facts.upright else "reorient", self._rushed)
+            self._rushed = None  # inserted, or the grasp failed
+        if parse_action(expert.action).verb == "pick up":
+            blocked = sorted(color for color, status in expert.piece_status.items() if status == "BLOCKED_P")
+            if blocked and self._rng.random() < self.p:
+                self._rushed = self._rng.choice(blocked)
+                return format_action("pick up", self._rushed)
+        return expert.action
+
+
 # name -> (noise, episode) -> the policy of that episode (seeded from it)
 POLICIES: dict[str, Callable[[float, EpisodeKey], Policy]] = {
     "expert": lambda noise, key: ExpertPolicy(),
     "noisy-expert": lambda noise, key: NoisyExpertPolicy(noise, f"collect:{key.task_seed}:{key.init_seed}:{noise:g}"),
+    "hasty-expert": lambda noise, key: HastyExpertPolicy(noise, f"collect:{key.task_seed}:{key.init_seed}:{noise:g}"),
 }
 
 
@@ -154,7 +184,7 @@ class CollectRequest:
     max_steps: int = MAX_STEPS
     policy: str = "expert"
     sim_urls: tuple[str, ...] = ()
-    noise: float = 0.25  # noisy-expert: probability of a random action per step
+    noise: float = 0.25  # noisy-expert: probability of a random action per step; hasty-expert: of a rushed pick-up
 
     def __post_init__(self) -> None:
         checks = [
@@ -186,7 +216,7 @@ class CollectRequest:
         parts = ["reflectvlm", "collect", "--tasks", self.tasks, "--inits", str(self.inits), "--workers",
                  str(self.workers), "--out", str(self.out_dir), "--horizon", str(self.horizon), "--image-size",
                  str(self.image_size), "--max-steps", str(self.max_steps), "--policy", self.policy]
-        if self.policy == "noisy-expert":
+        if self.policy != "expert":
             parts += ["--noise", repr(self.noise)]
         if self.limit:
             parts += ["--limit", str(self.limit)]

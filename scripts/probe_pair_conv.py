@@ -15,9 +15,7 @@ augmentation (the camera looks straight along the table's y axis).
 from __future__ import annotations
 
 import argparse
-import random
 import sys
-import time
 from pathlib import Path
 
 import torch
@@ -26,6 +24,7 @@ from services.common.actions import COLORS
 from services.vlm_server.perception import must_precede
 
 sys.path.insert(0, str(Path(__file__).parent))
+from probe_goal_view import train_and_score  # noqa: E402
 from probe_pair_features import goal_frames, goal_window, load_board_tower, split_boards  # noqa: E402
 
 
@@ -55,31 +54,7 @@ def main() -> None:
     train_x, train_y = pair_inputs(tower, frames, fit)
     test_x, test_y = pair_inputs(tower, frames, scored)
     print(f"boards {len(frames)} (train {len(fit)}), pairs {len(train_y)} / {len(test_y)}", flush=True)
-    torch.manual_seed(args.seed)
-    rng = random.Random(args.seed)
-    net = torch.nn.Sequential(
-        torch.nn.Conv2d(5, 24, 3, padding=1), torch.nn.GELU(), torch.nn.MaxPool2d(2),
-        torch.nn.Conv2d(24, 32, 3, padding=1), torch.nn.GELU(), torch.nn.MaxPool2d(2),
-        torch.nn.Conv2d(32, 48, 3, padding=1), torch.nn.GELU(), torch.nn.AdaptiveMaxPool2d(1), torch.nn.Flatten(),
-        torch.nn.Linear(48, 64), torch.nn.GELU(), torch.nn.Linear(64, 1))
-    optimizer = torch.optim.AdamW(net.parameters(), 2e-3, weight_decay=1e-2)
-    started = time.time()
-    for epoch in range(args.epochs):
-        net.train()
-        order = torch.randperm(len(train_y))
-        for start in range(0, len(order), 128):
-            rows = order[start:start + 128]
-            x = train_x[rows].flip(-1) if rng.random() < 0.5 else train_x[rows]
-            loss = torch.nn.functional.binary_cross_entropy_with_logits(net(x)[:, 0], train_y[rows])
-            optimizer.zero_grad()
-            loss.backward()
-            optimizer.step()
-        net.eval()
-        with torch.no_grad():
-            right = torch.cat([(net(test_x[i:i + 512])[:, 0] > 0).float() == test_y[i:i + 512]
-                               for i in range(0, len(test_y), 512)])
-        print(f"epoch {epoch + 1}: held-out accuracy {right.float().mean():.3f} ({time.time() - started:.0f} s)",
-              flush=True)
+    train_and_score(train_x, train_y, test_x, test_y, args.epochs, args.seed, "pair")
 
 
 if __name__ == "__main__":

@@ -244,6 +244,33 @@ def test_noisy_expert_collection_labels_every_state_with_the_expert(tmp_path):
         [s["action"] for s in episode(tmp_path, NAMES[0])["steps"]]
 
 
+def test_hasty_expert_inserts_a_blocked_piece_and_the_expert_labels_the_way_out(tmp_path):
+    out = tmp_path / "hasty"
+    assert main(["collect", "--tasks", "seeds:4-4", "--inits", "2", "--image-size", "64", "--quiet", "--workers", "1",
+                 "--policy", "hasty-expert", "--noise", "1.0", "--out", str(out)]) == 0
+    manifest = json.loads((out / MANIFEST_FILE).read_text())
+    assert "--policy hasty-expert --noise 1.0" in manifest["command"]
+    removal_states = 0
+    for name in ("4_0", "4_1"):
+        ep = episode(out, name)
+        assert ep["policy"] == "hasty-expert(p=1)"
+        steps = ep["steps"]
+        rushed = [t for t, s in enumerate(steps) if s["action"] != s["expert_action"]
+                  and s["action"].startswith("pick up") and s["piece_status"][s["action"][8:]] == "BLOCKED_P"]
+        assert rushed, "with p = 1 the first pick-up while a piece is blocked must take a blocked one"
+        for t in rushed:  # picked up, stood up if it lay, then inserted
+            color = steps[t]["action"][8:]
+            if steps[t]["executed"] and t + 2 < len(steps):  # not cut by the step limit
+                after = [s["action"] for s in steps[t + 1:t + 3]]
+                assert after[0] == f"insert {color}" or after == [f"reorient {color}", f"insert {color}"]
+        removal_states += sum(any(v == "BAD_B" for v in s["piece_status"].values()) for s in steps)
+        for s in steps:  # the labels stay the expert's
+            assert s["expert_action"] in s["acceptable"]
+    assert removal_states, "a rushed insertion must leave a piece blocking its predecessor"
+    rows = json.loads((out / LLAVA_FILE).read_text())
+    assert rows and all(r["conversations"][1]["value"] in r["acceptable"] for r in rows)
+
+
 def test_noise_outside_zero_to_one_is_refused(tmp_path):
     with pytest.raises(ValueError, match=r"noise must be in \[0, 1\], got 1.5"):
         CollectRequest(out_dir=tmp_path, policy="noisy-expert", noise=1.5)

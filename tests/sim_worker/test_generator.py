@@ -240,6 +240,20 @@ def test_later_pieces_depend_on_earlier_ones(boards):
     assert dependent >= 0.95 * len(later)
 
 
+def test_every_dependency_goes_from_a_lower_top_to_a_higher_one(boards):
+    # What the policy's perception leans on (docs/vlm.md, issue 17): each new brick
+    # rises above the stack, so along every path of edges the tops strictly rise, and
+    # the piece with the lowest top among those not yet in never waits for another.
+    for board in boards:
+        top = [piece.bbox_hi[2] for piece in board.pieces]
+        assert all(top[p] < top[q] for p, q in board.edges), board.seed
+        remaining = set(range(len(board.pieces)))
+        while remaining:
+            lowest = min(remaining, key=lambda i: (top[i], i))
+            assert not board.predecessors(lowest) & remaining, board.seed
+            remaining.remove(lowest)
+
+
 def test_boxes_cover_pieces_and_base_exactly(boards):
     for b in boards[:60]:
         for label, boxes in [(BASE, b.base_boxes)] + [(p.label, p.boxes) for p in b.pieces]:
