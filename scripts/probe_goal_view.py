@@ -36,7 +36,7 @@ from services.common.actions import COLORS
 from services.sim_worker.assembly.env import AssemblyEnv, TaskConfig
 from services.sim_worker.assembly.generator import generate_board
 from services.sim_worker.assembly.scene import BOARD_CENTER, CAMERA_POS, CAMERA_TARGET
-from services.vlm_server.perception import must_precede
+from services.vlm_server.perception import goal_tops, must_precede
 
 sys.path.insert(0, str(Path(__file__).parent))
 from probe_pair_features import load_board_tower, split_boards  # noqa: E402
@@ -74,12 +74,6 @@ def render_goals(seeds: list[int], size: int, distance: float, close_views=("clo
         renderer.close()
         env.close()
     return views
-
-
-def tops(seed: int) -> dict[str, int]:
-    """Each colour's top above the base plate in the goal, in voxels."""
-    board = generate_board(seed)
-    return {p.color: p.bbox_hi[2] - board.base_height for p in board.pieces}
 
 
 def order_facts(seeds: list[int]) -> None:
@@ -123,7 +117,7 @@ def height_inputs(tower, view: str, images: dict[int, np.ndarray], seeds: list[i
     inputs, labels = [], []
     for seed in seeds:
         window, masks = view_masks(tower, view, images[seed])
-        for color, top in tops(seed).items():
+        for color, top in goal_tops(seed).items():
             inputs.append(torch.cat([window[0], masks[0, COLORS.index(color)][None]]))
             labels.append(float(top))
     return torch.stack(inputs), torch.tensor(labels)
@@ -134,7 +128,7 @@ def height_order(predicted: torch.Tensor, seeds: list[int]) -> tuple[float, floa
     error in voxels) of predicted tops, listed in ``height_inputs``' order."""
     guess, k, right, related, full, pairs, error = {}, 0, 0, 0, 0, 0, 0.0
     for seed in seeds:
-        for color, top in tops(seed).items():
+        for color, top in goal_tops(seed).items():
             guess[(seed, color)] = float(predicted[k])
             error += abs(float(predicted[k]) - top)
             k += 1

@@ -34,6 +34,7 @@ from services.sim_worker.assembly.generator import generate_board
 from services.sim_worker.assembly.tasksets import is_held_out
 
 FACTS = ("at_goal", "held", "upright")
+HEIGHT_SCALE = 4.0  # voxels: goal tops are regressed in these units (about their spread)
 
 
 @lru_cache(maxsize=4096)
@@ -56,6 +57,14 @@ def must_precede(seed: int, min_pieces: int = 2, max_pieces: int = 8) -> dict[tu
     return {(colors[a], colors[b]): bool(before[a, b]) for a in range(n) for b in range(n) if a != b}
 
 
+def goal_tops(seed: int, min_pieces: int = 2, max_pieces: int = 8) -> dict[str, int]:
+    """Each colour's top above the base plate in the goal, in voxels. On every pair of
+    pieces one must precede, the one with the lower top goes first
+    (``tests/sim_worker/test_generator.py``): one number per colour orders the goal."""
+    board = generate_board(seed, min_pieces=min_pieces, max_pieces=max_pieces)
+    return {p.color: p.bbox_hi[2] - board.base_height for p in board.pieces}
+
+
 @dataclass(frozen=True)
 class StateLabels:
     """What is true in one collected state (frame t of an episode)."""
@@ -64,6 +73,7 @@ class StateLabels:
     facts: dict[str, dict[str, bool]]  # colour -> FACTS
     precedes: dict[tuple[str, str], bool]
     status: dict[str, str]  # colour -> the expert's piece status (expert.PIECE_STATUSES)
+    tops: dict[str, int]  # colour -> its top in the goal (goal_tops)
 
 
 def state_labels(root: str | Path, task: int, init_seed: int, t: int) -> StateLabels | None:
@@ -77,9 +87,9 @@ def state_labels(root: str | Path, task: int, init_seed: int, t: int) -> StateLa
     if t >= len(steps) or "piece_facts" not in steps[t]:
         return None
     spec = record["task"]
-    return StateLabels(list(record["colors"]), steps[t]["piece_facts"],
-                       must_precede(int(spec["seed"]), int(spec.get("min_pieces", 2)), int(spec.get("max_pieces", 8))),
-                       dict(steps[t].get("piece_status", {})))
+    board = (int(spec["seed"]), int(spec.get("min_pieces", 2)), int(spec.get("max_pieces", 8)))
+    return StateLabels(list(record["colors"]), steps[t]["piece_facts"], must_precede(*board),
+                       dict(steps[t].get("piece_status", {})), goal_tops(*board))
 
 
 def pick_up_regime(label: StateLabels) -> str:
@@ -91,32 +101,38 @@ def pick_up_regime(label: StateLabels) -> str:
 
 class PerceptionHeads(nn.Module):
     """Read-outs from slot tokens: the current frame's facts per colour, and from the
-    goal frame's tokens which colour must precede which (bilinear)."""
+    goal frame's tokens which colour must precede which (bilinear) and each colour's
+    top in the goal (linear, in units of HEIGHT_SCALE)."""
 
     def __init__(self, hidden: int) -> None:
         super().__init__()
         self.facts = nn.Linear(hidden, len(FACTS))
         self.first = nn.Linear(hidden, hidden)
         self.second = nn.Linear(hidden, hidden)
+        self.height = nn.Linear(hidden, 1)
 
     def predict(self, goal_tokens: torch.Tensor, current_tokens: torch.Tensor, slots: list[int]
-                ) -> tuple[torch.Tensor, torch.Tensor]:
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """For one state's ``slots`` ([D] tokens of one image each, [T, D]): fact logits
         [n, len(FACTS)] from the current frame, must-precede logits [n, n] (row before
-        column) from the goal frame."""
-        first, second = self.first(goal_tokens[slots]), self.second(goal_tokens[slots])
-        return self.facts(current_tokens[slots]), first @ second.T / first.shape[-1] ** 0.5
+        column) and goal tops [n] (voxels / HEIGHT_SCALE) from the goal frame."""
+        goal = goal_tokens[slots]
+        first, second = self.first(goal), self.second(goal)
+        return self.facts(current_tokens[slots]), first @ second.T / first.shape[-1] ** 0.5, self.height(goal)[:, 0]
 
     def loss(self, goal_tokens: torch.Tensor, current_tokens: torch.Tensor, labels: Sequence[StateLabels | None]
              ) -> torch.Tensor | None:
-        """Mean binary cross-entropy over every labelled (colour, fact) and ordered pair;
-        None when nothing in the batch is labelled."""
-        fact_logits, fact_targets, pair_logits, pair_targets = [], [], [], []
+        """Mean binary cross-entropy over every labelled (colour, fact) and ordered pair,
+        plus the smooth L1 error of the goal tops; None when nothing in the batch is
+        labelled."""
+        fact_logits, fact_targets, pair_logits, pair_targets, heights, tops = [], [], [], [], [], []
         for b, label in enumerate(labels):
             if label is None:
                 continue
             slots = [COLORS.index(c) for c in label.colors]
-            facts, scores = self.predict(goal_tokens[b], current_tokens[b], slots)
+            facts, scores, height = self.predict(goal_tokens[b], current_tokens[b], slots)
+            heights.append(height)
+            tops.append(torch.tensor([label.tops[c] / HEIGHT_SCALE for c in label.colors]))
             fact_logits.append(facts)
             fact_targets.append(torch.tensor([[float(label.facts[c][f]) for f in FACTS] for c in label.colors]))
             n = len(slots)
@@ -129,7 +145,8 @@ class PerceptionHeads(nn.Module):
         bce = nn.functional.binary_cross_entropy_with_logits
         facts = bce(torch.cat(fact_logits), torch.cat(fact_targets).to(fact_logits[0].dtype))
         pairs = bce(torch.cat(pair_logits), torch.cat(pair_targets).to(pair_logits[0].dtype))
-        return facts + pairs
+        height = nn.functional.smooth_l1_loss(torch.cat(heights), torch.cat(tops).to(heights[0].dtype))
+        return facts + pairs + height
 
 
 class ColorListReadout(nn.Module):
@@ -330,9 +347,10 @@ class TowerPretraining:
 
 def pretrain_tower(model, processor, settings: TowerPretraining, progress: bool = True) -> dict:
     """Train ``model``'s colour-slot tower in place on every labelled state's facts
-    (current frame) and must-precede pairs (goal frame); returns the held-out
-    accuracies by fact (``upright`` scored on pieces off their goal, where it decides
-    reorient) and of must-precede."""
+    (current frame), must-precede pairs and goal tops (goal frame); returns the
+    held-out accuracies by fact (``upright`` scored on pieces off their goal, where it
+    decides reorient), of must-precede, and of the order the predicted tops give the
+    related pairs (``height_order``)."""
     from tqdm import tqdm
 
     from .train import FrameCache
@@ -385,13 +403,13 @@ def pretrain_tower(model, processor, settings: TowerPretraining, progress: bool 
 
 
 def _score_heads(heads: PerceptionHeads, tokens: list, states: list) -> dict:
-    predicted: dict[str, list[bool]] = {f: [] for f in (*FACTS, "upright_off_goal", "precedes")}
+    predicted: dict[str, list[bool]] = {f: [] for f in (*FACTS, "upright_off_goal", "precedes", "height_order")}
     truth: dict[str, list[bool]] = {k: [] for k in predicted}
     labels = iter(s[1] for s in states)
     for goal, current in tokens:
         for b in range(goal.shape[0]):
             label = next(labels)
-            fact_logits, scores = heads.predict(goal[b], current[b], [COLORS.index(c) for c in label.colors])
+            fact_logits, scores, height = heads.predict(goal[b], current[b], [COLORS.index(c) for c in label.colors])
             facts = (fact_logits > 0).tolist()
             for k, color in enumerate(label.colors):
                 for j, name in enumerate(FACTS):
@@ -405,6 +423,9 @@ def _score_heads(heads: PerceptionHeads, tokens: list, states: list) -> dict:
                     if x != y:
                         predicted["precedes"].append(bool(scores[x, y] > 0))
                         truth["precedes"].append(label.precedes[(first, second)])
+                        if label.precedes[(first, second)] or label.precedes[(second, first)]:  # related
+                            predicted["height_order"].append(bool(height[x] < height[y]))
+                            truth["height_order"].append(label.precedes[(first, second)])
     return {name: _by_class(torch.tensor(predicted[name]), torch.tensor(truth[name])) for name in predicted}
 
 

@@ -11,7 +11,7 @@ import torch
 
 from services.common.actions import COLORS
 from services.sim_worker.assembly.generator import generate_board
-from services.vlm_server.perception import FACTS, PerceptionHeads, must_precede, state_labels
+from services.vlm_server.perception import FACTS, PerceptionHeads, goal_tops, must_precede, state_labels
 
 
 def test_must_precede_is_the_closure_of_the_dependency_edges():
@@ -23,6 +23,14 @@ def test_must_precede_is_the_closure_of_the_dependency_edges():
     for (a, b), before in precedes.items():  # transitive
         if before:
             assert all(precedes[(a, c)] for (x, c), later in precedes.items() if x == b and later)
+
+
+def test_goal_tops_order_every_related_pair_as_must_precede():
+    for seed in range(40):
+        precedes, tops = must_precede(seed), goal_tops(seed)
+        for (a, b), before in precedes.items():
+            if before or precedes[(b, a)]:
+                assert (tops[a] < tops[b]) == before, (seed, a, b)
 
 
 def write_episode(root: Path, task: int, facts: list[dict]) -> list[str]:
@@ -56,6 +64,8 @@ def test_the_read_out_loss_trains_the_slots_it_reads(tmp_path):
     used = {COLORS.index(c) for c in labels[0].colors}
     touched = {k for k in range(16) if current.grad[0, k].abs().sum() > 0}
     assert touched == used and torch.isfinite(loss)
+    assert {k for k in range(16) if goal.grad[0, k].abs().sum() > 0} == used  # must-precede and tops
+    assert labels[0].tops == goal_tops(7) and set(labels[0].tops) == set(labels[0].colors)
     assert heads.loss(goal, current, [None]) is None
     assert len(FACTS) == heads.facts.out_features
 
@@ -90,6 +100,7 @@ def test_tower_pretraining_trains_the_tower_and_writes_a_checkpoint(tmp_path):
     assert record["at_goal"]["cases"] == held_out_states * n_colors
     assert record["precedes"]["cases"] == held_out_states * n_colors * (n_colors - 1)
     assert 0 <= record["upright_off_goal"]["accuracy"] <= 1 and record["steps"] == 4
+    assert 0 < record["height_order"]["cases"] <= record["precedes"]["cases"]
     saved = json.loads((tmp_path / "out" / "vision_record.json").read_text())
     assert saved["settings"]["spec"] == spec and "git_commit" in saved
     # the saved tower is the trained one: a fresh build of the same spec differs from it
