@@ -132,8 +132,9 @@ def height_order(predicted: torch.Tensor, seeds: list[int]) -> tuple[float, floa
             guess[(seed, color)] = float(predicted[k])
             error += abs(float(predicted[k]) - top)
             k += 1
-        for (a, c), v in must_precede(seed).items():
-            is_related = v or must_precede(seed)[(c, a)]
+        before = must_precede(seed)
+        for (a, c), v in before.items():
+            is_related = v or before[(c, a)]
             lower = guess[(seed, a)] < guess[(seed, c)]
             pairs += 1
             full += (is_related and lower) == v

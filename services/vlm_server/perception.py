@@ -57,6 +57,7 @@ def must_precede(seed: int, min_pieces: int = 2, max_pieces: int = 8) -> dict[tu
     return {(colors[a], colors[b]): bool(before[a, b]) for a in range(n) for b in range(n) if a != b}
 
 
+@lru_cache(maxsize=4096)
 def goal_tops(seed: int, min_pieces: int = 2, max_pieces: int = 8) -> dict[str, int]:
     """Each colour's top above the base plate in the goal, in voxels. On every pair of
     pieces one must precede, the one with the lower top goes first
