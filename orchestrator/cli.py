@@ -277,6 +277,37 @@ def _pretrain_vision(args: argparse.Namespace) -> int:
     return 0
 
 
+def _render_goals(args: argparse.Namespace) -> int:
+    from services.sim_worker.goal_renders import render_goal_shards
+
+    try:
+        first, last = (int(x) for x in args.seeds.split("-"))
+        report = render_goal_shards(first, last, args.out, inits=args.inits, shard_size=args.shard_size,
+                                    workers=args.workers, progress=not args.quiet)
+    except ValueError as exc:
+        raise SystemExit(f"render-goals: {exc} (--seeds is FIRST-LAST, e.g. 3000-12999)") from exc
+    print(json.dumps(report, indent=2))
+    return 0
+
+
+def _pretrain_heights(args: argparse.Namespace) -> int:
+    import torch
+
+    from services.vlm_server.heights import HeightPretraining, pretrain_heights_checkpoint
+
+    torch.set_num_threads(args.threads)
+    settings = HeightPretraining(goals=args.goals, held_out_goals=args.held_out_goals, epochs=args.epochs,
+                                 batch_size=args.batch_size, lr=args.lr, max_goals=args.max_goals,
+                                 held_out_from=args.held_out_from, seed=args.seed)
+    try:
+        record = pretrain_heights_checkpoint(settings, args.out, args.init, progress=not args.quiet)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
+    print(json.dumps({k: v for k, v in record.items() if k not in ("settings", "libraries", "machine", "history")},
+                     indent=2))
+    return 0
+
+
 def _probe_vlm(args: argparse.Namespace) -> int:
     import torch
 
@@ -515,6 +546,32 @@ def build_parser() -> argparse.ArgumentParser:
     pt.add_argument("--threads", type=int, default=2)
     pt.add_argument("--quiet", action="store_true")
     pt.set_defaults(func=_pretrain_vision)
+
+    rg = sub.add_parser("render-goals", help="render the goal frames of many boards (no rollouts) into resumable "
+                        "shards, for pretrain-heights")
+    rg.add_argument("--seeds", required=True, help="board seeds FIRST-LAST, inclusive (training boards: not 900-999)")
+    rg.add_argument("--out", required=True)
+    rg.add_argument("--inits", type=int, default=1, help="board poses per board (init seeds 0..N-1)")
+    rg.add_argument("--shard-size", type=int, default=250, help="boards per shard (the unit of resuming)")
+    rg.add_argument("--workers", type=int, default=1)
+    rg.add_argument("--quiet", action="store_true")
+    rg.set_defaults(func=_render_goals)
+
+    ph = sub.add_parser("pretrain-heights", help="train a colour-slot tower's height reader (each colour's top in "
+                        "the goal, which orders the goal) on rendered goals; grows the tower into board-heights")
+    ph.add_argument("--goals", action="append", required=True, help="render-goals dir(s) of training boards")
+    ph.add_argument("--held-out-goals", action="append", required=True, help="render-goals dir(s) of held-out boards")
+    ph.add_argument("--init", required=True, help="a colour-slot VLM checkpoint (board-pairs, board-slots, ...)")
+    ph.add_argument("--out", required=True)
+    ph.add_argument("--epochs", type=int, default=8)
+    ph.add_argument("--batch-size", type=int, default=64, help="(goal, colour) cases per step")
+    ph.add_argument("--lr", type=float, default=2e-3)
+    ph.add_argument("--max-goals", type=int, help="training goal frames used (default: all)")
+    ph.add_argument("--held-out-from", type=int, default=900)
+    ph.add_argument("--seed", type=int, default=0)
+    ph.add_argument("--threads", type=int, default=2)
+    ph.add_argument("--quiet", action="store_true")
+    ph.set_defaults(func=_pretrain_heights)
 
     pv = sub.add_parser("probe-vlm", help="perception probes on a colour-slot checkpoint's frozen vision tower, "
                         "and the history-only baseline's next-action accuracy")

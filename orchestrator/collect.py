@@ -32,7 +32,6 @@ import base64
 import binascii
 import json
 import multiprocessing
-import os
 import random
 import shlex
 import shutil
@@ -47,6 +46,7 @@ from typing import Any, Protocol
 from tqdm import tqdm
 
 from services.common.actions import DONE, format_action, legal_actions, parse_action
+from services.common.files import write_atomic
 from services.common.images import PNG_SIGNATURE
 from services.common.schemas import MAX_IMAGE_SIDE, MIN_IMAGE_SIDE, ExpertResponse, ImagePayload, TaskSpec
 from services.vlm_server.prompts import HISTORY_LENGTH, propose_prompt, reflect_prompt
@@ -250,16 +250,6 @@ def png_bytes(payload: ImagePayload) -> bytes:
     if not data.startswith(PNG_SIGNATURE):
         raise ValueError(f"image payload is not a PNG (format {payload.format!r}, first bytes {data[:8]!r})")
     return data
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write via a temporary file in the same directory and ``os.replace``: readers see all or nothing."""
-    tmp = path.with_name(f"{path.name}.tmp.{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def collect_episode(sim: SimClient, policy: Policy, key: EpisodeKey, out_dir: Path, image_size: int = 224,

@@ -97,8 +97,12 @@ def _board_slot_config(spec: TinyLlavaSpec, **options):
         board_box=vision.board_window(), **options)
 
 
-def _board_pair_config(spec: TinyLlavaSpec):
-    return _board_slot_config(spec, pair_distances=(1, 3), pair_shade_bins=4)
+def _board_pair_config(spec: TinyLlavaSpec, **options):
+    return _board_slot_config(spec, pair_distances=(1, 3), pair_shade_bins=4, **options)
+
+
+def _board_height_config(spec: TinyLlavaSpec):
+    return _board_pair_config(spec, height_channels=24)
 
 
 def _color_slot_processor(spec: TinyLlavaSpec) -> dict:
@@ -123,6 +127,9 @@ VISION_TOWERS: dict[str, VisionTower] = {
     # board-slots plus, in the board's window, which colour borders which in each
     # direction per shade (vision.pair_statistics): which piece covers which in the goal
     "board-pairs": VisionTower(_board_pair_config, _color_slot_processor, "full", _pretrain_pixels),
+    # board-pairs plus each colour's top read in the board's window (vision.HeightReader,
+    # trained on rendered goals by `reflectvlm pretrain-heights`): the goal's order
+    "board-heights": VisionTower(_board_height_config, _color_slot_processor, "full", _pretrain_pixels),
 }
 
 
@@ -237,9 +244,11 @@ def replace_vision_tower(model, processor, spec: TinyLlavaSpec, seed: int = 0):
     return model, build_processor(processor.tokenizer, spec)
 
 
-# what a grown tower must share with the tower it grows from (its pair features are new)
+# what a grown tower must share with the tower it grows from (its new features come last)
 _GROWN_FIELDS = ("image_size", "hidden_size", "num_hidden_layers", "num_attention_heads", "conv_channels",
                  "pixel_hidden", "occupancy_grid", "global_tokens", "mask_pool", "shade_bins", "board_box")
+# the features a tower can grow by, in the order they follow each other in the slot inputs
+_GROWTHS = ("pair_distances", "height_channels")
 
 
 def _same_setting(old, new) -> bool:
@@ -252,11 +261,13 @@ def _same_setting(old, new) -> bool:
 
 
 def grow_vision_tower(model, processor, spec: TinyLlavaSpec):
-    """``model`` with its colour-slot tower grown into ``spec``'s, which adds the pair
-    statistics (``pair_distances``) to the same features: every trained weight is
-    kept and the slot MLP's weights on the new features start at zero, so the grown
-    tower gives the very tokens the language model was trained on until training
-    moves them. Returns (model, processor)."""
+    """``model`` with its colour-slot tower grown into ``spec``'s, which adds features
+    after the ones it has: the pair statistics (``pair_distances``) and/or the height
+    reader's tops (``height_channels``). Every trained weight is kept and the slot
+    MLP's weights on the new features start at zero, so the grown tower gives the
+    very tokens the language model was trained on until training moves them (a new
+    height reader starts untrained: `reflectvlm pretrain-heights`). Returns (model,
+    processor)."""
     from transformers import AutoModel
 
     old = model.model.vision_tower
@@ -266,16 +277,20 @@ def grow_vision_tower(model, processor, spec: TinyLlavaSpec):
     differ = [f"{name}: {getattr(old.config, name)} -> {getattr(config, name)}" for name in _GROWN_FIELDS
               if not _same_setting(getattr(old.config, name), getattr(config, name))]
     config.board_box = old.config.board_box  # the window it was trained on, to the last bit
-    if differ or old.config.pair_distances or not config.pair_distances:
-        raise ValueError(f"a tower grows only by pair statistics (a tower without pair_distances to one with them, "
-                         f"everything else equal); {spec.vision!r} from this checkpoint's tower changes "
-                         f"{'; '.join(differ) or 'the pair distances ' + str(old.config.pair_distances)}")
+    added = [name for name in _GROWTHS if not getattr(old.config, name) and getattr(config, name)]
+    changed = [f"{name}: {getattr(old.config, name)} -> {getattr(config, name)}" for name in _GROWTHS
+               if getattr(old.config, name) and not _same_setting(getattr(old.config, name), getattr(config, name))]
+    if differ or changed or not added:
+        raise ValueError(f"a tower grows only by features it lacks ({', '.join(_GROWTHS)}: from none to some, "
+                         f"everything else equal); {spec.vision!r} from this checkpoint's tower "
+                         f"{'changes ' + '; '.join(differ + changed) if differ or changed else 'adds nothing'}")
     tower = AutoModel.from_config(config).to(model.dtype)
     weights = old.state_dict()
     first = "slot_mlp.0.weight"
     grown = torch.zeros_like(tower.state_dict()[first])
-    grown[:, : weights[first].shape[1]] = weights[first]  # the pair statistics are the last inputs
-    tower.load_state_dict({**weights, first: grown})
+    grown[:, : weights[first].shape[1]] = weights[first]  # the new features are the last inputs
+    fresh = {k: v for k, v in tower.state_dict().items() if k not in weights}  # e.g. the new height reader
+    tower.load_state_dict({**fresh, **weights, first: grown})
     model.model.vision_tower = tower
     model.config.vision_config = config
     return model, build_processor(processor.tokenizer, spec)

@@ -54,6 +54,9 @@ TOKEN_CACHE_ENTRIES = 64  # images whose tokens an eval-mode tower keeps (an epi
 TOKEN_GRID = 4  # the processor counts (image_size / patch_size) ** 2 placeholders per image
 MOMENTS = 8  # log area, centre x/y, spread x/y, covariance, top and bottom extent
 FOURIER_BANDS = 4
+TOP_SCALE = 4.0  # voxels: the height reader regresses tops in these units (about their spread)
+TOP_FEATURE_SCALE = 8.0  # voxels: tops enter the slot features divided by this (a tall goal is ~10)
+HEIGHT_FEATURES = 2 + 2 * FOURIER_BANDS  # present, top, Fourier features of the top
 
 
 class ColorSlotVisionConfig(PretrainedConfig):
@@ -63,7 +66,8 @@ class ColorSlotVisionConfig(PretrainedConfig):
                  num_attention_heads: int = 4, conv_channels: int = 16, pixel_hidden: int = 16,
                  occupancy_grid: int = 8, global_tokens: int = 4, mask_pool: int = 1, shade_bins: int = 0,
                  board_box: Sequence[float] | None = None, pair_distances: Sequence[int] = (),
-                 pair_shade_bins: int = 4, **kwargs) -> None:
+                 pair_shade_bins: int = 4, height_channels: int = 0, height_min_area: float = 2.0,
+                 **kwargs) -> None:
         super().__init__(**kwargs)
         if image_size % (TOKEN_GRID * 4):
             raise ValueError(f"image_size must be a multiple of {TOKEN_GRID * 4}, got {image_size}")
@@ -100,6 +104,17 @@ class ColorSlotVisionConfig(PretrainedConfig):
                              f"got {list(pair_distances)} and {pair_shade_bins}")
         self.pair_distances = [int(d) for d in pair_distances]
         self.pair_shade_bins = pair_shade_bins
+        # in the board's window, per colour present (soft mask area >= height_min_area
+        # pixels), its top above the base as a small CNN over the window and that
+        # colour's mask reads it (HeightReader; 0: none). In the goal frame these tops
+        # order the goal: on related pieces the lower top goes in first
+        if height_channels and board_box is None:
+            raise ValueError("height_channels needs board_box: the tops are read in the board's window")
+        if height_channels < 0 or height_min_area <= 0:
+            raise ValueError(f"height_channels must be >= 0 and height_min_area > 0, "
+                             f"got {height_channels} and {height_min_area}")
+        self.height_channels = int(height_channels)
+        self.height_min_area = float(height_min_area)
 
     @property
     def patch_size(self) -> int:
@@ -242,6 +257,36 @@ def pair_statistics(masks: torch.Tensor, pixels: torch.Tensor, distances: Sequen
     return counts / (masks.flatten(2).sum(2)[..., None] + 1e-3) * 4
 
 
+class HeightReader(nn.Module):
+    """One piece's top above the base, in voxels, from the board's window (RGB) and
+    that piece's soft mask: [N, 4, h, w] -> [N]. Conditioned on the mask from the
+    first layer, so it can compare the piece's upper edge with what lies around it
+    (scripts/probe_goal_view.py measured this design: 90 % of related pairs ordered
+    from 2400 boards)."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        c = channels
+        self.net = nn.Sequential(
+            nn.Conv2d(4, c, 3, padding=1), nn.GELU(), nn.MaxPool2d(2),
+            nn.Conv2d(c, c * 4 // 3, 3, padding=1), nn.GELU(), nn.MaxPool2d(2),
+            nn.Conv2d(c * 4 // 3, 2 * c, 3, padding=1), nn.GELU(), nn.AdaptiveMaxPool2d(1), nn.Flatten(),
+            nn.Linear(2 * c, 64), nn.GELU(), nn.Linear(64, 1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        weight = self.net[0].weight
+        return self.net(x.to(weight.dtype))[:, 0].float() * TOP_SCALE
+
+
+def height_features(tops: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
+    """Per colour [B, len(COLORS)] tops (voxels) and presence (0/1) -> slot features
+    [B, NUM_CLASSES, HEIGHT_FEATURES] (zero for the surfaces and absent colours)."""
+    scaled = tops / TOP_FEATURE_SCALE
+    features = torch.cat([present[..., None], scaled[..., None], fourier(scaled[..., None])], -1) * present[..., None]
+    surfaces = features.new_zeros(features.shape[0], NUM_CLASSES - len(COLORS), HEIGHT_FEATURES)
+    return torch.cat([features, surfaces], 1)
+
+
 class ColorSlotVisionModel(PreTrainedModel):
     config_class = ColorSlotVisionConfig
     main_input_name = "pixel_values"
@@ -260,6 +305,9 @@ class ColorSlotVisionModel(PreTrainedModel):
         stats = MOMENTS + 6 * 2 * FOURIER_BANDS + g * g + config.shade_bins + 3  # class_statistics
         slot_in = c + stats * (2 if config.board_box is not None else 1)
         slot_in += config.pair_shade_bins * NUM_CLASSES * len(pair_offsets(config.pair_distances))
+        if config.height_channels:
+            self.height_reader = HeightReader(config.height_channels)
+            slot_in += HEIGHT_FEATURES
         self.slot_mlp = nn.Sequential(nn.Linear(slot_in, d), nn.GELU(), nn.Linear(d, d))
         self.slot_embedding = nn.Parameter(torch.randn(NUM_CLASSES, d) * 0.02)
         self.global_proj = nn.Linear(c, d)
@@ -306,6 +354,16 @@ class ColorSlotVisionModel(PreTrainedModel):
         window = pixels[:, :, round(y0 * h):round(y1 * h), round(x0 * w):round(x1 * w)]
         return window, self.classifier(window).softmax(1)
 
+    def piece_tops(self, window: torch.Tensor, board: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """From :meth:`board_masks`' window and masks: each colour's top in voxels and
+        whether it is present in the window ([B, len(COLORS)] each; tops 0 where absent)."""
+        present = board[:, : len(COLORS)].flatten(2).sum(2) >= self.config.height_min_area
+        tops = window.new_zeros(present.shape)
+        rows, colors = present.nonzero(as_tuple=True)
+        if len(rows):
+            tops[rows, colors] = self.height_reader(torch.cat([window[rows], board[rows, colors][:, None]], 1))
+        return tops, present.to(window.dtype)
+
     def masks(self, pixels: torch.Tensor) -> torch.Tensor:
         """[B, 3, H, W] in [0, 1] -> [B, NUM_CLASSES, H / pool, W / pool] soft class masks."""
         return self.classifier(self._pooled(pixels)).softmax(1)
@@ -331,6 +389,11 @@ class ColorSlotVisionModel(PreTrainedModel):
                                           self.config.shade_bins))
             if self.config.pair_distances:
                 stats.append(pair_statistics(board, window, self.config.pair_distances, self.config.pair_shade_bins))
+            if self.config.height_channels:
+                # a fixed read-out here: the reader is trained on its own target (heights.py),
+                # the language model's loss trains only how the slots use it
+                with torch.no_grad():
+                    stats.append(height_features(*self.piece_tops(window, board)))
         pooled, full, *board_stats = stats
         # the full frame's layout as before board_box and shade_bins existed, so older checkpoints load unchanged
         return torch.cat([full[..., :-3], pooled, full[..., -3:], *board_stats], -1).to(dtype), features.to(dtype)

@@ -125,6 +125,6 @@ def test_tower_pretraining_trains_the_tower_and_writes_a_checkpoint(tmp_path):
         assert r["accuracy"] == pytest.approx(1 - sum(r["wrong_picks"].values()) / r["states"])
     with pytest.raises(ValueError, match="growing a tower needs --init"):
         pretrain_checkpoint(settings, tmp_path / "grown", spec=spec, progress=False, grow=True)
-    with pytest.raises(ValueError, match="grows only by pair statistics"):  # a colour-slot tower has no board window
+    with pytest.raises(ValueError, match="grows only by features it lacks"):  # a colour-slot tower has no board window
         pretrain_checkpoint(settings, tmp_path / "grown", init=str(tmp_path / "out"), progress=False, grow=True,
                             spec={**spec, "vision": "board-pairs", "image_size": 112})

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from services.common.actions import COLORS
-from services.vlm_server import prompts
+from services.vlm_server import prompts, vision
 from services.vlm_server.model import (
     ScoreRequest,
     TinyLlavaSpec,
@@ -229,15 +229,28 @@ def test_a_grown_tower_keeps_every_score_until_training_moves_its_new_weights():
     model.model.vision_tower.clear_token_cache()
     moved = dict(VLMPolicy(model, processor, "test").score([request])[0])
     assert max(abs(before[a] - moved[a]) for a in before) > 1e-3
-    with pytest.raises(ValueError, match="grows only by pair statistics"):
+    with pytest.raises(ValueError, match="grows only by features it lacks"):
         grow_vision_tower(model, processor, pairs)  # it has them already
+    # and on by the goal tops: the same scores again until the new weights move
+    model.model.vision_tower.clear_token_cache()
+    before = dict(VLMPolicy(model, processor, "test").score([request])[0])
+    heights = TinyLlavaSpec(**{**slots.__dict__, "vision": "board-heights"})
+    model, processor = grow_vision_tower(model, processor, heights)
+    tower = model.model.vision_tower
+    assert tower.config.height_channels > 0 and tower.config.pair_distances == [1, 3]
+    after = dict(VLMPolicy(model, processor, "test").score([request])[0])
+    assert max(abs(before[a] - after[a]) for a in before) < 1e-5
+    pixels = torch.rand(1, 3, 112, 112, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():  # the tops reach the tokens once the slots' weights on them move
+        unmoved = tower._tokens(pixels)
+        tower.slot_mlp[0].weight[:, -vision.HEIGHT_FEATURES:] = 0.5
+        assert (tower._tokens(pixels) - unmoved).abs().max() > 1e-2
     plain = build_tiny_model(SPEC, tok, seed=1)
     with pytest.raises(ValueError, match="image_size: 32 -> 112"):
         grow_vision_tower(plain, build_processor(tok, SPEC), pairs)
 
 
 def test_an_eval_tower_computes_each_image_once_and_gives_the_same_tokens():
-    from services.vlm_server import vision
 
     torch.manual_seed(0)
     tower = ColorSlotVisionModel(ColorSlotVisionConfig(image_size=32, hidden_size=16)).eval()

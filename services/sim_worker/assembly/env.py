@@ -148,14 +148,8 @@ class AssemblyEnv:
         pieces moved back to the table (half of them lying on their side). Returns
         (goal image, current image); the new state is ``self.token()``."""
         rng = np.random.default_rng(np.random.SeedSequence([self.task.seed, init_seed, 1]))
-        m, d = self.model, self.data
-        mujoco.mj_resetData(m, d)
-        for weld in self._weld_ids:
-            m.eq_data[weld, 3:10] = (0, 0, 0, 1, 0, 0, 0)
-        board_xy = BOARD_CENTER + rng.uniform(-0.02, 0.02, size=2)
-        board_yaw = float(rng.uniform(-np.pi / 9, np.pi / 9))
-        d.mocap_pos[self._board_mocap] = (*board_xy, 0.0)
-        d.mocap_quat[self._board_mocap] = quat_from_yaw(board_yaw)
+        d = self.data
+        board_xy, board_yaw = self._pose_board(rng)
         lying = rng.random(self.n) < 0.5
         lying_sign = rng.choice([-1.0, 1.0], size=self.n)
         homes = self._sample_homes(rng, board_xy, board_yaw)
@@ -174,6 +168,31 @@ class AssemblyEnv:
         self.rng = np.random.default_rng(np.random.SeedSequence([self.task.seed, init_seed, 2]))
         self.refresh()
         return goal_image, self.render(image_size)
+
+    def render_goal(self, init_seed: int, image_size: tuple[int, int]) -> np.ndarray:
+        """The goal image ``reset(init_seed, image_size)`` returns (the same board pose,
+        every piece in place), without laying out the table or settling: a goal frame
+        for a tenth of a reset's cost once the renderer exists. Leaves the scratch data
+        in that goal state (no episode: load a token before stepping)."""
+        rng = np.random.default_rng(np.random.SeedSequence([self.task.seed, init_seed, 1]))
+        self._pose_board(rng)
+        self._set_gripper(GRIPPER_HOME, np.array([1.0, 0, 0, 0]), GRIPPER_OPEN)
+        for i in range(self.n):
+            self._place_at_goal(i)
+        return self.render(image_size)
+
+    def _pose_board(self, rng) -> tuple[np.ndarray, float]:
+        """Reset the scratch data and welds, then draw the board's pose (the first draws
+        of an episode's layout): (xy, yaw)."""
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        for weld in self._weld_ids:
+            m.eq_data[weld, 3:10] = (0, 0, 0, 1, 0, 0, 0)
+        board_xy = BOARD_CENTER + rng.uniform(-0.02, 0.02, size=2)
+        board_yaw = float(rng.uniform(-np.pi / 9, np.pi / 9))
+        d.mocap_pos[self._board_mocap] = (*board_xy, 0.0)
+        d.mocap_quat[self._board_mocap] = quat_from_yaw(board_yaw)
+        return board_xy, board_yaw
 
     def _sample_homes(self, rng, board_xy, board_yaw) -> np.ndarray:
         """Non-overlapping table spots (x, y, yaw) for every piece, clear of the board
@@ -379,6 +398,9 @@ class AssemblyEnv:
             raise ValueError(f"image size must be within 1..{MAX_RENDER_SIZE} per side, got {width}x{height}")
         renderer = self._renderers.get((width, height))
         if renderer is None:
+            # an offscreen buffer of the render's own size, not the scene's largest: the
+            # same pixels, and the renderer's set-up (most of a reset) takes half the time
+            self.model.vis.global_.offwidth, self.model.vis.global_.offheight = width, height
             renderer = self._renderers[(width, height)] = mujoco.Renderer(self.model, height=height, width=width)
         self.refresh()
         renderer.update_scene(self.data, camera="observer")

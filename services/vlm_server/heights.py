@@ -1,0 +1,252 @@
+"""The vision tower's height reader, trained on rendered goals (issue 17).
+
+On every pair of pieces that are related at all, the one whose top is lower in the
+goal must go in first, and the lowest piece not yet in can always go in
+(``tests/sim_worker/test_generator.py``). So one number per colour, read off the goal
+frame, orders the goal. :class:`vision.HeightReader` reads it from the board's
+window and the colour's mask; here it is trained alone on the goals of many boards
+(``reflectvlm render-goals``: no rollouts, about 0.2 s a board), with the tower's
+pixel classifier frozen for the masks, and scored on held-out boards by what the
+planner needs: how often the predicted tops order a related pair the goal's way.
+
+The result is a plain VLM checkpoint whose tower reads the tops (a tower without a
+reader is first grown into ``board-heights``; the language model does not use the
+new features until ``train-vlm`` moves their weights).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import random
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from services.common.actions import COLORS
+from services.common.resume import optimizer_tensors, read_resume_point, restore_optimizer, write_resume_point
+from services.sim_worker.assembly.tasksets import is_held_out
+from services.sim_worker.goal_renders import load_goal_shards
+
+from .perception import goal_tops, must_precede
+from .vision import TOP_SCALE, ColorSlotVisionModel
+
+
+@dataclass
+class HeightPretraining:
+    goals: list[str]  # render-goals directories of training boards
+    held_out_goals: list[str]  # of held-out boards, scored after every epoch
+    epochs: int = 8
+    batch_size: int = 64  # (goal frame, colour) cases per step
+    lr: float = 2e-3
+    max_goals: int | None = None  # training goal frames used (all when None)
+    held_out_from: int = 900
+    seed: int = 0
+
+    def fingerprint(self) -> str:
+        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
+
+
+@dataclass
+class GoalCases:
+    """Goal frames as the reader sees them, kept as uint8, and one case per colour on
+    the board that the tower would read (present in the window)."""
+
+    windows: torch.Tensor  # [N, 3, h, w] uint8: the board's window
+    masks: torch.Tensor  # [N, len(COLORS), h, w] uint8: soft colour masks x 255
+    seeds: list[int]  # board seed per frame
+    cases: torch.Tensor  # [M, 2] long: (frame, colour index)
+    tops: torch.Tensor  # [M] float: the colour's top in the goal, voxels
+    skipped: int = 0  # colours on a board but too hidden in its window to be read
+
+    def inputs(self, rows: torch.Tensor, flip: bool = False) -> torch.Tensor:
+        frames, colors = self.cases[rows, 0], self.cases[rows, 1]
+        x = torch.cat([self.windows[frames], self.masks[frames, colors][:, None]], 1).float() / 255
+        return x.flip(-1) if flip else x
+
+
+def goal_cases(tower: ColorSlotVisionModel, processor, dirs: list[str], held_out_from: int, held_out: bool,
+               limit: int | None = None, batch: int = 64) -> GoalCases:
+    """Read the goal shards under ``dirs`` (only held-out boards when ``held_out``, only
+    training boards otherwise: a shard of the other kind is an error)."""
+    windows, masks, seeds, cases, tops = [], [], [], [], []
+    skipped = 0
+    pending: list[tuple[int, np.ndarray]] = []
+
+    def flush() -> None:
+        nonlocal skipped
+        pixels = processor.image_processor([image for _, image in pending], return_tensors="pt")["pixel_values"]
+        with torch.no_grad():
+            window, board = tower.board_masks(pixels.float())
+        board = board[:, : len(COLORS)]
+        present = board.flatten(2).sum(2) >= tower.config.height_min_area
+        for k, (seed, _) in enumerate(pending):
+            frame = len(seeds)
+            seeds.append(seed)
+            for color, top in goal_tops(seed).items():
+                c = COLORS.index(color)
+                if present[k, c]:
+                    cases.append((frame, c))
+                    tops.append(float(top))
+                else:
+                    skipped += 1
+        windows.append((window * 255).round().to(torch.uint8))
+        masks.append((board * 255).round().to(torch.uint8))
+        pending.clear()
+
+    for seed, _init_seed, image in load_goal_shards(dirs):
+        if is_held_out(seed, held_out_from) != held_out:
+            kind = "held-out" if held_out else "training"
+            raise ValueError(f"goal shards under {dirs} hold board {seed}, which is not a {kind} board "
+                             f"(held out: boards {held_out_from}-999 and the evaluation range)")
+        pending.append((seed, image))
+        if len(pending) == batch:
+            flush()
+        if limit is not None and len(seeds) + len(pending) >= limit:
+            break
+    if pending:
+        flush()
+    if not seeds:
+        raise ValueError(f"no goal frames under {dirs}")
+    return GoalCases(torch.cat(windows), torch.cat(masks), seeds, torch.tensor(cases, dtype=torch.long),
+                     torch.tensor(tops), skipped)
+
+
+def order_scores(predicted: torch.Tensor, data: GoalCases) -> dict:
+    """How the predicted tops (one per case) order each frame's pairs: on the related
+    pairs (where the lower top goes first), must-precede overall when relatedness is
+    known, and the mean error in voxels."""
+    guess: dict[int, dict[str, float]] = {}
+    for (frame, c), value in zip(data.cases.tolist(), predicted.tolist(), strict=True):
+        guess.setdefault(frame, {})[COLORS[c]] = value
+    right = related = full = pairs = 0
+    for frame, tops in guess.items():
+        before = must_precede(data.seeds[frame])
+        for (a, b), value in before.items():
+            if a not in tops or b not in tops:
+                continue
+            is_related = value or before[(b, a)]
+            lower = tops[a] < tops[b]
+            pairs += 1
+            full += (is_related and lower) == value
+            if is_related:
+                related += 1
+                right += lower == value
+    error = float((predicted - data.tops).abs().mean())
+    return {"order_on_related_pairs": round(right / max(1, related), 4), "related_pairs": related,
+            "precedes_given_relatedness": round(full / max(1, pairs), 4), "pairs": pairs,
+            "top_error_voxels": round(error, 3), "cases": len(data.tops), "hidden_colours": data.skipped}
+
+
+def _predict(reader: nn.Module, data: GoalCases, batch: int = 256) -> torch.Tensor:
+    reader.eval()
+    with torch.no_grad():
+        out = [reader(data.inputs(torch.arange(i, min(i + batch, len(data.tops)))))
+               for i in range(0, len(data.tops), batch)]
+    return torch.cat(out)
+
+
+@dataclass
+class HeightRun:
+    history: list[dict] = field(default_factory=list)
+    elapsed: float = 0.0
+
+
+def train_height_reader(tower: ColorSlotVisionModel, processor, settings: HeightPretraining,
+                        resume: Path | None = None, progress: bool = True) -> dict:
+    """Train ``tower.height_reader`` in place; held-out order after every epoch. With
+    ``resume``, a point is written after every epoch and a run started again goes on
+    from the last one."""
+    if not tower.config.height_channels:
+        raise ValueError("this tower has no height reader (height_channels 0): grow it into board-heights first")
+    started = time.time()
+    train = goal_cases(tower, processor, settings.goals, settings.held_out_from, False, settings.max_goals)
+    scored = goal_cases(tower, processor, settings.held_out_goals, settings.held_out_from, True)
+    if progress:
+        print(f"heights: {len(train.seeds)} training goals ({len(train.tops)} cases), {len(scored.seeds)} held-out "
+              f"({len(scored.tops)} cases), read in {time.time() - started:.0f} s", flush=True)
+    reader = tower.height_reader
+    optimizer = torch.optim.AdamW(reader.parameters(), settings.lr, weight_decay=1e-2)
+    run, first = HeightRun(), 0
+    point = read_resume_point(resume, settings.fingerprint()) if resume is not None else None
+    if point is not None:
+        meta, tensors = point
+        reader.load_state_dict({k[len("reader."):]: v for k, v in tensors.items() if k.startswith("reader.")})
+        restore_optimizer(optimizer, tensors, meta["param_groups"])
+        first, run = int(meta["epoch"]), HeightRun(meta["history"], float(meta["elapsed_s"]))
+    generator = torch.Generator().manual_seed(settings.seed)
+    for epoch in range(first, settings.epochs):
+        epoch_started = time.time()
+        generator.manual_seed(settings.seed * 1000 + epoch)  # the same batches after a resume
+        flips = random.Random(settings.seed * 1000 + epoch)
+        order = torch.randperm(len(train.tops), generator=generator)
+        reader.train()
+        losses = []
+        for start in range(0, len(order), settings.batch_size):
+            rows = order[start:start + settings.batch_size]
+            out = reader(train.inputs(rows, flip=flips.random() < 0.5))
+            loss = nn.functional.smooth_l1_loss(out / TOP_SCALE, train.tops[rows] / TOP_SCALE)
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            losses.append(loss.item())
+        run.elapsed += time.time() - epoch_started
+        record = {"epoch": epoch + 1, "train_loss": round(float(np.mean(losses)), 5),
+                  **order_scores(_predict(reader, scored), scored), "elapsed_s": round(run.elapsed, 1)}
+        run.history.append(record)
+        if progress:
+            print(f"heights epoch {epoch + 1}: {json.dumps(record)}", flush=True)
+        if resume is not None:
+            moments, groups = optimizer_tensors(optimizer)
+            tensors = {f"reader.{k}": v.detach().contiguous() for k, v in reader.state_dict().items()}
+            write_resume_point(resume, {**tensors, **moments},
+                               {"fingerprint": settings.fingerprint(), "epoch": epoch + 1, "history": run.history,
+                                "elapsed_s": run.elapsed, "param_groups": groups})
+    reader.eval()
+    return {"train_goals": len(train.seeds), "train_cases": len(train.tops), "held_out_goals": len(scored.seeds),
+            "history": run.history, "final": run.history[-1] if run.history else None,
+            "train_seconds": round(run.elapsed, 1)}
+
+
+def pretrain_heights_checkpoint(settings: HeightPretraining, out: str | Path, init: str, progress: bool = True
+                                ) -> dict:
+    """Load ``init`` (a colour-slot VLM checkpoint; a tower without a height reader is
+    grown into ``board-heights``, its reader started afresh), train the reader, save
+    the checkpoint to ``out`` with ``heights_record.json`` beside it. Resumable: the
+    epoch's point is kept under ``out/resume`` until the run is done."""
+    import shutil
+
+    from services.common.provenance import provenance
+
+    from .model import TinyLlavaSpec, VLMPolicy, grow_vision_tower
+
+    policy = VLMPolicy.load(init)
+    model, processor = policy.model, policy.processor
+    tower = model.model.vision_tower
+    if not isinstance(tower, ColorSlotVisionModel):
+        raise ValueError(f"the height reader needs a colour-slot vision tower, {init} has {type(tower).__name__}")
+    grown = not tower.config.height_channels
+    if grown:
+        c = tower.config
+        spec = TinyLlavaSpec(vision="board-heights", image_size=c.image_size, vision_hidden=c.hidden_size,
+                             vision_layers=c.num_hidden_layers, vision_heads=c.num_attention_heads)
+        model, processor = grow_vision_tower(model, processor, spec)
+        tower = model.model.vision_tower
+        torch.manual_seed(settings.seed)
+        for module in tower.height_reader.modules():  # PyTorch's default start, as the probe measured it
+            if isinstance(module, (nn.Conv2d, nn.Linear)):
+                module.reset_parameters()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    report = train_height_reader(tower, processor, settings, out / "resume", progress)
+    tower.clear_token_cache()
+    VLMPolicy(model.eval(), processor, "pretraining").save(out)
+    record = {"settings": {**asdict(settings), "init": init, "grown": grown}, **report, **provenance(),
+              "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    (out / "heights_record.json").write_text(json.dumps(record, indent=2) + "\n")
+    shutil.rmtree(out / "resume", ignore_errors=True)
+    return record
