@@ -48,7 +48,10 @@ class HeightPretraining:
     seed: int = 0
 
     def fingerprint(self) -> str:
-        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
+        """What a resume point must agree on: all but ``epochs`` (the learning rate is
+        constant, so a finished run asked for more epochs goes on from its last)."""
+        fields = {k: v for k, v in asdict(self).items() if k != "epochs"}
+        return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]
 
 
 @dataclass
@@ -216,10 +219,9 @@ def pretrain_heights_checkpoint(settings: HeightPretraining, out: str | Path, in
                                 ) -> dict:
     """Load ``init`` (a colour-slot VLM checkpoint; a tower without a height reader is
     grown into ``board-heights``, its reader started afresh), train the reader, save
-    the checkpoint to ``out`` with ``heights_record.json`` beside it. Resumable: the
-    epoch's point is kept under ``out/resume`` until the run is done."""
-    import shutil
-
+    the checkpoint to ``out`` with ``heights_record.json`` beside it. Resumable: each
+    epoch's point is kept under ``out/resume`` (the reader and its optimizer, under a
+    megabyte), so a stopped run, or a finished one given more ``epochs``, goes on."""
     from services.common.provenance import provenance
 
     from .model import TinyLlavaSpec, VLMPolicy, grow_vision_tower
@@ -248,5 +250,4 @@ def pretrain_heights_checkpoint(settings: HeightPretraining, out: str | Path, in
     record = {"settings": {**asdict(settings), "init": init, "grown": grown}, **report, **provenance(),
               "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     (out / "heights_record.json").write_text(json.dumps(record, indent=2) + "\n")
-    shutil.rmtree(out / "resume", ignore_errors=True)
     return record

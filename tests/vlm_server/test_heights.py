@@ -34,7 +34,7 @@ def test_the_reader_learns_from_goals_and_the_checkpoint_reads_tops(goals, tmp_p
     final = record["final"]
     assert 0 <= final["order_on_related_pairs"] <= 1 and final["related_pairs"] > 0
     assert final["cases"] + final["hidden_colours"] == sum(len(goal_tops(s)) for s in range(900, 903))
-    assert (tmp_path / "heights" / "heights_record.json").exists() and not (tmp_path / "heights" / "resume").exists()
+    assert (tmp_path / "heights" / "heights_record.json").exists()
     policy = VLMPolicy.load(tmp_path / "heights")
     tower = policy.model.model.vision_tower
     assert tower.config.height_channels > 0
@@ -58,6 +58,13 @@ def test_a_finished_epoch_is_not_trained_again(goals, tmp_path):
     again = train_height_reader(tower, processor, settings, tmp_path / "resume", progress=False)
     assert again["history"] == first["history"]
     assert all(torch.equal(weights[k], v) for k, v in tower.height_reader.state_dict().items())
+    more = HeightPretraining(**{**settings.__dict__, "epochs": 2})  # asked for more, it goes on from the last
+    longer = train_height_reader(tower, processor, more, tmp_path / "resume", progress=False)
+    assert longer["history"][:1] == first["history"] and [r["epoch"] for r in longer["history"]] == [1, 2]
+    assert any(not torch.equal(weights[k], v) for k, v in tower.height_reader.state_dict().items())
+    with pytest.raises(ValueError, match="another training configuration"):  # another lr: not the same run
+        train_height_reader(tower, processor, HeightPretraining(**{**more.__dict__, "lr": 1e-4}),
+                            tmp_path / "resume", progress=False)
 
 
 def test_held_out_boards_never_train_and_a_tower_without_a_reader_is_refused(goals):
