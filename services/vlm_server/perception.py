@@ -152,20 +152,22 @@ class PerceptionHeads(nn.Module):
 
 class ColorListReadout(nn.Module):
     """Read-outs from the language model's hidden state at each colour of the prompt's
-    colour list: that piece's facts and its expert status. The answer has to name
-    one of these colours, so teaching each colour word to gather its own piece's
-    state from the image tokens gives the model dense supervision for exactly the
-    binding (colour word <-> image slot) the answer needs; used in training only."""
+    colour list: that piece's facts, its expert status and its top in the goal. The
+    answer has to name one of these colours, so teaching each colour word to gather
+    its own piece's state from the image tokens gives the model dense supervision for
+    exactly the binding (colour word <-> image slot) the answer needs; the top is
+    the goal frame's share of it (which piece is lowest among those still out decides
+    the pick-up, docs/vlm.md run 8). Used in training only."""
 
     def __init__(self, hidden: int) -> None:
         super().__init__()
-        self.out = nn.Linear(hidden, len(FACTS) + len(PIECE_STATUSES))
+        self.out = nn.Linear(hidden, len(FACTS) + len(PIECE_STATUSES) + 1)
 
     def loss(self, hidden: torch.Tensor, positions: list[dict[str, int]], labels: Sequence[StateLabels | None]
              ) -> torch.Tensor | None:
         """``hidden`` [B, T, D]; ``positions[b]`` maps each colour of row b to its token
         index in the colour list."""
-        logits, facts, statuses = [], [], []
+        logits, facts, statuses, tops = [], [], [], []
         for b, label in enumerate(labels):
             if label is None or not positions[b] or not label.status:
                 continue
@@ -173,12 +175,14 @@ class ColorListReadout(nn.Module):
             logits.append(self.out(hidden[b, [positions[b][c] for c in colors]]))
             facts.append(torch.tensor([[float(label.facts[c][f]) for f in FACTS] for c in colors]))
             statuses.append(torch.tensor([PIECE_STATUSES.index(label.status[c]) for c in colors]))
+            tops.append(torch.tensor([label.tops[c] / HEIGHT_SCALE for c in colors]))
         if not logits:
             return None
         out = torch.cat(logits)
-        k = len(FACTS)
+        k, s = len(FACTS), len(PIECE_STATUSES)
         return (nn.functional.binary_cross_entropy_with_logits(out[:, :k], torch.cat(facts).to(out.dtype))
-                + nn.functional.cross_entropy(out[:, k:], torch.cat(statuses)))
+                + nn.functional.cross_entropy(out[:, k:k + s], torch.cat(statuses))
+                + nn.functional.smooth_l1_loss(out[:, -1], torch.cat(tops).to(out.dtype)))
 
 
 def color_list_positions(ids: Sequence[int], tokenizer) -> dict[str, int]:

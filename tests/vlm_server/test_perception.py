@@ -70,6 +70,30 @@ def test_the_read_out_loss_trains_the_slots_it_reads(tmp_path):
     assert len(FACTS) == heads.facts.out_features
 
 
+def test_the_colour_list_read_out_reads_each_colour_word_and_learns_its_top():
+    from services.vlm_server.perception import HEIGHT_SCALE, ColorListReadout, StateLabels
+
+    colors = ["red", "blue"]
+    facts = {c: {"at_goal": c == "red", "held": False, "upright": True} for c in colors}
+    label = StateLabels(colors, facts, {("red", "blue"): True, ("blue", "red"): False},
+                        {"red": "DONE", "blue": "READY"}, {"red": 2, "blue": 6})
+    torch.manual_seed(0)
+    readout = ColorListReadout(8)
+    hidden = torch.randn(1, 10, 8, requires_grad=True)
+    positions = [{"red": 3, "blue": 5}]
+    loss = readout.loss(hidden, positions, [label])
+    loss.backward()
+    assert {t for t in range(10) if hidden.grad[0, t].abs().sum() > 0} == {3, 5}  # only the colour words
+    assert readout.loss(hidden, positions, [None]) is None
+    optimizer = torch.optim.Adam(readout.parameters(), lr=0.05)
+    for _ in range(200):
+        optimizer.zero_grad()
+        readout.loss(hidden.detach(), positions, [label]).backward()
+        optimizer.step()
+    tops = readout.out(hidden[0, [3, 5]].detach())[:, -1] * HEIGHT_SCALE  # voxels
+    assert tops.tolist() == pytest.approx([2, 6], abs=0.3)
+
+
 def test_perception_weight_needs_the_colour_slot_tower(tmp_path):
     from services.vlm_server.train import TrainConfig, _perception, build_model
 
