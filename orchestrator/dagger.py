@@ -70,11 +70,12 @@ from typing import Any
 
 from pydantic import Field
 
+from services.common.files import write_atomic
 from services.common.schemas import RequestModel
 from services.common.settings import WorkerSettings
 from services.sim_worker.assembly.tasksets import is_held_out
 
-from .collect import KINDS, LLAVA_FILE, write_atomic
+from .collect import KINDS, LLAVA_FILE
 from .jobs import MISSING, TERMINAL_FAILURES, JobQueue, QueueUnavailable, RolloutJob
 
 logger = logging.getLogger("reflectvlm.dagger")

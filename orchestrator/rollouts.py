@@ -38,6 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from services.common.actions import DONE
+from services.common.files import write_atomic
 from services.common.schemas import PolicyResponse, ProposeRequest, TaskSpec
 from services.vlm_server.prompts import HISTORY_LENGTH
 
@@ -53,7 +54,6 @@ from .collect import (
     build_llava_dataset,
     frame_name,
     png_bytes,
-    write_atomic,
 )
 from .jobs import RolloutJob
 

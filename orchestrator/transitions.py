@@ -33,6 +33,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from services.common.actions import DONE, legal_actions
+from services.common.files import write_atomic
 from services.common.schemas import MAX_IMAGE_SIDE, MIN_IMAGE_SIDE, ExpertResponse
 from services.dynamics_server.data import HELD_OUT_FROM, INDEX_FILE, Transition, split_name
 
@@ -44,7 +45,6 @@ from .collect import (
     NoisyExpertPolicy,
     frame_name,
     load_episodes,
-    write_atomic,
 )
 
 MANIFEST_FILE = "manifest.json"

@@ -36,6 +36,7 @@ from services.common.actions import COLORS
 from services.sim_worker.assembly.env import AssemblyEnv, TaskConfig
 from services.sim_worker.assembly.generator import generate_board
 from services.sim_worker.assembly.scene import BOARD_CENTER, CAMERA_POS, CAMERA_TARGET
+from services.vlm_server.heights import order_of_tops
 from services.vlm_server.perception import goal_tops, must_precede
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -63,10 +64,7 @@ def render_goals(seeds: list[int], size: int, distance: float, close_views=("clo
     views: dict[str, dict[int, np.ndarray]] = {"frame": {}, **{view: {} for view in close_views}}
     for seed in seeds:
         env = AssemblyEnv(TaskConfig(seed))
-        env.reset(0, (224, 224))
-        for i in range(env.n):
-            env._place_at_goal(i)
-        views["frame"][seed] = env.render((224, 224))
+        views["frame"][seed] = env.render_goal(0, (224, 224))  # the scene stays in the goal for the close-ups
         renderer = mujoco.Renderer(env.model, height=size, width=size)
         for view in close_views:
             renderer.update_scene(env.data, camera=free_camera(view, distance))
@@ -126,22 +124,16 @@ def height_inputs(tower, view: str, images: dict[int, np.ndarray], seeds: list[i
 def height_order(predicted: torch.Tensor, seeds: list[int]) -> tuple[float, float, float]:
     """(order on related pairs, must-precede given the true relatedness, mean absolute
     error in voxels) of predicted tops, listed in ``height_inputs``' order."""
-    guess, k, right, related, full, pairs, error = {}, 0, 0, 0, 0, 0, 0.0
+    guesses, errors, k = [], [], 0
     for seed in seeds:
+        guess = {}
         for color, top in goal_tops(seed).items():
-            guess[(seed, color)] = float(predicted[k])
-            error += abs(float(predicted[k]) - top)
+            guess[color] = float(predicted[k])
+            errors.append(abs(guess[color] - top))
             k += 1
-        before = must_precede(seed)
-        for (a, c), v in before.items():
-            is_related = v or before[(c, a)]
-            lower = guess[(seed, a)] < guess[(seed, c)]
-            pairs += 1
-            full += (is_related and lower) == v
-            if is_related:
-                related += 1
-                right += lower == v
-    return right / related, full / pairs, error / k
+        guesses.append(guess)
+    scores = order_of_tops(guesses, seeds)
+    return scores["order_on_related_pairs"], scores["precedes_given_relatedness"], sum(errors) / len(errors)
 
 
 def train_and_score(train_x, train_y, test_x, test_y, epochs: int, seed: int, label: str,

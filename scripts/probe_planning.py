@@ -58,21 +58,24 @@ def main() -> None:
     examples = [e for e in load_examples([args.data]) if e.kind == "propose" and is_held_out(e.task, args.held_out_from)]
     right: dict[str, Counter] = {"true tops": Counter(), "read tops": Counter()}
     states = Counter()
+    read_tops: dict[str, dict[str, float]] = {}
     for example in examples[: args.states]:
         label = state_labels(example.root, example.task, example.init_seed, example.t)
         if label is None:
             continue
         verb = parse_action(example.answer).verb
         key = f"{verb} ({pick_up_regime(label)})" if verb == "pick up" else verb
-        with torch.no_grad():
-            window, board = tower.board_masks(frames.pixels([example.images[0]]).float())
-            tops, present = tower.piece_tops(window, board)
-        read = {c: float(tops[0, COLORS.index(c)]) for c in label.colors if present[0, COLORS.index(c)]}
+        goal = example.images[0]
+        if goal not in read_tops:  # an episode's states share its goal frame
+            with torch.no_grad():
+                tops, present = tower.piece_tops(*tower.board_masks(frames.pixels([goal]).float()))
+            read_tops[goal] = {c: float(tops[0, k]) for k, c in enumerate(COLORS) if present[0, k]}
+        read = read_tops[goal]
         states[key] += 1
         for name, guess in (("true tops", label.tops), ("read tops", read)):
             right[name][key] += rule(label, guess) in example.acceptable
     total = sum(states.values())
-    print(f"| expert verb (regime) | states | rule, true tops | rule, tops read off the goal frame |")
+    print("| expert verb (regime) | states | rule, true tops | rule, tops read off the goal frame |")
     print("|---|---|---|---|")
     for key in sorted(states):
         print(f"| {key} | {states[key]} | {right['true tops'][key] / states[key]:.1%} | "

@@ -20,7 +20,8 @@ import hashlib
 import json
 import random
 import time
-from dataclasses import asdict, dataclass, field
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -85,8 +86,8 @@ def goal_cases(tower: ColorSlotVisionModel, processor, dirs: list[str], held_out
         pixels = processor.image_processor([image for _, image in pending], return_tensors="pt")["pixel_values"]
         with torch.no_grad():
             window, board = tower.board_masks(pixels.float())
+        present = tower.present_colors(board)
         board = board[:, : len(COLORS)]
-        present = board.flatten(2).sum(2) >= tower.config.height_min_area
         for k, (seed, _) in enumerate(pending):
             frame = len(seeds)
             seeds.append(seed)
@@ -119,16 +120,14 @@ def goal_cases(tower: ColorSlotVisionModel, processor, dirs: list[str], held_out
                      torch.tensor(tops), skipped)
 
 
-def order_scores(predicted: torch.Tensor, data: GoalCases) -> dict:
-    """How the predicted tops (one per case) order each frame's pairs: on the related
-    pairs (where the lower top goes first), must-precede overall when relatedness is
-    known, and the mean error in voxels."""
-    guess: dict[int, dict[str, float]] = {}
-    for (frame, c), value in zip(data.cases.tolist(), predicted.tolist(), strict=True):
-        guess.setdefault(frame, {})[COLORS[c]] = value
+def order_of_tops(guesses: Sequence[dict[str, float]], seeds: Sequence[int]) -> dict:
+    """How predicted tops (per frame, colour -> voxels; frame k is of board
+    ``seeds[k]``) order each frame's pairs of colours that have a guess: on the related
+    pairs (where the lower top goes first), and must-precede overall when relatedness
+    is known."""
     right = related = full = pairs = 0
-    for frame, tops in guess.items():
-        before = must_precede(data.seeds[frame])
+    for tops, seed in zip(guesses, seeds, strict=True):
+        before = must_precede(seed)
         for (a, b), value in before.items():
             if a not in tops or b not in tops:
                 continue
@@ -139,9 +138,19 @@ def order_scores(predicted: torch.Tensor, data: GoalCases) -> dict:
             if is_related:
                 related += 1
                 right += lower == value
-    error = float((predicted - data.tops).abs().mean())
     return {"order_on_related_pairs": round(right / max(1, related), 4), "related_pairs": related,
-            "precedes_given_relatedness": round(full / max(1, pairs), 4), "pairs": pairs,
+            "precedes_given_relatedness": round(full / max(1, pairs), 4), "pairs": pairs}
+
+
+def order_scores(predicted: torch.Tensor, data: GoalCases) -> dict:
+    """:func:`order_of_tops` of the predicted tops (one per case), with the mean error
+    in voxels."""
+    guesses: list[dict[str, float]] = [{} for _ in data.seeds]
+    for (frame, c), value in zip(data.cases.tolist(), predicted.tolist(), strict=True):
+        guesses[frame][COLORS[c]] = value
+    kept = [k for k, guess in enumerate(guesses) if guess]
+    error = float((predicted - data.tops).abs().mean())
+    return {**order_of_tops([guesses[k] for k in kept], [data.seeds[k] for k in kept]),
             "top_error_voxels": round(error, 3), "cases": len(data.tops), "hidden_colours": data.skipped}
 
 
@@ -151,12 +160,6 @@ def _predict(reader: nn.Module, data: GoalCases, batch: int = 256) -> torch.Tens
         out = [reader(data.inputs(torch.arange(i, min(i + batch, len(data.tops)))))
                for i in range(0, len(data.tops), batch)]
     return torch.cat(out)
-
-
-@dataclass
-class HeightRun:
-    history: list[dict] = field(default_factory=list)
-    elapsed: float = 0.0
 
 
 def train_height_reader(tower: ColorSlotVisionModel, processor, settings: HeightPretraining,
@@ -174,19 +177,18 @@ def train_height_reader(tower: ColorSlotVisionModel, processor, settings: Height
               f"({len(scored.tops)} cases), read in {time.time() - started:.0f} s", flush=True)
     reader = tower.height_reader
     optimizer = torch.optim.AdamW(reader.parameters(), settings.lr, weight_decay=1e-2)
-    run, first = HeightRun(), 0
+    first, history, elapsed = 0, [], 0.0
     point = read_resume_point(resume, settings.fingerprint()) if resume is not None else None
     if point is not None:
         meta, tensors = point
         reader.load_state_dict({k[len("reader."):]: v for k, v in tensors.items() if k.startswith("reader.")})
         restore_optimizer(optimizer, tensors, meta["param_groups"])
-        first, run = int(meta["epoch"]), HeightRun(meta["history"], float(meta["elapsed_s"]))
-    generator = torch.Generator().manual_seed(settings.seed)
+        first, history, elapsed = int(meta["epoch"]), meta["history"], float(meta["elapsed_s"])
     for epoch in range(first, settings.epochs):
         epoch_started = time.time()
-        generator.manual_seed(settings.seed * 1000 + epoch)  # the same batches after a resume
-        flips = random.Random(settings.seed * 1000 + epoch)
-        order = torch.randperm(len(train.tops), generator=generator)
+        epoch_seed = settings.seed * 1000 + epoch  # the same batches after a resume
+        flips = random.Random(epoch_seed)
+        order = torch.randperm(len(train.tops), generator=torch.Generator().manual_seed(epoch_seed))
         reader.train()
         losses = []
         for start in range(0, len(order), settings.batch_size):
@@ -197,22 +199,22 @@ def train_height_reader(tower: ColorSlotVisionModel, processor, settings: Height
             loss.backward()
             optimizer.step()
             losses.append(loss.item())
-        run.elapsed += time.time() - epoch_started
+        elapsed += time.time() - epoch_started
         record = {"epoch": epoch + 1, "train_loss": round(float(np.mean(losses)), 5),
-                  **order_scores(_predict(reader, scored), scored), "elapsed_s": round(run.elapsed, 1)}
-        run.history.append(record)
+                  **order_scores(_predict(reader, scored), scored), "elapsed_s": round(elapsed, 1)}
+        history.append(record)
         if progress:
             print(f"heights epoch {epoch + 1}: {json.dumps(record)}", flush=True)
         if resume is not None:
             moments, groups = optimizer_tensors(optimizer)
             tensors = {f"reader.{k}": v.detach().contiguous() for k, v in reader.state_dict().items()}
             write_resume_point(resume, {**tensors, **moments},
-                               {"fingerprint": settings.fingerprint(), "epoch": epoch + 1, "history": run.history,
-                                "elapsed_s": run.elapsed, "param_groups": groups})
+                               {"fingerprint": settings.fingerprint(), "epoch": epoch + 1, "history": history,
+                                "elapsed_s": elapsed, "param_groups": groups})
     reader.eval()
     return {"train_goals": len(train.seeds), "train_cases": len(train.tops), "held_out_goals": len(scored.seeds),
-            "history": run.history, "final": run.history[-1] if run.history else None,
-            "train_seconds": round(run.elapsed, 1)}
+            "history": history, "final": history[-1] if history else None,
+            "train_seconds": round(elapsed, 1)}
 
 
 def pretrain_heights_checkpoint(settings: HeightPretraining, out: str | Path, init: str, progress: bool = True

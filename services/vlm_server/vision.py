@@ -354,10 +354,15 @@ class ColorSlotVisionModel(PreTrainedModel):
         window = pixels[:, :, round(y0 * h):round(y1 * h), round(x0 * w):round(x1 * w)]
         return window, self.classifier(window).softmax(1)
 
+    def present_colors(self, board: torch.Tensor) -> torch.Tensor:
+        """From :meth:`board_masks`' masks: [B, len(COLORS)] bool, the colours whose top
+        the height reader reads (enough of them shows in the window)."""
+        return board[:, : len(COLORS)].flatten(2).sum(2) >= self.config.height_min_area
+
     def piece_tops(self, window: torch.Tensor, board: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """From :meth:`board_masks`' window and masks: each colour's top in voxels and
         whether it is present in the window ([B, len(COLORS)] each; tops 0 where absent)."""
-        present = board[:, : len(COLORS)].flatten(2).sum(2) >= self.config.height_min_area
+        present = self.present_colors(board)
         tops = window.new_zeros(present.shape)
         rows, colors = present.nonzero(as_tuple=True)
         if len(rows):
