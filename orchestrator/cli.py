@@ -237,9 +237,12 @@ def _train_vlm(args: argparse.Namespace) -> int:
                          eval_examples=args.eval_states, seed=args.seed, threads=args.threads,
                          max_examples=args.max_examples, spec=_spec(args.spec),
                          checkpoint_every=args.checkpoint_every, perception_weight=args.perception_weight,
-                         readout_weight=args.readout_weight,
-                         kinds=[k.strip() for k in args.kinds.split(",") if k.strip()])
-    record = train(config, progress=not args.quiet)
+                         readout_weight=args.readout_weight, teacher_concepts=args.teacher_concepts,
+                         tower_lr=args.tower_lr, kinds=[k.strip() for k in args.kinds.split(",") if k.strip()])
+    try:
+        record = train(config, progress=not args.quiet)
+    except ValueError as exc:
+        raise SystemExit(f"train-vlm: {exc}") from exc
     print(json.dumps({k: record[k] for k in ("steps", "final_loss", "train_seconds", "held_out", "model_version")},
                      indent=2))
     return 0
@@ -254,7 +257,11 @@ def _eval_vlm(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(args.threads)
     examples = [e for e in load_examples(args.data) if e.kind == args.kind and is_held_out(e.task, args.held_out_from)]
-    metrics = evaluate_accuracy(VLMPolicy.load(args.checkpoint), examples[: args.states], progress=not args.quiet)
+    try:
+        metrics = evaluate_accuracy(VLMPolicy.load(args.checkpoint), examples[: args.states], progress=not args.quiet,
+                                    true_concepts=args.true_concepts)
+    except ValueError as exc:
+        raise SystemExit(f"eval-vlm: {exc}") from exc
     print(json.dumps(metrics, indent=2))
     return 0
 
@@ -305,6 +312,23 @@ def _pretrain_heights(args: argparse.Namespace) -> int:
         raise SystemExit(str(exc)) from exc
     print(json.dumps({k: v for k, v in record.items() if k not in ("settings", "libraries", "machine", "history")},
                      indent=2))
+    return 0
+
+
+def _pretrain_concepts(args: argparse.Namespace) -> int:
+    import torch
+
+    from services.vlm_server.perception import ConceptPretraining, pretrain_concepts_checkpoint
+
+    torch.set_num_threads(args.threads)
+    settings = ConceptPretraining(data=args.data, held_out=args.held_out_data, states=args.states,
+                                  held_out_states=args.held_out_states, held_out_from=args.held_out_from,
+                                  seed=args.seed)
+    try:
+        record = pretrain_concepts_checkpoint(settings, args.out, args.init)
+    except ValueError as exc:
+        raise SystemExit(f"pretrain-concepts: {exc}") from exc
+    print(json.dumps({k: v for k, v in record.items() if k not in ("settings", "libraries", "machine")}, indent=2))
     return 0
 
 
@@ -524,6 +548,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="weight of the colour-slot read-out loss (piece facts, must-precede pairs); 0: off")
     tr.add_argument("--readout-weight", type=float, default=0.0,
                     help="weight of the read-out loss at the colour list's words (facts and expert status); 0: off")
+    tr.add_argument("--teacher-concepts", action="store_true",
+                    help="board-concepts tower: make its tokens from each frame's true concepts (teacher forcing)")
+    tr.add_argument("--tower-lr", type=float, help="the vision tower's own learning rate (default: --lr)")
     tr.add_argument("--quiet", action="store_true")
     tr.set_defaults(func=_train_vlm)
 
@@ -573,6 +600,19 @@ def build_parser() -> argparse.ArgumentParser:
     ph.add_argument("--quiet", action="store_true")
     ph.set_defaults(func=_pretrain_heights)
 
+    pc = sub.add_parser("pretrain-concepts", help="fit a board-heights tower's concept head (each colour's facts "
+                        "from its slot token); grows the tower into board-concepts and scores what it reads")
+    pc.add_argument("--data", action="append", required=True, help="collect output dir(s) with piece_facts")
+    pc.add_argument("--held-out-data", required=True, help="collect output dir of held-out boards, scored at the end")
+    pc.add_argument("--init", required=True, help="a board-heights checkpoint (pretrain-heights)")
+    pc.add_argument("--out", required=True)
+    pc.add_argument("--states", type=int, default=4000, help="training states the head is fitted on")
+    pc.add_argument("--held-out-states", type=int, default=1000)
+    pc.add_argument("--held-out-from", type=int, default=900)
+    pc.add_argument("--seed", type=int, default=0)
+    pc.add_argument("--threads", type=int, default=2)
+    pc.set_defaults(func=_pretrain_concepts)
+
     pv = sub.add_parser("probe-vlm", help="perception probes on a colour-slot checkpoint's frozen vision tower, "
                         "and the history-only baseline's next-action accuracy")
     pv.add_argument("--checkpoint", required=True)
@@ -592,6 +632,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev_vlm.add_argument("--kind", choices=("propose", "reflect"), default="propose")
     ev_vlm.add_argument("--held-out-from", type=int, default=900)
     ev_vlm.add_argument("--threads", type=int, default=2)
+    ev_vlm.add_argument("--true-concepts", action="store_true",
+                        help="board-concepts tower: score it on each frame's true concepts (perfect perception)")
     ev_vlm.add_argument("--quiet", action="store_true")
     ev_vlm.set_defaults(func=_eval_vlm)
 

@@ -101,8 +101,12 @@ def _board_pair_config(spec: TinyLlavaSpec, **options):
     return _board_slot_config(spec, pair_distances=(1, 3), pair_shade_bins=4, **options)
 
 
-def _board_height_config(spec: TinyLlavaSpec):
-    return _board_pair_config(spec, height_channels=24)
+def _board_height_config(spec: TinyLlavaSpec, **options):
+    return _board_pair_config(spec, height_channels=24, **options)
+
+
+def _board_concept_config(spec: TinyLlavaSpec):
+    return _board_height_config(spec, concept_hidden=spec.vision_hidden)
 
 
 def _color_slot_processor(spec: TinyLlavaSpec) -> dict:
@@ -130,6 +134,10 @@ VISION_TOWERS: dict[str, VisionTower] = {
     # board-pairs plus each colour's top read in the board's window (vision.HeightReader,
     # trained on rendered goals by `reflectvlm pretrain-heights`): the goal's order
     "board-heights": VisionTower(_board_height_config, _color_slot_processor, "full", _pretrain_pixels),
+    # board-heights read into a few concepts per colour (vision.CONCEPTS: present, the
+    # facts, the top) from which alone the tokens are made: the language model can be
+    # trained on the true concepts and runs on the read ones (`pretrain-concepts`)
+    "board-concepts": VisionTower(_board_concept_config, _color_slot_processor, "full", _pretrain_pixels),
 }
 
 
@@ -248,7 +256,7 @@ def replace_vision_tower(model, processor, spec: TinyLlavaSpec, seed: int = 0):
 _GROWN_FIELDS = ("image_size", "hidden_size", "num_hidden_layers", "num_attention_heads", "conv_channels",
                  "pixel_hidden", "occupancy_grid", "global_tokens", "mask_pool", "shade_bins", "board_box")
 # the features a tower can grow by, in the order they follow each other in the slot inputs
-_GROWTHS = ("pair_distances", "height_channels")
+_GROWTHS = ("pair_distances", "height_channels", "concept_hidden")
 
 
 def _same_setting(old, new) -> bool:

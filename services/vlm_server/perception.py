@@ -274,6 +274,22 @@ def _sample_states(root: Path, held_out_from: int, train: bool, limit: int | Non
     return states
 
 
+def _training_and_held_out_states(data: Sequence[str], held_out: str, held_out_from: int, limit: int,
+                                  held_out_limit: int, seed: int) -> tuple[list, list]:
+    """Up to ``limit`` labelled states of training boards drawn from ``data`` and up to
+    ``held_out_limit`` of held-out boards from ``held_out``; refuses none of either."""
+    states = []
+    for root in data:
+        states += _sample_states(Path(root), held_out_from, True, None, seed)
+    random.Random(seed).shuffle(states)
+    states = states[:limit]
+    scored = _sample_states(Path(held_out), held_out_from, False, held_out_limit, seed)
+    if not states or not scored:
+        raise ValueError(f"no labelled states (episodes need piece_facts): {len(states)} training states in "
+                         f"{list(data)}, {len(scored)} held-out in {held_out}")
+    return states, scored
+
+
 def probe_perception(policy, train_data: str | Path, held_out_data: str | Path, held_out_from: int = 900,
                      train_states: int = 3000, held_out_states: int = 2000, seed: int = 0) -> dict:
     """Linear probes on the frozen tower of ``policy`` (a VLMPolicy with the colour-slot
@@ -363,16 +379,8 @@ def pretrain_tower(model, processor, settings: TowerPretraining, progress: bool 
     tower = model.model.vision_tower
     if not hasattr(tower, "slot_inputs"):
         raise ValueError(f"pre-training needs a colour-slot vision tower, this model has {type(tower).__name__}")
-    states = []
-    for root in settings.data:
-        states += _sample_states(Path(root), settings.held_out_from, True, None, settings.seed)
-    random.Random(settings.seed).shuffle(states)
-    states = states[: settings.max_states]
-    scored = _sample_states(Path(settings.held_out), settings.held_out_from, False, settings.held_out_states,
-                            settings.seed)
-    if not states or not scored:
-        raise ValueError(f"no labelled states (episodes need piece_facts): {len(states)} training states in "
-                         f"{settings.data}, {len(scored)} held-out in {settings.held_out}")
+    states, scored = _training_and_held_out_states(settings.data, settings.held_out, settings.held_out_from,
+                                                   settings.max_states, settings.held_out_states, settings.seed)
     heads = PerceptionHeads(tower.config.hidden_size)
     params = list(tower.parameters()) + list(heads.parameters())
     optimizer = torch.optim.AdamW(params, lr=settings.lr, weight_decay=0.01)
@@ -470,4 +478,169 @@ def pretrain_checkpoint(settings: TowerPretraining, out: str | Path, init: str |
               "train_seconds": round(time.time() - started, 1), **provenance(),
               "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     (out / "vision_record.json").write_text(json.dumps(record, indent=2) + "\n")
+    return record
+
+
+def true_concepts(label: StateLabels, goal: bool) -> torch.Tensor:
+    """What a frame truly shows, in the board-concepts tower's terms
+    ([NUM_CLASSES, len(vision.CONCEPTS)], the surfaces' rows zero): the goal frame has
+    every piece in the board, upright, with its top read; a current frame has the
+    state's facts, and the top of each piece in its goal (a piece stuck off its goal
+    shows in the window with no goal top)."""
+    from .vision import CLASS_NAMES, CONCEPT_FACTS, CONCEPT_TOP_RANGE, CONCEPTS
+
+    rows = torch.zeros(len(CLASS_NAMES), len(CONCEPTS))
+    for color in label.colors:
+        if goal:
+            facts = {"at_goal": True, "held": False, "upright": True, "misplaced": False}
+        else:
+            facts = label.facts[color]
+        in_board = bool(facts["at_goal"])
+        rows[CLASS_NAMES.index(color)] = torch.tensor(
+            [1.0, *(float(facts.get(f, False)) for f in CONCEPT_FACTS),
+             label.tops[color] / CONCEPT_TOP_RANGE if in_board else 0.0,
+             float(in_board or bool(facts.get("misplaced", False)))])
+    return rows
+
+
+def frame_label(path: str | Path) -> tuple[StateLabels | None, bool]:
+    """The labels of the state a collected frame shows and whether it is the goal
+    frame, from collect's layout ``ROOT/frames/TASK_INIT/{goal,NNN}.png``."""
+    path = Path(path)
+    try:
+        task, init_seed = (int(x) for x in path.parent.name.split("_"))
+        goal = path.stem == "goal"
+        t = 0 if goal else int(path.stem)
+    except ValueError as exc:
+        raise ValueError(f"expected a collected frame ROOT/frames/TASK_INIT/(goal|NNN).png, got {path}") from exc
+    return state_labels(path.parents[2], task, init_seed, t), goal
+
+
+@lru_cache(maxsize=200_000)
+def frame_concepts(path: str) -> torch.Tensor:
+    """:func:`true_concepts` of a collected frame (teacher forcing in train-vlm)."""
+    label, goal = frame_label(path)
+    if label is None:
+        raise ValueError(f"{path}: its episode records no piece_facts (collected before they were recorded)")
+    return true_concepts(label, goal)
+
+
+@dataclass
+class ConceptPretraining:
+    """``pretrain_concepts_checkpoint``'s settings: the concept head (the facts of
+    vision.CONCEPT_FACTS per colour, from the frozen slot tokens of current frames)
+    fitted on labelled states of training boards, scored on held-out ones."""
+
+    data: list[str]
+    held_out: str
+    states: int = 4000  # training states sampled from ``data`` (one current frame each)
+    held_out_states: int = 1000
+    held_out_from: int = 900
+    seed: int = 0
+
+
+def fit_concept_head(tower, processor, settings: ConceptPretraining) -> dict:
+    """Fit ``tower.concept_head`` (logistic regression on the frozen slot tokens) and
+    score the read concepts on held-out frames, by fact and class; the presence and
+    the tops are scored too (the tops as the share of related pairs they order)."""
+    fitted, scored = _training_and_held_out_states(settings.data, settings.held_out, settings.held_out_from,
+                                                   settings.states, settings.held_out_states, settings.seed)
+    from .vision import CONCEPT_FACTS, CONCEPTS
+
+    x, y = [], []
+    tokens = _slot_tokens(tower, processor, [s[0][1] for s in fitted])
+    for (_, label), t in zip(fitted, tokens, strict=True):
+        for color in label.colors:
+            x.append(t[COLORS.index(color)])
+            y.append([float(label.facts[color].get(f, False)) for f in CONCEPT_FACTS])
+    head = _fit_linear(torch.stack(x), torch.tensor(y))
+    with torch.no_grad():
+        tower.concept_head.weight.copy_(head.weight)
+        tower.concept_head.bias.copy_(head.bias)
+    tower.clear_token_cache()
+    predicted: dict[str, list[bool]] = {name: [] for name in (*CONCEPTS[:-2], "upright_off_goal", "top_order")}
+    truth: dict[str, list[bool]] = {name: [] for name in predicted}
+    for start in range(0, len(scored), 64):
+        chunk = scored[start:start + 64]
+        read = _read_concepts(tower, processor, [p for s in chunk for p in s[0][:2]])
+        for b, (_, label) in enumerate(chunk):
+            goal, current = read[2 * b], read[2 * b + 1]
+            for color in COLORS:
+                predicted["present"].append(bool(current[COLORS.index(color), 0] > 0.5))
+                truth["present"].append(color in label.colors)
+            for color in label.colors:
+                row = current[COLORS.index(color)]
+                for j, name in enumerate(CONCEPT_FACTS):
+                    predicted[name].append(bool(row[1 + j] > 0.5))
+                    truth[name].append(bool(label.facts[color].get(name, False)))
+                if not label.facts[color]["at_goal"]:
+                    predicted["upright_off_goal"].append(bool(row[3] > 0.5))
+                    truth["upright_off_goal"].append(label.facts[color]["upright"])
+            top = CONCEPTS.index("top")
+            for first in label.colors:
+                for second in label.colors:
+                    if first != second and (label.precedes[(first, second)] or label.precedes[(second, first)]):
+                        predicted["top_order"].append(bool(goal[COLORS.index(first), top]
+                                                           < goal[COLORS.index(second), top]))
+                        truth["top_order"].append(label.precedes[(first, second)])
+    return {"fitted_states": len(fitted), "fitted_cases": len(x), "held_out_states": len(scored),
+            **{name: _by_class(torch.tensor(predicted[name]), torch.tensor(truth[name])) for name in predicted}}
+
+
+def _frames(processor, paths: Sequence[str], batch: int = 32):
+    from PIL import Image
+
+    for start in range(0, len(paths), batch):
+        images = []
+        for p in paths[start:start + batch]:
+            with Image.open(p) as im:
+                images.append(im.convert("RGB"))
+        yield processor.image_processor(images, return_tensors="pt")["pixel_values"]
+
+
+def _slot_tokens(tower, processor, paths: Sequence[str]) -> torch.Tensor:
+    """The board-concepts tower's slot tokens under its bottleneck [N, T, D]."""
+    with torch.inference_mode():
+        return torch.cat([tower._slot_tokens(p.to(tower.dtype)).float() for p in _frames(processor, paths)])
+
+
+def _read_concepts(tower, processor, paths: Sequence[str]) -> torch.Tensor:
+    with torch.inference_mode():
+        return torch.cat([tower.read_concepts(p.to(tower.dtype)).float() for p in _frames(processor, paths)])
+
+
+def pretrain_concepts_checkpoint(settings: ConceptPretraining, out: str | Path, init: str) -> dict:
+    """Load ``init`` (a board-heights checkpoint, grown into board-concepts: the concept
+    embedding and mixer start afresh; or a board-concepts one, refitted), fit the
+    concept head, save the checkpoint to ``out`` with ``concepts_record.json``."""
+    import time
+
+    from services.common.provenance import provenance
+
+    from .model import TinyLlavaSpec, VLMPolicy, grow_vision_tower
+    from .vision import ColorSlotVisionModel
+
+    policy = VLMPolicy.load(init)
+    model, processor = policy.model, policy.processor
+    tower = model.model.vision_tower
+    if not isinstance(tower, ColorSlotVisionModel) or not tower.config.height_channels:
+        raise ValueError(f"the concept head needs a board-heights tower (pretrain-heights), {init} has "
+                         f"{type(tower).__name__}" + ("" if not isinstance(tower, ColorSlotVisionModel)
+                                                      else " without a height reader"))
+    grown = not tower.config.concept_hidden
+    if grown:
+        c = tower.config
+        spec = TinyLlavaSpec(vision="board-concepts", image_size=c.image_size, vision_hidden=c.hidden_size,
+                             vision_layers=c.num_hidden_layers, vision_heads=c.num_attention_heads)
+        torch.manual_seed(settings.seed)
+        model, processor = grow_vision_tower(model, processor, spec)
+        tower = model.model.vision_tower
+    started = time.time()
+    report = fit_concept_head(tower.eval(), processor, settings)
+    out = Path(out)
+    VLMPolicy(model.eval(), processor, "pretraining").save(out)
+    record = {"settings": {**settings.__dict__, "init": init, "grown": grown}, **report,
+              "train_seconds": round(time.time() - started, 1), **provenance(),
+              "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    (out / "concepts_record.json").write_text(json.dumps(record, indent=2) + "\n")
     return record

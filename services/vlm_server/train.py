@@ -17,6 +17,7 @@ import shutil
 import time
 from collections import Counter
 from collections.abc import Sequence
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -74,6 +75,11 @@ class TrainConfig:
     # words (each piece's facts and expert status, from the language model); 0: off
     readout_weight: float = 0.0
     kinds: list[str] = field(default_factory=lambda: ["propose", "reflect"])  # example kinds trained on
+    # a board-concepts tower's tokens made from each frame's true concepts instead of
+    # the read ones (perception.frame_concepts; the perception under the bottleneck is
+    # not run): the language model learns to plan from what is there to see
+    teacher_concepts: bool = False
+    tower_lr: float | None = None  # the vision tower's own learning rate (None: lr)
 
     def fingerprint(self) -> str:
         """What a resume point must agree on (threads and checkpoint spacing may change)."""
@@ -169,6 +175,22 @@ class FrameCache:
                 self.frames[path] = (frame * 255).round().to(torch.uint8) if self._uint8 else frame
         stacked = torch.stack([self.frames[p] for p in paths])
         return stacked.float() / 255 if self._uint8 else stacked
+
+
+class BlankFrames(FrameCache):
+    """Black frames of the model's size: under teacher forcing the tower makes its
+    tokens from the true concepts, so the pixels are never read (or decoded)."""
+
+    def pixels(self, paths: Sequence[str]) -> torch.Tensor:
+        side = self.processor.image_processor.crop_size["height"]
+        return torch.zeros(len(paths), 3, side, side)
+
+
+def _forced_concepts(tower, batch: list[Example]):
+    """The tower forced to every image's true concepts, in the batch's image order."""
+    from .perception import frame_concepts
+
+    return tower.forcing(torch.stack([frame_concepts(p) for e in batch for p in e.images]))
 
 
 def _tokens_per_image(processor) -> int:
@@ -277,14 +299,26 @@ def train(config: TrainConfig, progress: bool = True) -> dict:
         raise ValueError(f"no training examples with task seed < {config.held_out_from} in {config.data}")
     model, processor = build_model(config)
     model.train()
+    tower = _base_model(model).model.vision_tower
+    if config.teacher_concepts and not getattr(tower.config, "concept_hidden", 0):
+        raise ValueError("teacher_concepts needs a board-concepts tower (reflectvlm pretrain-concepts), "
+                         f"this model has {type(tower).__name__}")
+    if config.teacher_concepts and config.perception_weight:
+        raise ValueError("teacher_concepts and perception_weight exclude each other: with forced concepts the "
+                         "slot read-outs would read the true concepts back")
     perception = _perception(config, model)
     readout = _readout(config, model)
+    tower_ids = {id(p) for p in tower.parameters()}
     params = [p for p in model.parameters() if p.requires_grad]
     if perception is not None:
         params += list(perception[0].parameters())
     if readout is not None:
         params += list(readout.parameters())
-    optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
+    groups = [{"params": [p for p in params if id(p) not in tower_ids]},
+              {"params": [p for p in params if id(p) in tower_ids],
+               "lr": config.tower_lr if config.tower_lr is not None else config.lr}]
+    groups = [g for g in groups if g["params"]]
+    optimizer = torch.optim.AdamW(groups, lr=config.lr, weight_decay=config.weight_decay)
     steps_per_epoch = math.ceil(len(train_set) / config.batch_size)
     total = max(1, int(steps_per_epoch * config.epochs))
     warmup = max(1, int(config.warmup * total))
@@ -301,7 +335,7 @@ def train(config: TrainConfig, progress: bool = True) -> dict:
         ("tower", perception[0] if perception is not None else None), ("readout", readout)) if module is not None})
     first_step, losses, elapsed = _load_progress(resume, config, model, optimizer, scheduler, heads)
     batches = _batches(train_set, config.batch_size, config.seed)
-    frames = FrameCache(processor)
+    frames = BlankFrames(processor) if config.teacher_concepts else FrameCache(processor)
     for _ in range(first_step):  # replay the data order up to the resume point
         next(batches)
     session_started = time.time()
@@ -311,13 +345,14 @@ def train(config: TrainConfig, progress: bool = True) -> dict:
         batch = next(batches)
         inputs = collate(processor, batch, frames)
         labels = _state_labels(batch) if readout is not None or perception is not None else None
-        if readout is None:
-            loss = loss_sharing_prefix(model, inputs)
-        else:
-            loss, hidden, offset = loss_sharing_prefix(model, inputs, hidden=True)
-            extra = _readout_loss(readout, processor.tokenizer, inputs["input_ids"], hidden, offset, labels)
-            if extra is not None:
-                loss = loss + config.readout_weight * extra
+        with _forced_concepts(tower, batch) if config.teacher_concepts else nullcontext():
+            if readout is None:
+                loss = loss_sharing_prefix(model, inputs)
+            else:
+                loss, hidden, offset = loss_sharing_prefix(model, inputs, hidden=True)
+                extra = _readout_loss(readout, processor.tokenizer, inputs["input_ids"], hidden, offset, labels)
+                if extra is not None:
+                    loss = loss + config.readout_weight * extra
         if perception is not None:
             extra = _perception_loss(*perception, batch, labels)
             if extra is not None:
@@ -465,12 +500,18 @@ def _load_progress(resume: Path, config: TrainConfig, model, optimizer, schedule
 
 
 def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: int = 8,
-                      progress: bool = True) -> dict:
+                      progress: bool = True, true_concepts: bool = False) -> dict:
     """A proposal is right when it is in the expert's acceptable set; exact match is
     beside it; both broken down by the expert's verb. Where the states carry their
     labels, the pick-up states also by regime (``perception.pick_up_regime``) with what
-    was picked when wrong (the picked piece's expert status, or the other verb)."""
+    was picked when wrong (the picked piece's expert status, or the other verb).
+    ``true_concepts``: a board-concepts tower sees each frame's true concepts instead
+    of reading them (what the policy plans given perfect perception)."""
     from .perception import pick_up_regime, state_labels
+
+    tower = _base_model(policy.model).model.vision_tower
+    if true_concepts and not getattr(tower.config, "concept_hidden", 0):
+        raise ValueError(f"true_concepts needs a board-concepts tower, this model has {type(tower).__name__}")
 
     right, exact = Counter(), Counter()
     totals = Counter()
@@ -480,7 +521,9 @@ def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: in
         chunk = examples[start : start + batch_size]
         requests = [ScoreRequest(e.prompt, [np.asarray(_image(p)) for p in e.images], candidates_for(e.colors))
                     for e in chunk]
-        for example, ranked in zip(chunk, policy.score(requests), strict=True):
+        with _forced_concepts(tower, chunk) if true_concepts else nullcontext():
+            scores = policy.score(requests)
+        for example, ranked in zip(chunk, scores, strict=True):
             best = ranked[0][0]
             verb = parse_action(example.answer).verb
             totals[verb] += 1

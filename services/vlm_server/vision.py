@@ -31,6 +31,7 @@ import hashlib
 import math
 from collections import OrderedDict
 from collections.abc import Sequence
+from contextlib import contextmanager
 
 import numpy as np
 import torch
@@ -57,6 +58,12 @@ FOURIER_BANDS = 4
 TOP_SCALE = 4.0  # voxels: the height reader regresses tops in these units (about their spread)
 TOP_FEATURE_SCALE = 8.0  # voxels: tops enter the slot features divided by this (a tall goal is ~10)
 HEIGHT_FEATURES = 2 + 2 * FOURIER_BANDS  # present, top, Fourier features of the top
+# The board-concepts tower's bottleneck, per colour slot: what a planner needs of a
+# frame, each in [0, 1] (perception.true_concepts gives the true values).
+CONCEPT_FACTS = ("at_goal", "held", "upright", "misplaced")  # read by the concept head from the slot token
+CONCEPTS = ("present", *CONCEPT_FACTS, "top", "top_read")  # top: read in the board's window / CONCEPT_TOP_RANGE
+CONCEPT_TOP_RANGE = 16.0  # voxels (a tall goal is about 10)
+CONCEPT_MIN_AREA = 20.0  # pixels of the frame at its full size: a colour counts as present from here
 
 
 class ColorSlotVisionConfig(PretrainedConfig):
@@ -67,7 +74,7 @@ class ColorSlotVisionConfig(PretrainedConfig):
                  occupancy_grid: int = 8, global_tokens: int = 4, mask_pool: int = 1, shade_bins: int = 0,
                  board_box: Sequence[float] | None = None, pair_distances: Sequence[int] = (),
                  pair_shade_bins: int = 4, height_channels: int = 0, height_min_area: float = 2.0,
-                 **kwargs) -> None:
+                 concept_hidden: int = 0, **kwargs) -> None:
         super().__init__(**kwargs)
         if image_size % (TOKEN_GRID * 4):
             raise ValueError(f"image_size must be a multiple of {TOKEN_GRID * 4}, got {image_size}")
@@ -115,6 +122,16 @@ class ColorSlotVisionConfig(PretrainedConfig):
                              f"got {height_channels} and {height_min_area}")
         self.height_channels = int(height_channels)
         self.height_min_area = float(height_min_area)
+        # > 0: the tokens are made from CONCEPTS alone (a concept bottleneck): the slot
+        # tokens above are read into each colour's facts, which with its read top are
+        # embedded and mixed again at this width; so the language model can be trained
+        # on the true concepts (ColorSlotVisionModel.forcing) and run on the read ones
+        if concept_hidden and not height_channels:
+            raise ValueError("concept_hidden needs height_channels: the concepts carry the tops the reader reads")
+        if concept_hidden < 0 or (concept_hidden and concept_hidden != hidden_size):
+            raise ValueError(f"concept_hidden must be 0 or the tower's hidden_size {hidden_size} (the tokens' width), "
+                             f"got {concept_hidden}")
+        self.concept_hidden = int(concept_hidden)
 
     @property
     def patch_size(self) -> int:
@@ -316,8 +333,32 @@ class ColorSlotVisionModel(PreTrainedModel):
                                            activation="gelu", batch_first=True, norm_first=True)
         self.mixer = nn.TransformerEncoder(layer, config.num_hidden_layers, enable_nested_tensor=False)
         self.norm = nn.LayerNorm(d)
+        if config.concept_hidden:
+            self.concept_head = nn.Linear(d, len(CONCEPT_FACTS))  # fitted by `reflectvlm pretrain-concepts`
+            self.concept_embed = nn.Sequential(nn.Linear(len(CONCEPTS) + 2 * FOURIER_BANDS, d), nn.GELU(),
+                                               nn.Linear(d, d))
+            self.concept_slots = nn.Parameter(torch.randn(NUM_CLASSES, d) * 0.02)
+            self.concept_globals = nn.Parameter(torch.randn(config.global_tokens, d) * 0.02)
+            self.concept_mixer = nn.TransformerEncoder(layer, config.num_hidden_layers, enable_nested_tensor=False)
+            self.concept_norm = nn.LayerNorm(d)
+        self._forced: torch.Tensor | None = None
         self._token_cache: OrderedDict[bytes, torch.Tensor] = OrderedDict()
         self.post_init()
+
+    @contextmanager
+    def forcing(self, concepts: torch.Tensor):
+        """Teacher forcing: inside, the tokens of the next forward passes are made from
+        ``concepts`` [images, NUM_CLASSES, len(CONCEPTS)] (the true ones, one row per
+        image of the batch in order) instead of the concepts read off the pixels."""
+        if not self.config.concept_hidden:
+            raise ValueError("forcing concepts needs a board-concepts tower (concept_hidden > 0)")
+        if concepts.dim() != 3 or tuple(concepts.shape[1:]) != (NUM_CLASSES, len(CONCEPTS)):
+            raise ValueError(f"concepts must be [images, {NUM_CLASSES}, {len(CONCEPTS)}], got {tuple(concepts.shape)}")
+        self._forced = concepts
+        try:
+            yield self
+        finally:
+            self._forced = None
 
     def clear_token_cache(self) -> None:
         """Forget the cached tokens (after changing weights in place)."""
@@ -405,7 +446,11 @@ class ColorSlotVisionModel(PreTrainedModel):
 
     def forward(self, pixel_values: torch.Tensor, output_hidden_states: bool | None = None,
                 return_dict: bool | None = True, **kwargs) -> BaseModelOutputWithPooling:
-        if self.training or torch.is_grad_enabled():
+        if self._forced is not None:
+            if len(self._forced) != len(pixel_values):
+                raise ValueError(f"forced concepts for {len(self._forced)} images, the batch has {len(pixel_values)}")
+            tokens = self.concept_tokens(self._forced.to(self.slot_embedding.dtype))
+        elif self.training or torch.is_grad_enabled():
             tokens = self._tokens(pixel_values)
         else:
             tokens = self._cached_tokens(pixel_values)
@@ -439,6 +484,11 @@ class ColorSlotVisionModel(PreTrainedModel):
         return torch.stack(rows)
 
     def _tokens(self, pixel_values: torch.Tensor) -> torch.Tensor:
+        if self.config.concept_hidden:
+            return self.concept_tokens(self.read_concepts(pixel_values))
+        return self._slot_tokens(pixel_values)
+
+    def _slot_tokens(self, pixel_values: torch.Tensor) -> torch.Tensor:
         pixels = pixel_values.to(self.slot_embedding.dtype)
         slots, features = self.slot_inputs(pixels)
         slot_tokens = self.slot_mlp(slots) + self.slot_embedding
@@ -446,6 +496,32 @@ class ColorSlotVisionModel(PreTrainedModel):
         pooled = nn.functional.adaptive_avg_pool2d(features, (g, self.config.global_tokens // g))
         global_tokens = self.global_proj(pooled.flatten(2).transpose(1, 2)) + self.global_embedding
         return self.norm(self.mixer(torch.cat([slot_tokens, global_tokens], 1)))
+
+    def read_concepts(self, pixel_values: torch.Tensor) -> torch.Tensor:
+        """What the frames show, per class: [B, NUM_CLASSES, len(CONCEPTS)] in [0, 1]
+        (the surfaces' rows zero): presence from the frame's masks, the facts from the
+        slot tokens by the concept head, the tops from the height reader. The
+        perception under the bottleneck is fixed here (trained by pretrain-vision,
+        pretrain-heights and pretrain-concepts): no gradients flow into it."""
+        with torch.no_grad():
+            tokens = self._slot_tokens(pixel_values)
+            facts = torch.sigmoid(self.concept_head(tokens[:, : len(COLORS)]).float())
+            full = pixel_values.float()
+            area = self.masks(full)[:, : len(COLORS)].flatten(2).sum(2) * self.config.mask_pool ** 2
+            tops, in_window = self.piece_tops(*self.board_masks(full))
+            concepts = torch.cat([(area >= CONCEPT_MIN_AREA).float()[..., None], facts,
+                                  (tops.clamp(min=0) / CONCEPT_TOP_RANGE * in_window)[..., None],
+                                  in_window[..., None]], -1)
+            surfaces = concepts.new_zeros(concepts.shape[0], NUM_CLASSES - len(COLORS), len(CONCEPTS))
+            return torch.cat([concepts, surfaces], 1)
+
+    def concept_tokens(self, concepts: torch.Tensor) -> torch.Tensor:
+        """[B, NUM_CLASSES, len(CONCEPTS)] -> the tokens [B, num_tokens, hidden]."""
+        concepts = concepts.to(self.concept_slots.dtype)
+        top = concepts[..., CONCEPTS.index("top"), None] * (CONCEPT_TOP_RANGE / TOP_FEATURE_SCALE)
+        slots = self.concept_embed(torch.cat([concepts, fourier(top)], -1)) + self.concept_slots
+        glob = self.concept_globals.expand(len(concepts), -1, -1)
+        return self.concept_norm(self.concept_mixer(torch.cat([slots, glob], 1)))
 
 
 AutoConfig.register(MODEL_TYPE, ColorSlotVisionConfig)

@@ -1,0 +1,149 @@
+"""The board-concepts tower: tokens made from a few concepts per colour (present, the
+facts, the read top), teacher forcing with the true concepts, growing a board-heights
+tower into it, fitting its concept head, and train-vlm on the true concepts."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from services.common.actions import COLORS
+from services.sim_worker.assembly.generator import generate_board
+from services.vlm_server.model import (
+    TinyLlavaSpec,
+    VLMPolicy,
+    build_processor,
+    build_tiny_model,
+    build_tokenizer,
+    grow_vision_tower,
+)
+from services.vlm_server.vision import CLASS_NAMES, CONCEPTS, NUM_CLASSES, ColorSlotVisionModel
+
+HEIGHTS = TinyLlavaSpec(vision="board-heights", image_size=112, vision_hidden=32, vision_layers=1, text_hidden=32,
+                        text_layers=1, text_heads=2)
+CONCEPT_SPEC = TinyLlavaSpec(**{**HEIGHTS.__dict__, "vision": "board-concepts"})
+
+
+def _tower(spec: TinyLlavaSpec) -> ColorSlotVisionModel:
+    return build_tiny_model(spec, build_tokenizer(), seed=1).model.vision_tower.eval()
+
+
+def test_tokens_come_from_the_read_concepts_and_forcing_replaces_them():
+    tower = _tower(CONCEPT_SPEC)
+    pixels = torch.rand(2, 3, 112, 112, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        read = tower.read_concepts(pixels)
+        assert read.shape == (2, NUM_CLASSES, len(CONCEPTS))
+        assert read.min() >= 0 and read.max() <= 1
+        assert (read[:, len(CLASS_NAMES) - 3:] == 0).all()  # the surfaces carry no concepts
+        tokens = tower(pixels).last_hidden_state
+        assert torch.allclose(tokens, tower.concept_tokens(read), atol=1e-5)
+        true = torch.zeros_like(read)
+        true[:, 0, :3] = 1.0  # red: present, in the board, held (whatever the pixels show)
+        with tower.forcing(true):
+            forced = tower(pixels).last_hidden_state
+        assert torch.allclose(forced, tower.concept_tokens(true), atol=1e-5)
+        assert (forced - tokens).abs().max() > 1e-3
+        assert torch.allclose(tower(pixels).last_hidden_state, tokens, atol=1e-5)  # forcing ends with the block
+    with pytest.raises(ValueError, match=r"concepts must be \[images, "):
+        with tower.forcing(torch.zeros(2, NUM_CLASSES)):
+            pass
+    with pytest.raises(ValueError, match="forced concepts for 1 images, the batch has 2"):
+        with torch.no_grad(), tower.forcing(true[:1]):
+            tower(pixels)
+    with pytest.raises(ValueError, match="needs a board-concepts tower"):
+        with _tower(HEIGHTS).forcing(true):
+            pass
+
+
+def test_a_board_heights_tower_grows_into_concepts_keeping_what_it_reads():
+    tok = build_tokenizer()
+    model, processor = build_tiny_model(HEIGHTS, tok, seed=1), build_processor(tok, HEIGHTS)
+    old = model.model.vision_tower.eval()
+    pixels = torch.rand(2, 3, 112, 112, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        before = old._tokens(pixels)
+    model, processor = grow_vision_tower(model, processor, CONCEPT_SPEC)
+    tower = model.model.vision_tower.eval()
+    assert tower.config.concept_hidden == 32 and hasattr(tower, "concept_head")
+    with torch.no_grad():
+        assert torch.allclose(tower._slot_tokens(pixels), before, atol=1e-5)  # the trunk is the old tower
+    with pytest.raises(ValueError, match="grows only by features it lacks"):
+        grow_vision_tower(model, processor, CONCEPT_SPEC)
+
+
+def test_concept_settings_are_checked():
+    from services.vlm_server.vision import ColorSlotVisionConfig
+
+    with pytest.raises(ValueError, match="concept_hidden needs height_channels"):
+        ColorSlotVisionConfig(image_size=112, hidden_size=32, concept_hidden=32)
+    with pytest.raises(ValueError, match="concept_hidden must be 0 or the tower's hidden_size 32"):
+        ColorSlotVisionConfig(image_size=112, hidden_size=32, board_box=(0.1, 0.1, 0.9, 0.9), height_channels=8,
+                              concept_hidden=16)
+
+
+def test_true_concepts_the_concept_head_and_teacher_forced_training(tmp_path):
+    from orchestrator.cli import main
+    from services.vlm_server.perception import (ConceptPretraining, frame_concepts, frame_label,
+                                                pretrain_concepts_checkpoint)
+    from services.vlm_server.train import TrainConfig, train
+
+    data = tmp_path / "data"
+    assert main(["collect", "--tasks", "seeds:3-4", "--inits", "1", "--image-size", "112", "--workers", "1",
+                 "--quiet", "--out", str(data)]) == 0
+    torch.set_num_threads(1)
+    rows = json.loads((data / "llava.json").read_text())
+    row = next(r for r in rows if r["kind"] == "propose" and r["t"] > 0)
+    goal_path, current_path = (str(data / p) for p in row["image"])
+    label, is_goal = frame_label(current_path)
+    assert not is_goal and frame_label(goal_path)[1]
+    goal, current = frame_concepts(goal_path), frame_concepts(current_path)
+    for color in label.colors:
+        k = CLASS_NAMES.index(color)
+        assert goal[k].tolist()[:5] == [1.0, 1.0, 0.0, 1.0, 0.0]  # present, in the board, not held, upright
+        assert goal[k, CONCEPTS.index("top")] > 0
+        facts = label.facts[color]
+        assert current[k, 1:4].tolist() == [float(facts["at_goal"]), float(facts["held"]), float(facts["upright"])]
+        assert (current[k, CONCEPTS.index("top")] > 0) == facts["at_goal"]
+    absent = [CLASS_NAMES.index(c) for c in CLASS_NAMES if c not in label.colors]
+    assert (goal[absent] == 0).all()
+    with pytest.raises(ValueError, match="expected a collected frame"):
+        frame_label(tmp_path / "frames" / "x" / "goal.png")
+
+    tok = build_tokenizer()
+    heights = tmp_path / "heights"
+    VLMPolicy(build_tiny_model(HEIGHTS, tok, seed=1), build_processor(tok, HEIGHTS), "test").save(heights)
+    settings = ConceptPretraining(data=[str(data)], held_out=str(data), states=20, held_out_states=6,
+                                  held_out_from=4)
+    record = pretrain_concepts_checkpoint(settings, tmp_path / "concepts", str(heights))
+    assert record["settings"]["grown"] and 0 < record["held_out_states"] <= 6
+    assert record["present"]["cases"] == record["held_out_states"] * len(COLORS)
+    assert record["at_goal"]["cases"] == record["held_out_states"] * len(generate_board(4).pieces)
+    assert 0 <= record["upright_off_goal"]["accuracy"] <= 1 and record["top_order"]["cases"] > 0
+    saved = VLMPolicy.load(tmp_path / "concepts").model.model.vision_tower
+    assert saved.config.concept_hidden == 32 and saved.concept_head.weight.abs().max() > 0
+
+    config = TrainConfig(data=[str(data)], out=str(tmp_path / "vlm"), init=str(tmp_path / "concepts"),
+                         epochs=1, batch_size=4, max_examples=8, held_out_from=4, eval_examples=4,
+                         kinds=["propose"], teacher_concepts=True, tower_lr=1e-3, checkpoint_every=0)
+    trained = train(config, progress=False)
+    assert trained["steps"] >= 1 and trained["held_out"]["states"] > 0
+    after = VLMPolicy.load(tmp_path / "vlm").model.model.vision_tower.state_dict()
+    before = saved.state_dict()
+    assert torch.allclose(after["concept_head.weight"].float(), before["concept_head.weight"].float())  # not trained
+    assert not torch.allclose(after["concept_slots"].float(), before["concept_slots"].float())  # trained
+    from services.vlm_server.train import evaluate_accuracy, load_examples
+
+    policy = VLMPolicy.load(tmp_path / "vlm")
+    held_out = [e for e in load_examples([str(data)]) if e.kind == "propose" and e.task == 4]
+    read, true = (evaluate_accuracy(policy, held_out, progress=False, true_concepts=t) for t in (False, True))
+    assert read["states"] == true["states"] == len(held_out)
+    with pytest.raises(ValueError, match="true_concepts needs a board-concepts tower"):
+        evaluate_accuracy(VLMPolicy.load(heights), held_out, progress=False, true_concepts=True)
+    with pytest.raises(ValueError, match="exclude each other"):
+        train(TrainConfig(**{**config.__dict__, "perception_weight": 0.5, "out": str(tmp_path / "x")}),
+              progress=False)
+    with pytest.raises(ValueError, match="needs a board-concepts tower"):
+        train(TrainConfig(**{**config.__dict__, "init": str(heights), "out": str(tmp_path / "y")}), progress=False)
