@@ -496,8 +496,9 @@ def true_concepts(label: StateLabels, goal: bool) -> torch.Tensor:
         else:
             facts = label.facts[color]
         in_board = bool(facts["at_goal"])
+        facts = {**facts, "present": True}
         rows[CLASS_NAMES.index(color)] = torch.tensor(
-            [1.0, *(float(facts.get(f, False)) for f in CONCEPT_FACTS),
+            [*(float(facts.get(f, False)) for f in CONCEPT_FACTS),
              label.tops[color] / CONCEPT_TOP_RANGE if in_board else 0.0,
              float(in_board or bool(facts.get("misplaced", False)))])
     return rows
@@ -513,7 +514,15 @@ def frame_label(path: str | Path) -> tuple[StateLabels | None, bool]:
         t = 0 if goal else int(path.stem)
     except ValueError as exc:
         raise ValueError(f"expected a collected frame ROOT/frames/TASK_INIT/(goal|NNN).png, got {path}") from exc
-    return state_labels(path.parents[2], task, init_seed, t), goal
+    root = path.parents[2]
+    label = state_labels(root, task, init_seed, t)
+    if label is None and not goal:
+        record = _episode(str(root / "episodes" / f"{task}_{init_seed}.json"))
+        if t == len(record["steps"]) and record.get("success"):
+            # the frame after the last action of a success (a reflect example's future):
+            # every piece in its goal, as in the goal frame
+            return state_labels(root, task, init_seed, 0), True
+    return label, goal
 
 
 @lru_cache(maxsize=200_000)
@@ -540,25 +549,32 @@ class ConceptPretraining:
 
 
 def fit_concept_head(tower, processor, settings: ConceptPretraining) -> dict:
-    """Fit ``tower.concept_head`` (logistic regression on the frozen slot tokens) and
-    score the read concepts on held-out frames, by fact and class; the presence and
-    the tops are scored too (the tops as the share of related pairs they order)."""
+    """Fit ``tower.concept_head`` (logistic regressions on the frozen slot tokens: of
+    every colour whether it is present, of the present ones their facts) and score the
+    read concepts on held-out frames, by fact and class; the tops too, as the share
+    of related pairs the goal frame's read tops order."""
     fitted, scored = _training_and_held_out_states(settings.data, settings.held_out, settings.held_out_from,
                                                    settings.states, settings.held_out_states, settings.seed)
     from .vision import CONCEPT_FACTS, CONCEPTS
 
-    x, y = [], []
+    # presence on every colour's slot; the facts on the present pieces' slots only (one
+    # boundary for both costs at_goal 3 points and upright 5: absent slots look unlike either)
+    every, present, facts = [], [], []
     tokens = _slot_tokens(tower, processor, [s[0][1] for s in fitted])
     for (_, label), t in zip(fitted, tokens, strict=True):
-        for color in label.colors:
-            x.append(t[COLORS.index(color)])
-            y.append([float(label.facts[color].get(f, False)) for f in CONCEPT_FACTS])
-    head = _fit_linear(torch.stack(x), torch.tensor(y))
+        for color in COLORS:
+            every.append(t[COLORS.index(color)])
+            present.append([float(color in label.colors)])
+            if color in label.colors:
+                facts.append((t[COLORS.index(color)], [float(label.facts[color].get(f, False))
+                                                       for f in CONCEPT_FACTS[1:]]))
+    presence = _fit_linear(torch.stack(every), torch.tensor(present))
+    head = _fit_linear(torch.stack([x for x, _ in facts]), torch.tensor([y for _, y in facts]))
     with torch.no_grad():
-        tower.concept_head.weight.copy_(head.weight)
-        tower.concept_head.bias.copy_(head.bias)
+        tower.concept_head.weight.copy_(torch.cat([presence.weight, head.weight]))
+        tower.concept_head.bias.copy_(torch.cat([presence.bias, head.bias]))
     tower.clear_token_cache()
-    predicted: dict[str, list[bool]] = {name: [] for name in (*CONCEPTS[:-2], "upright_off_goal", "top_order")}
+    predicted: dict[str, list[bool]] = {name: [] for name in (*CONCEPT_FACTS, "upright_off_goal", "top_order")}
     truth: dict[str, list[bool]] = {name: [] for name in predicted}
     for start in range(0, len(scored), 64):
         chunk = scored[start:start + 64]
@@ -570,11 +586,11 @@ def fit_concept_head(tower, processor, settings: ConceptPretraining) -> dict:
                 truth["present"].append(color in label.colors)
             for color in label.colors:
                 row = current[COLORS.index(color)]
-                for j, name in enumerate(CONCEPT_FACTS):
-                    predicted[name].append(bool(row[1 + j] > 0.5))
+                for j, name in enumerate(CONCEPT_FACTS[1:], 1):
+                    predicted[name].append(bool(row[j] > 0.5))
                     truth[name].append(bool(label.facts[color].get(name, False)))
                 if not label.facts[color]["at_goal"]:
-                    predicted["upright_off_goal"].append(bool(row[3] > 0.5))
+                    predicted["upright_off_goal"].append(bool(row[CONCEPTS.index("upright")] > 0.5))
                     truth["upright_off_goal"].append(label.facts[color]["upright"])
             top = CONCEPTS.index("top")
             for first in label.colors:
@@ -583,7 +599,7 @@ def fit_concept_head(tower, processor, settings: ConceptPretraining) -> dict:
                         predicted["top_order"].append(bool(goal[COLORS.index(first), top]
                                                            < goal[COLORS.index(second), top]))
                         truth["top_order"].append(label.precedes[(first, second)])
-    return {"fitted_states": len(fitted), "fitted_cases": len(x), "held_out_states": len(scored),
+    return {"fitted_states": len(fitted), "fitted_cases": len(facts), "held_out_states": len(scored),
             **{name: _by_class(torch.tensor(predicted[name]), torch.tensor(truth[name])) for name in predicted}}
 
 

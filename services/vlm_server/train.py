@@ -177,15 +177,6 @@ class FrameCache:
         return stacked.float() / 255 if self._uint8 else stacked
 
 
-class BlankFrames(FrameCache):
-    """Black frames of the model's size: under teacher forcing the tower makes its
-    tokens from the true concepts, so the pixels are never read (or decoded)."""
-
-    def pixels(self, paths: Sequence[str]) -> torch.Tensor:
-        side = self.processor.image_processor.crop_size["height"]
-        return torch.zeros(len(paths), 3, side, side)
-
-
 def _forced_concepts(tower, batch: list[Example]):
     """The tower forced to every image's true concepts, in the batch's image order."""
     from .perception import frame_concepts
@@ -335,7 +326,7 @@ def train(config: TrainConfig, progress: bool = True) -> dict:
         ("tower", perception[0] if perception is not None else None), ("readout", readout)) if module is not None})
     first_step, losses, elapsed = _load_progress(resume, config, model, optimizer, scheduler, heads)
     batches = _batches(train_set, config.batch_size, config.seed)
-    frames = BlankFrames(processor) if config.teacher_concepts else FrameCache(processor)
+    frames = FrameCache(processor)
     for _ in range(first_step):  # replay the data order up to the resume point
         next(batches)
     session_started = time.time()

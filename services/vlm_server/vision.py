@@ -60,10 +60,12 @@ TOP_FEATURE_SCALE = 8.0  # voxels: tops enter the slot features divided by this 
 HEIGHT_FEATURES = 2 + 2 * FOURIER_BANDS  # present, top, Fourier features of the top
 # The board-concepts tower's bottleneck, per colour slot: what a planner needs of a
 # frame, each in [0, 1] (perception.true_concepts gives the true values).
-CONCEPT_FACTS = ("at_goal", "held", "upright", "misplaced")  # read by the concept head from the slot token
-CONCEPTS = ("present", *CONCEPT_FACTS, "top", "top_read")  # top: read in the board's window / CONCEPT_TOP_RANGE
+# present: the colour is one of this board's pieces (a mask's area cannot tell: an
+# absent colour's class takes up to 2000 pixels of the table and board in 10 % of the
+# held-out frames); the rest are the piece facts. All read by the concept head.
+CONCEPT_FACTS = ("present", "at_goal", "held", "upright", "misplaced")
+CONCEPTS = (*CONCEPT_FACTS, "top", "top_read")  # top: read in the board's window / CONCEPT_TOP_RANGE
 CONCEPT_TOP_RANGE = 16.0  # voxels (a tall goal is about 10)
-CONCEPT_MIN_AREA = 20.0  # pixels of the frame at its full size: a colour counts as present from here
 
 
 class ColorSlotVisionConfig(PretrainedConfig):
@@ -349,7 +351,10 @@ class ColorSlotVisionModel(PreTrainedModel):
     def forcing(self, concepts: torch.Tensor):
         """Teacher forcing: inside, the tokens of the next forward passes are made from
         ``concepts`` [images, NUM_CLASSES, len(CONCEPTS)] (the true ones, one row per
-        image of the batch in order) instead of the concepts read off the pixels."""
+        image of the batch in order) instead of the concepts read off the pixels, for
+        every colour they mark present; the other colours (not in this puzzle) are read
+        as at run time, so the language model learns to pass over what the tower makes
+        of colours the prompt does not list."""
         if not self.config.concept_hidden:
             raise ValueError("forcing concepts needs a board-concepts tower (concept_hidden > 0)")
         if concepts.dim() != 3 or tuple(concepts.shape[1:]) != (NUM_CLASSES, len(CONCEPTS)):
@@ -449,7 +454,10 @@ class ColorSlotVisionModel(PreTrainedModel):
         if self._forced is not None:
             if len(self._forced) != len(pixel_values):
                 raise ValueError(f"forced concepts for {len(self._forced)} images, the batch has {len(pixel_values)}")
-            tokens = self.concept_tokens(self._forced.to(self.slot_embedding.dtype))
+            forced = self._forced.to(pixel_values.device, torch.float32)
+            read = self.read_concepts(pixel_values)
+            present = forced[..., CONCEPTS.index("present"), None] > 0.5
+            tokens = self.concept_tokens(torch.where(present, forced, read))
         elif self.training or torch.is_grad_enabled():
             tokens = self._tokens(pixel_values)
         else:
@@ -499,18 +507,15 @@ class ColorSlotVisionModel(PreTrainedModel):
 
     def read_concepts(self, pixel_values: torch.Tensor) -> torch.Tensor:
         """What the frames show, per class: [B, NUM_CLASSES, len(CONCEPTS)] in [0, 1]
-        (the surfaces' rows zero): presence from the frame's masks, the facts from the
-        slot tokens by the concept head, the tops from the height reader. The
+        (the surfaces' rows zero): presence and the facts from the slot tokens by the
+        concept head, the tops from the height reader. The
         perception under the bottleneck is fixed here (trained by pretrain-vision,
         pretrain-heights and pretrain-concepts): no gradients flow into it."""
         with torch.no_grad():
             tokens = self._slot_tokens(pixel_values)
             facts = torch.sigmoid(self.concept_head(tokens[:, : len(COLORS)]).float())
-            full = pixel_values.float()
-            area = self.masks(full)[:, : len(COLORS)].flatten(2).sum(2) * self.config.mask_pool ** 2
-            tops, in_window = self.piece_tops(*self.board_masks(full))
-            concepts = torch.cat([(area >= CONCEPT_MIN_AREA).float()[..., None], facts,
-                                  (tops.clamp(min=0) / CONCEPT_TOP_RANGE * in_window)[..., None],
+            tops, in_window = self.piece_tops(*self.board_masks(pixel_values.float()))
+            concepts = torch.cat([facts, (tops.clamp(min=0) / CONCEPT_TOP_RANGE * in_window)[..., None],
                                   in_window[..., None]], -1)
             surfaces = concepts.new_zeros(concepts.shape[0], NUM_CLASSES - len(COLORS), len(CONCEPTS))
             return torch.cat([concepts, surfaces], 1)

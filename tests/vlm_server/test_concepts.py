@@ -44,7 +44,9 @@ def test_tokens_come_from_the_read_concepts_and_forcing_replaces_them():
         true[:, 0, :3] = 1.0  # red: present, in the board, held (whatever the pixels show)
         with tower.forcing(true):
             forced = tower(pixels).last_hidden_state
-        assert torch.allclose(forced, tower.concept_tokens(true), atol=1e-5)
+        mixed = read.clone()
+        mixed[:, 0] = true[:, 0]  # the colours not marked present are read as at run time
+        assert torch.allclose(forced, tower.concept_tokens(mixed), atol=1e-5)
         assert (forced - tokens).abs().max() > 1e-3
         assert torch.allclose(tower(pixels).last_hidden_state, tokens, atol=1e-5)  # forcing ends with the block
     with pytest.raises(ValueError, match=r"concepts must be \[images, "):
@@ -109,6 +111,10 @@ def test_true_concepts_the_concept_head_and_teacher_forced_training(tmp_path):
         assert (current[k, CONCEPTS.index("top")] > 0) == facts["at_goal"]
     absent = [CLASS_NAMES.index(c) for c in CLASS_NAMES if c not in label.colors]
     assert (goal[absent] == 0).all()
+    episode = json.loads((data / "episodes" / f"{row['task']}_{row['init_seed']}.json").read_text())
+    last = len(episode["steps"])  # the frame after a success's last action shows the goal
+    assert episode["success"] and frame_concepts(str(data / "frames" / f"{row['task']}_{row['init_seed']}"
+                                                 / f"{last:03d}.png")).equal(goal)
     with pytest.raises(ValueError, match="expected a collected frame"):
         frame_label(tmp_path / "frames" / "x" / "goal.png")
 
