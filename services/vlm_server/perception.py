@@ -222,20 +222,10 @@ class TowerCapture:
 # ------------------------------------------------------------------------- probes
 
 
-def _tokens(tower, processor, paths: Sequence[str], batch: int = 32) -> torch.Tensor:
+def _tokens(tower, processor, paths: Sequence[str]) -> torch.Tensor:
     """The frozen tower's tokens [N, T, D] of the frames at ``paths``."""
-    from PIL import Image
-
-    out = []
     with torch.inference_mode():
-        for start in range(0, len(paths), batch):
-            images = []
-            for p in paths[start:start + batch]:
-                with Image.open(p) as im:
-                    images.append(im.convert("RGB"))
-            pixels = processor.image_processor(images, return_tensors="pt")["pixel_values"]
-            out.append(tower(pixels.to(tower.dtype)).last_hidden_state.float())
-    return torch.cat(out)
+        return torch.cat([tower(p.to(tower.dtype)).last_hidden_state.float() for p in _frames(processor, paths)])
 
 
 def _fit_linear(x: torch.Tensor, y: torch.Tensor, steps: int = 300, seed: int = 0) -> nn.Linear:

@@ -76,8 +76,8 @@ class TrainConfig:
     readout_weight: float = 0.0
     kinds: list[str] = field(default_factory=lambda: ["propose", "reflect"])  # example kinds trained on
     # a board-concepts tower's tokens made from each frame's true concepts instead of
-    # the read ones (perception.frame_concepts; the perception under the bottleneck is
-    # not run): the language model learns to plan from what is there to see
+    # the read ones for the puzzle's colours (perception.frame_concepts; the others are
+    # still read): the language model learns to plan from what is there to see
     teacher_concepts: bool = False
     tower_lr: float | None = None  # the vision tower's own learning rate (None: lr)
 

@@ -421,6 +421,12 @@ class ColorSlotVisionModel(PreTrainedModel):
 
     def slot_inputs(self, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-class pooled features [B, K, F] and the feature map [B, C, h, w]."""
+        slots, features, _ = self._slot_inputs_and_tops(pixels)
+        return slots, features
+
+    def _slot_inputs_and_tops(self, pixels: torch.Tensor):
+        """:meth:`slot_inputs` and the height reader's (tops, present) it computed on the
+        way (None without a reader), so the concepts need not read them again."""
         # Masks and moments in float32 whatever the weights' dtype: in bfloat16 a centre
         # moves by whole pixels and the extent thresholds flip.
         full_pixels = pixels.float()
@@ -444,10 +450,12 @@ class ColorSlotVisionModel(PreTrainedModel):
                 # a fixed read-out here: the reader is trained on its own target (heights.py),
                 # the language model's loss trains only how the slots use it
                 with torch.no_grad():
-                    stats.append(height_features(*self.piece_tops(window, board)))
+                    tops = self.piece_tops(window, board)
+                    stats.append(height_features(*tops))
         pooled, full, *board_stats = stats
         # the full frame's layout as before board_box and shade_bins existed, so older checkpoints load unchanged
-        return torch.cat([full[..., :-3], pooled, full[..., -3:], *board_stats], -1).to(dtype), features.to(dtype)
+        slots = torch.cat([full[..., :-3], pooled, full[..., -3:], *board_stats], -1).to(dtype)
+        return slots, features.to(dtype), tops if self.config.height_channels else None
 
     def forward(self, pixel_values: torch.Tensor, output_hidden_states: bool | None = None,
                 return_dict: bool | None = True, **kwargs) -> BaseModelOutputWithPooling:
@@ -497,8 +505,10 @@ class ColorSlotVisionModel(PreTrainedModel):
         return self._slot_tokens(pixel_values)
 
     def _slot_tokens(self, pixel_values: torch.Tensor) -> torch.Tensor:
-        pixels = pixel_values.to(self.slot_embedding.dtype)
-        slots, features = self.slot_inputs(pixels)
+        return self._tokens_of(*self.slot_inputs(pixel_values.to(self.slot_embedding.dtype)))
+
+    def _tokens_of(self, slots: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        """The slot tokens from :meth:`slot_inputs`' features and feature map."""
         slot_tokens = self.slot_mlp(slots) + self.slot_embedding
         g = int(math.isqrt(self.config.global_tokens))
         pooled = nn.functional.adaptive_avg_pool2d(features, (g, self.config.global_tokens // g))
@@ -508,13 +518,13 @@ class ColorSlotVisionModel(PreTrainedModel):
     def read_concepts(self, pixel_values: torch.Tensor) -> torch.Tensor:
         """What the frames show, per class: [B, NUM_CLASSES, len(CONCEPTS)] in [0, 1]
         (the surfaces' rows zero): presence and the facts from the slot tokens by the
-        concept head, the tops from the height reader. The
-        perception under the bottleneck is fixed here (trained by pretrain-vision,
-        pretrain-heights and pretrain-concepts): no gradients flow into it."""
+        concept head, the tops from the height reader (read once, for the slots and
+        here). The perception under the bottleneck is fixed here (trained by
+        pretrain-vision, pretrain-heights and pretrain-concepts): no gradients flow
+        into it."""
         with torch.no_grad():
-            tokens = self._slot_tokens(pixel_values)
-            facts = torch.sigmoid(self.concept_head(tokens[:, : len(COLORS)]).float())
-            tops, in_window = self.piece_tops(*self.board_masks(pixel_values.float()))
+            slots, features, (tops, in_window) = self._slot_inputs_and_tops(pixel_values.to(self.slot_embedding.dtype))
+            facts = torch.sigmoid(self.concept_head(self._tokens_of(slots, features)[:, : len(COLORS)]).float())
             concepts = torch.cat([facts, (tops.clamp(min=0) / CONCEPT_TOP_RANGE * in_window)[..., None],
                                   in_window[..., None]], -1)
             surfaces = concepts.new_zeros(concepts.shape[0], NUM_CLASSES - len(COLORS), len(CONCEPTS))
