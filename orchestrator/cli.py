@@ -238,6 +238,7 @@ def _train_vlm(args: argparse.Namespace) -> int:
                          max_examples=args.max_examples, spec=_spec(args.spec),
                          checkpoint_every=args.checkpoint_every, perception_weight=args.perception_weight,
                          readout_weight=args.readout_weight, teacher_concepts=args.teacher_concepts,
+                         concept_noise=args.concept_noise,
                          tower_lr=args.tower_lr, kinds=[k.strip() for k in args.kinds.split(",") if k.strip()])
     try:
         record = train(config, progress=not args.quiet)
@@ -329,6 +330,67 @@ def _pretrain_concepts(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise SystemExit(f"pretrain-concepts: {exc}") from exc
     print(json.dumps({k: v for k, v in record.items() if k not in ("settings", "libraries", "machine")}, indent=2))
+    return 0
+
+
+def _goal_reader_arguments(parser: argparse.ArgumentParser, init_help: str, epochs: int, batch_help: str) -> None:
+    """The options of the commands that train a reader on rendered goals."""
+    parser.add_argument("--goals", action="append", required=True, help="render-goals dir(s) of training boards")
+    parser.add_argument("--held-out-goals", action="append", required=True,
+                        help="render-goals dir(s) of held-out boards")
+    parser.add_argument("--init", required=True, help=init_help)
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--epochs", type=int, default=epochs)
+    parser.add_argument("--batch-size", type=int, default=64, help=batch_help)
+    parser.add_argument("--lr", type=float, default=2e-3)
+    parser.add_argument("--max-goals", type=int, help="training goal frames used (default: all)")
+    parser.add_argument("--held-out-from", type=int, default=900)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--quiet", action="store_true")
+
+
+def _pretrain_relations(args: argparse.Namespace) -> int:
+    import torch
+
+    from services.vlm_server.relations import RelationPretraining, pretrain_relations_checkpoint
+
+    torch.set_num_threads(args.threads)
+    settings = RelationPretraining(goals=args.goals, held_out_goals=args.held_out_goals, epochs=args.epochs,
+                                   batch_size=args.batch_size, lr=args.lr, max_goals=args.max_goals,
+                                   held_out_from=args.held_out_from, seed=args.seed)
+    try:
+        record = pretrain_relations_checkpoint(settings, args.out, args.init, progress=not args.quiet)
+    except ValueError as exc:
+        raise SystemExit(f"pretrain-relations: {exc}") from exc
+    print(json.dumps({k: v for k, v in record.items() if k not in ("settings", "libraries", "machine", "history")},
+                     indent=2))
+    return 0
+
+
+def _graft_perception(args: argparse.Namespace) -> int:
+    import shutil
+
+    from services.vlm_server.model import VLMPolicy, graft_perception
+
+    planner, perception = VLMPolicy.load(args.planner), VLMPolicy.load(args.perception)
+    try:
+        graft_perception(planner.model, perception.model)
+    except ValueError as exc:
+        raise SystemExit(f"graft-perception: {exc}") from exc
+    out = Path(args.out)
+    planner.save(out)
+    records = {}
+    for role, source in (("planner", args.planner), ("perception", args.perception)):
+        for name in ("training_record.json", "heights_record.json", "concepts_record.json", "relations_record.json"):
+            if (Path(source) / name).exists():
+                if role == "planner" and name == "training_record.json":
+                    shutil.copyfile(Path(source) / name, out / name)
+                records.setdefault(role, []).append(name)
+    (out / "graft_record.json").write_text(json.dumps({"planner": args.planner, "perception": args.perception,
+                                                       "records": records}, indent=2) + "\n")
+    print(f"wrote {out}: the language model and concept embedding of {args.planner}, the readers of "
+          f"{args.perception}")
     return 0
 
 
@@ -550,6 +612,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="weight of the read-out loss at the colour list's words (facts and expert status); 0: off")
     tr.add_argument("--teacher-concepts", action="store_true",
                     help="board-concepts tower: make its tokens from each frame's true concepts (teacher forcing)")
+    tr.add_argument("--concept-noise", type=float, default=0.0,
+                    help="with --teacher-concepts: the chance of each reader mistake mixed into the true concepts")
     tr.add_argument("--tower-lr", type=float, help="the vision tower's own learning rate (default: --lr)")
     tr.add_argument("--quiet", action="store_true")
     tr.set_defaults(func=_train_vlm)
@@ -586,18 +650,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     ph = sub.add_parser("pretrain-heights", help="train a colour-slot tower's height reader (each colour's top in "
                         "the goal, which orders the goal) on rendered goals; grows the tower into board-heights")
-    ph.add_argument("--goals", action="append", required=True, help="render-goals dir(s) of training boards")
-    ph.add_argument("--held-out-goals", action="append", required=True, help="render-goals dir(s) of held-out boards")
-    ph.add_argument("--init", required=True, help="a colour-slot VLM checkpoint (board-pairs, board-slots, ...)")
-    ph.add_argument("--out", required=True)
-    ph.add_argument("--epochs", type=int, default=8)
-    ph.add_argument("--batch-size", type=int, default=64, help="(goal, colour) cases per step")
-    ph.add_argument("--lr", type=float, default=2e-3)
-    ph.add_argument("--max-goals", type=int, help="training goal frames used (default: all)")
-    ph.add_argument("--held-out-from", type=int, default=900)
-    ph.add_argument("--seed", type=int, default=0)
-    ph.add_argument("--threads", type=int, default=2)
-    ph.add_argument("--quiet", action="store_true")
+    _goal_reader_arguments(ph, "a colour-slot VLM checkpoint (board-pairs, board-slots, ...)", 8,
+                           "(goal, colour) cases per step")
     ph.set_defaults(func=_pretrain_heights)
 
     pc = sub.add_parser("pretrain-concepts", help="fit a board-heights tower's concept head (each colour's facts "
@@ -612,6 +666,18 @@ def build_parser() -> argparse.ArgumentParser:
     pc.add_argument("--seed", type=int, default=0)
     pc.add_argument("--threads", type=int, default=2)
     pc.set_defaults(func=_pretrain_concepts)
+
+    pr = sub.add_parser("pretrain-relations", help="train a board-concepts tower's pair reader (which piece must "
+                        "go in before which) on rendered goals")
+    _goal_reader_arguments(pr, "a board-concepts checkpoint (pretrain-concepts)", 4, "ordered pairs of colours per step")
+    pr.set_defaults(func=_pretrain_relations)
+
+    gp = sub.add_parser("graft-perception", help="a board-concepts checkpoint from the language model and concept "
+                        "embedding of one (train-vlm --teacher-concepts) and the readers of another (pretrain-*)")
+    gp.add_argument("--planner", required=True, help="board-concepts checkpoint trained on the true concepts")
+    gp.add_argument("--perception", required=True, help="board-concepts checkpoint whose readers were trained")
+    gp.add_argument("--out", required=True)
+    gp.set_defaults(func=_graft_perception)
 
     pv = sub.add_parser("probe-vlm", help="perception probes on a colour-slot checkpoint's frozen vision tower, "
                         "and the history-only baseline's next-action accuracy")

@@ -176,6 +176,25 @@ def train_height_reader(tower: ColorSlotVisionModel, processor, settings: Height
         print(f"heights: {len(train.seeds)} training goals ({len(train.tops)} cases), {len(scored.seeds)} held-out "
               f"({len(scored.tops)} cases), read in {time.time() - started:.0f} s", flush=True)
     reader = tower.height_reader
+    history, elapsed = train_reader_epochs(
+        reader, settings, len(train.tops), resume, progress, "heights",
+        lambda rows, flip: nn.functional.smooth_l1_loss(reader(train.inputs(rows, flip)) / TOP_SCALE,
+                                                        train.tops[rows] / TOP_SCALE),
+        lambda: order_scores(_predict(reader, scored), scored))
+    reader.eval()
+    return {"train_goals": len(train.seeds), "train_cases": len(train.tops), "held_out_goals": len(scored.seeds),
+            "history": history, "final": history[-1] if history else None,
+            "train_seconds": round(elapsed, 1)}
+
+
+def train_reader_epochs(reader: nn.Module, settings, cases: int, resume: Path | None, progress: bool, name: str,
+                        batch_loss, held_out_scores) -> tuple[list[dict], float]:
+    """The readers' shared loop: AdamW at a constant ``settings.lr`` over ``cases``
+    training cases in seeded random batches of ``settings.batch_size`` (each batch
+    mirrored or not at random), ``batch_loss(rows, flip)`` per batch,
+    ``held_out_scores()`` after every epoch. With ``resume``, a point (the reader and
+    its optimizer) is written after every epoch and a run started again goes on from
+    the last one. Leaves the reader in eval mode; returns (history, seconds)."""
     optimizer = torch.optim.AdamW(reader.parameters(), settings.lr, weight_decay=1e-2)
     first, history, elapsed = 0, [], 0.0
     point = read_resume_point(resume, settings.fingerprint()) if resume is not None else None
@@ -188,23 +207,21 @@ def train_height_reader(tower: ColorSlotVisionModel, processor, settings: Height
         epoch_started = time.time()
         epoch_seed = settings.seed * 1000 + epoch  # the same batches after a resume
         flips = random.Random(epoch_seed)
-        order = torch.randperm(len(train.tops), generator=torch.Generator().manual_seed(epoch_seed))
+        order = torch.randperm(cases, generator=torch.Generator().manual_seed(epoch_seed))
         reader.train()
         losses = []
         for start in range(0, len(order), settings.batch_size):
-            rows = order[start:start + settings.batch_size]
-            out = reader(train.inputs(rows, flip=flips.random() < 0.5))
-            loss = nn.functional.smooth_l1_loss(out / TOP_SCALE, train.tops[rows] / TOP_SCALE)
+            loss = batch_loss(order[start:start + settings.batch_size], flips.random() < 0.5)
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
             losses.append(loss.item())
         elapsed += time.time() - epoch_started
-        record = {"epoch": epoch + 1, "train_loss": round(float(np.mean(losses)), 5),
-                  **order_scores(_predict(reader, scored), scored), "elapsed_s": round(elapsed, 1)}
+        record = {"epoch": epoch + 1, "train_loss": round(float(np.mean(losses)), 5), **held_out_scores(),
+                  "elapsed_s": round(elapsed, 1)}
         history.append(record)
         if progress:
-            print(f"heights epoch {epoch + 1}: {json.dumps(record)}", flush=True)
+            print(f"{name} epoch {epoch + 1}: {json.dumps(record)}", flush=True)
         if resume is not None:
             moments, groups = optimizer_tensors(optimizer)
             tensors = {f"reader.{k}": v.detach().contiguous() for k, v in reader.state_dict().items()}
@@ -212,9 +229,7 @@ def train_height_reader(tower: ColorSlotVisionModel, processor, settings: Height
                                {"fingerprint": settings.fingerprint(), "epoch": epoch + 1, "history": history,
                                 "elapsed_s": elapsed, "param_groups": groups})
     reader.eval()
-    return {"train_goals": len(train.seeds), "train_cases": len(train.tops), "held_out_goals": len(scored.seeds),
-            "history": history, "final": history[-1] if history else None,
-            "train_seconds": round(elapsed, 1)}
+    return history, elapsed
 
 
 def pretrain_heights_checkpoint(settings: HeightPretraining, out: str | Path, init: str, progress: bool = True

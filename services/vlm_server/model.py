@@ -304,6 +304,35 @@ def grow_vision_tower(model, processor, spec: TinyLlavaSpec):
     return model, build_processor(processor.tokenizer, spec)
 
 
+# The board-concepts tower's planner side: what train-vlm trains on the (true) concepts.
+# Everything else in the tower reads the concepts off the pixels.
+_CONCEPT_PLANNER = ("concept_embed.", "concept_slots", "concept_globals", "concept_mixer.", "concept_norm.")
+
+
+def graft_perception(planner, perception):
+    """``planner`` (a board-concepts model trained on the true concepts) with the
+    perception of ``perception`` (a board-concepts model whose readers were trained:
+    pretrain-heights, -concepts, -relations): every tower weight but the concept
+    embedding and mixer comes from ``perception``. So the language model and the
+    readers can be trained at the same time, on their own targets. Changes
+    ``planner`` in place and returns it."""
+    towers = planner.model.vision_tower, perception.model.vision_tower
+    for name, tower in zip(("planner", "perception"), towers, strict=True):
+        if not getattr(tower.config, "concept_hidden", 0):
+            raise ValueError(f"grafting needs two board-concepts towers, the {name} has {type(tower).__name__}"
+                             + (" without concepts" if isinstance(tower, vision.ColorSlotVisionModel) else ""))
+    differ = [k for k in towers[0].config.to_diff_dict() | towers[1].config.to_diff_dict()
+              if k not in ("transformers_version", "_name_or_path")
+              and not _same_setting(getattr(towers[0].config, k, None), getattr(towers[1].config, k, None))]
+    if differ:
+        raise ValueError(f"the two towers must have the same settings to graft, they differ in {sorted(differ)}")
+    read = {k: v.to(towers[0].slot_embedding.dtype) for k, v in towers[1].state_dict().items()
+            if not k.startswith(_CONCEPT_PLANNER)}
+    towers[0].load_state_dict({**towers[0].state_dict(), **read})
+    towers[0].clear_token_cache()
+    return planner
+
+
 def _to_pil(image: np.ndarray) -> Image.Image:
     return Image.fromarray(np.asarray(image, dtype=np.uint8))
 

@@ -474,12 +474,15 @@ def pretrain_checkpoint(settings: TowerPretraining, out: str | Path, init: str |
 def true_concepts(label: StateLabels, goal: bool) -> torch.Tensor:
     """What a frame truly shows, in the board-concepts tower's terms
     ([NUM_CLASSES, len(vision.CONCEPTS)], the surfaces' rows zero): the goal frame has
-    every piece in the board, upright, with its top read; a current frame has the
-    state's facts, and the top of each piece in its goal (a piece stuck off its goal
-    shows in the window with no goal top)."""
-    from .vision import CLASS_NAMES, CONCEPT_FACTS, CONCEPT_TOP_RANGE, CONCEPTS
+    every piece in the board, upright, with its top read, and which pieces must go in
+    before it; a current frame has the state's facts, and the top of each piece in its
+    goal (a piece stuck off its goal shows in the window with no goal top), and the
+    relations only when it shows the goal (every piece in place)."""
+    from .vision import CLASS_NAMES, CONCEPT_FACTS, CONCEPT_TOP_RANGE, CONCEPTS, RELATIONS
 
     rows = torch.zeros(len(CLASS_NAMES), len(CONCEPTS))
+    shows_goal = goal or all(label.facts[c]["at_goal"] and not label.facts[c]["held"] for c in label.colors)
+    first_relation = CONCEPTS.index(RELATIONS[0])
     for color in label.colors:
         if goal:
             facts = {"at_goal": True, "held": False, "upright": True, "misplaced": False}
@@ -487,10 +490,15 @@ def true_concepts(label: StateLabels, goal: bool) -> torch.Tensor:
             facts = label.facts[color]
         in_board = bool(facts["at_goal"])
         facts = {**facts, "present": True}
-        rows[CLASS_NAMES.index(color)] = torch.tensor(
+        row = CLASS_NAMES.index(color)
+        rows[row, :first_relation] = torch.tensor(
             [*(float(facts.get(f, False)) for f in CONCEPT_FACTS),
              label.tops[color] / CONCEPT_TOP_RANGE if in_board else 0.0,
              float(in_board or bool(facts.get("misplaced", False)))])
+        if shows_goal:
+            for other in label.colors:
+                if other != color and label.precedes[(other, color)]:
+                    rows[row, first_relation + COLORS.index(other)] = 1.0
     return rows
 
 
@@ -513,6 +521,42 @@ def frame_label(path: str | Path) -> tuple[StateLabels | None, bool]:
             # every piece in its goal, as in the goal frame
             return state_labels(root, task, init_seed, 0), True
     return label, goal
+
+
+def corrupt_concepts(concepts: torch.Tensor, p: float, generator: torch.Generator) -> torch.Tensor:
+    """The mistakes a concept reader makes, each with chance ``p``, on true concepts
+    [images, NUM_CLASSES, len(CONCEPTS)]: a colour that is absent seen as present
+    (with random facts and top), a present one missed (a row of zeros), each of a
+    present colour's facts flipped; and every read top off by a little (sd 0.3 voxel).
+    The surfaces' rows stay zero. Returns a new tensor."""
+    from .vision import CONCEPT_FACTS, CONCEPT_TOP_RANGE, CONCEPTS, RELATIONS
+
+    out = concepts.clone()
+    colors = out[:, : len(COLORS)]
+    present = colors[..., 0] > 0.5
+    draw = torch.rand(colors.shape[:2], generator=generator)
+    seen = ~present & (draw < p)
+    missed = present & (draw < p)
+    facts = slice(1, len(CONCEPT_FACTS))
+    flips = present[..., None] & (torch.rand(colors[..., facts].shape, generator=generator) < p)
+    colors[..., facts] = torch.where(flips, 1 - colors[..., facts], colors[..., facts])
+    top, top_read = CONCEPTS.index("top"), CONCEPTS.index("top_read")
+    jitter = 0.3 / CONCEPT_TOP_RANGE * torch.randn(colors.shape[:2], generator=generator)
+    colors[..., top] = torch.where(colors[..., top_read] > 0.5, (colors[..., top] + jitter).clamp(0, 1),
+                                   colors[..., top])
+    relations = slice(CONCEPTS.index(RELATIONS[0]), len(CONCEPTS))
+    # (row, column colour): two different colours of the puzzle
+    pairs = present[:, :, None] & present[:, None, :] & ~torch.eye(len(COLORS), dtype=torch.bool)
+    flips = pairs & (torch.rand(pairs.shape, generator=generator) < p) & colors[..., relations].any(2).any(1)[:, None, None]
+    colors[..., relations] = torch.where(flips, 1 - colors[..., relations], colors[..., relations])
+    noise = (torch.rand(colors.shape, generator=generator) < 0.5).float()
+    noise[..., 0] = 1.0
+    noise[..., top] = torch.rand(colors.shape[:2], generator=generator) * 0.6 * noise[..., top_read]
+    noise[..., relations] = 0.0
+    colors[seen] = noise[seen]
+    colors[missed] = 0.0
+    colors[..., relations] *= (colors[..., :1] > 0.5)[:, None, :, 0].float()  # a missed colour precedes nothing
+    return out
 
 
 @lru_cache(maxsize=200_000)
@@ -641,6 +685,9 @@ def pretrain_concepts_checkpoint(settings: ConceptPretraining, out: str | Path, 
         torch.manual_seed(settings.seed)
         model, processor = grow_vision_tower(model, processor, spec)
         tower = model.model.vision_tower
+        for module in tower.pair_reader.modules():  # the height reader's start (PyTorch's default)
+            if isinstance(module, (torch.nn.Conv2d, torch.nn.Linear)):
+                module.reset_parameters()
     started = time.time()
     report = fit_concept_head(tower.eval(), processor, settings)
     out = Path(out)

@@ -75,10 +75,14 @@ class TrainConfig:
     # words (each piece's facts and expert status, from the language model); 0: off
     readout_weight: float = 0.0
     kinds: list[str] = field(default_factory=lambda: ["propose", "reflect"])  # example kinds trained on
-    # a board-concepts tower's tokens made from each frame's true concepts instead of
-    # the read ones for the puzzle's colours (perception.frame_concepts; the others are
-    # still read): the language model learns to plan from what is there to see
+    # a board-concepts tower's tokens made from each frame's true concepts
+    # (perception.frame_concepts) instead of read ones: the language model learns to
+    # plan from what is there to see, and a step costs the language model's time only
     teacher_concepts: bool = False
+    # with teacher_concepts: the chance of each mistake a reader makes (a colour not in
+    # the puzzle seen, a piece missed, a fact flipped; perception.corrupt_concepts), so
+    # the model learns to plan through them; 0: the true concepts as they are
+    concept_noise: float = 0.0
     tower_lr: float | None = None  # the vision tower's own learning rate (None: lr)
 
     def fingerprint(self) -> str:
@@ -177,11 +181,15 @@ class FrameCache:
         return stacked.float() / 255 if self._uint8 else stacked
 
 
-def _forced_concepts(tower, batch: list[Example]):
-    """The tower forced to every image's true concepts, in the batch's image order."""
-    from .perception import frame_concepts
+def _forced_concepts(tower, batch: list[Example], noise: float = 0.0, seed: int = 0):
+    """The tower forced to every image's true concepts, in the batch's image order,
+    corrupted with ``noise`` (seeded: a resumed run sees the same concepts)."""
+    from .perception import corrupt_concepts, frame_concepts
 
-    return tower.forcing(torch.stack([frame_concepts(p) for e in batch for p in e.images]))
+    concepts = torch.stack([frame_concepts(p) for e in batch for p in e.images])
+    if noise:
+        concepts = corrupt_concepts(concepts, noise, torch.Generator().manual_seed(seed))
+    return tower.forcing(concepts)
 
 
 def _tokens_per_image(processor) -> int:
@@ -294,6 +302,10 @@ def train(config: TrainConfig, progress: bool = True) -> dict:
     if config.teacher_concepts and not getattr(tower.config, "concept_hidden", 0):
         raise ValueError("teacher_concepts needs a board-concepts tower (reflectvlm pretrain-concepts), "
                          f"this model has {type(tower).__name__}")
+    if config.concept_noise and not config.teacher_concepts:
+        raise ValueError(f"concept_noise {config.concept_noise} needs teacher_concepts (it corrupts the true concepts)")
+    if not 0 <= config.concept_noise < 0.5:
+        raise ValueError(f"concept_noise must be a probability in [0, 0.5), got {config.concept_noise}")
     if config.teacher_concepts and config.perception_weight:
         raise ValueError("teacher_concepts and perception_weight exclude each other: with forced concepts the "
                          "slot read-outs would read the true concepts back")
@@ -336,7 +348,9 @@ def train(config: TrainConfig, progress: bool = True) -> dict:
         batch = next(batches)
         inputs = collate(processor, batch, frames)
         labels = _state_labels(batch) if readout is not None or perception is not None else None
-        with _forced_concepts(tower, batch) if config.teacher_concepts else nullcontext():
+        forcing = (_forced_concepts(tower, batch, config.concept_noise, config.seed * 1_000_003 + step)
+                   if config.teacher_concepts else nullcontext())
+        with forcing:
             if readout is None:
                 loss = loss_sharing_prefix(model, inputs)
             else:

@@ -64,7 +64,11 @@ HEIGHT_FEATURES = 2 + 2 * FOURIER_BANDS  # present, top, Fourier features of the
 # absent colour's class takes up to 2000 pixels of the table and board in 10 % of the
 # held-out frames); the rest are the piece facts. All read by the concept head.
 CONCEPT_FACTS = ("present", "at_goal", "held", "upright", "misplaced")
-CONCEPTS = (*CONCEPT_FACTS, "top", "top_read")  # top: read in the board's window / CONCEPT_TOP_RANGE
+# "after red": red must go in before this piece (the goal's must-precede relation, its
+# transitive closure), read by the pair reader in a frame that shows the goal (every
+# piece read in its place, none held) and zero in every other frame
+RELATIONS = tuple(f"after {c}" for c in COLORS)
+CONCEPTS = (*CONCEPT_FACTS, "top", "top_read", *RELATIONS)  # top: read in the board's window / CONCEPT_TOP_RANGE
 CONCEPT_TOP_RANGE = 16.0  # voxels (a tall goal is about 10)
 
 
@@ -276,7 +280,25 @@ def pair_statistics(masks: torch.Tensor, pixels: torch.Tensor, distances: Sequen
     return counts / (masks.flatten(2).sum(2)[..., None] + 1e-3) * 4
 
 
-class HeightReader(nn.Module):
+class _MaskedWindowReader(nn.Module):
+    """A small CNN over the board's window (RGB) and one or more soft masks, conditioned
+    on the masks from the first layer: [N, 3 + masks, h, w] -> [N]."""
+
+    def __init__(self, channels: int, masks: int) -> None:
+        super().__init__()
+        c = channels
+        self.net = nn.Sequential(
+            nn.Conv2d(3 + masks, c, 3, padding=1), nn.GELU(), nn.MaxPool2d(2),
+            nn.Conv2d(c, c * 4 // 3, 3, padding=1), nn.GELU(), nn.MaxPool2d(2),
+            nn.Conv2d(c * 4 // 3, 2 * c, 3, padding=1), nn.GELU(), nn.AdaptiveMaxPool2d(1), nn.Flatten(),
+            nn.Linear(2 * c, 64), nn.GELU(), nn.Linear(64, 1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        weight = self.net[0].weight
+        return self.net(x.to(weight.dtype))[:, 0].float()
+
+
+class HeightReader(_MaskedWindowReader):
     """One piece's top above the base, in voxels, from the board's window (RGB) and
     that piece's soft mask: [N, 4, h, w] -> [N]. Conditioned on the mask from the
     first layer, so it can compare the piece's upper edge with what lies around it
@@ -284,17 +306,20 @@ class HeightReader(nn.Module):
     from 2400 boards)."""
 
     def __init__(self, channels: int) -> None:
-        super().__init__()
-        c = channels
-        self.net = nn.Sequential(
-            nn.Conv2d(4, c, 3, padding=1), nn.GELU(), nn.MaxPool2d(2),
-            nn.Conv2d(c, c * 4 // 3, 3, padding=1), nn.GELU(), nn.MaxPool2d(2),
-            nn.Conv2d(c * 4 // 3, 2 * c, 3, padding=1), nn.GELU(), nn.AdaptiveMaxPool2d(1), nn.Flatten(),
-            nn.Linear(2 * c, 64), nn.GELU(), nn.Linear(64, 1))
+        super().__init__(channels, masks=1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        weight = self.net[0].weight
-        return self.net(x.to(weight.dtype))[:, 0].float() * TOP_SCALE
+        return super().forward(x) * TOP_SCALE
+
+
+class PairReader(_MaskedWindowReader):
+    """Whether one piece must go in before another, from the goal's board window (RGB)
+    and the two pieces' soft masks: [N, 5, h, w] -> [N] logits. The height reader's
+    design with a second mask: it sees where the two pieces meet and which covers
+    which."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__(channels, masks=2)
 
 
 def height_features(tops: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
@@ -337,6 +362,7 @@ class ColorSlotVisionModel(PreTrainedModel):
         self.norm = nn.LayerNorm(d)
         if config.concept_hidden:
             self.concept_head = nn.Linear(d, len(CONCEPT_FACTS))  # fitted by `reflectvlm pretrain-concepts`
+            self.pair_reader = PairReader(config.height_channels)  # trained by `reflectvlm pretrain-relations`
             self.concept_embed = nn.Sequential(nn.Linear(len(CONCEPTS) + 2 * FOURIER_BANDS, d), nn.GELU(),
                                                nn.Linear(d, d))
             self.concept_slots = nn.Parameter(torch.randn(NUM_CLASSES, d) * 0.02)
@@ -350,11 +376,10 @@ class ColorSlotVisionModel(PreTrainedModel):
     @contextmanager
     def forcing(self, concepts: torch.Tensor):
         """Teacher forcing: inside, the tokens of the next forward passes are made from
-        ``concepts`` [images, NUM_CLASSES, len(CONCEPTS)] (the true ones, one row per
-        image of the batch in order) instead of the concepts read off the pixels, for
-        every colour they mark present; the other colours (not in this puzzle) are read
-        as at run time, so the language model learns to pass over what the tower makes
-        of colours the prompt does not list."""
+        ``concepts`` [images, NUM_CLASSES, len(CONCEPTS)] (one row per image of the batch
+        in order) instead of the concepts read off the pixels; the pixels are not read
+        at all, so a forced step costs the language model's time only. A colour whose
+        ``present`` is 0 is a row of zeros, as :meth:`read_concepts` gives it."""
         if not self.config.concept_hidden:
             raise ValueError("forcing concepts needs a board-concepts tower (concept_hidden > 0)")
         if concepts.dim() != 3 or tuple(concepts.shape[1:]) != (NUM_CLASSES, len(CONCEPTS)):
@@ -463,9 +488,7 @@ class ColorSlotVisionModel(PreTrainedModel):
             if len(self._forced) != len(pixel_values):
                 raise ValueError(f"forced concepts for {len(self._forced)} images, the batch has {len(pixel_values)}")
             forced = self._forced.to(pixel_values.device, torch.float32)
-            read = self.read_concepts(pixel_values)
-            present = forced[..., CONCEPTS.index("present"), None] > 0.5
-            tokens = self.concept_tokens(torch.where(present, forced, read))
+            tokens = self.concept_tokens(forced * (forced[..., CONCEPTS.index("present"), None] > 0.5))
         elif self.training or torch.is_grad_enabled():
             tokens = self._tokens(pixel_values)
         else:
@@ -519,16 +542,42 @@ class ColorSlotVisionModel(PreTrainedModel):
         """What the frames show, per class: [B, NUM_CLASSES, len(CONCEPTS)] in [0, 1]
         (the surfaces' rows zero): presence and the facts from the slot tokens by the
         concept head, the tops from the height reader (read once, for the slots and
-        here). The perception under the bottleneck is fixed here (trained by
-        pretrain-vision, pretrain-heights and pretrain-concepts): no gradients flow
-        into it."""
+        here). A colour read as absent is a row of zeros: the language model then sees
+        exactly what teacher forcing showed it for the colours not in a puzzle. The
+        perception under the bottleneck is fixed here (trained by pretrain-vision,
+        pretrain-heights and pretrain-concepts): no gradients flow into it."""
         with torch.no_grad():
-            slots, features, (tops, in_window) = self._slot_inputs_and_tops(pixel_values.to(self.slot_embedding.dtype))
+            pixels = pixel_values.to(self.slot_embedding.dtype)
+            slots, features, (tops, in_window) = self._slot_inputs_and_tops(pixels)
             facts = torch.sigmoid(self.concept_head(self._tokens_of(slots, features)[:, : len(COLORS)]).float())
+            present = facts[..., CONCEPTS.index("present")] > 0.5
+            relations = self.read_relations(pixels, present, present & (in_window > 0.5), facts)
             concepts = torch.cat([facts, (tops.clamp(min=0) / CONCEPT_TOP_RANGE * in_window)[..., None],
-                                  in_window[..., None]], -1)
+                                  in_window[..., None], relations], -1)
+            concepts = concepts * present[..., None]
             surfaces = concepts.new_zeros(concepts.shape[0], NUM_CLASSES - len(COLORS), len(CONCEPTS))
             return torch.cat([concepts, surfaces], 1)
+
+    def read_relations(self, pixels: torch.Tensor, present: torch.Tensor, readable: torch.Tensor,
+                       facts: torch.Tensor) -> torch.Tensor:
+        """[B, len(COLORS), len(COLORS)]: entry (b, a) the chance that colour a must go in
+        before colour b, read on the frames that show a goal (every ``present`` colour
+        read in its place, none held, at least two ``readable`` in the window; each
+        [B, len(COLORS)] bool) for every ordered pair of readable colours; zero
+        elsewhere."""
+        relations = pixels.new_zeros(len(pixels), len(COLORS), len(COLORS), dtype=torch.float32)
+        placed = (facts[..., CONCEPT_FACTS.index("at_goal")] > 0.5) & (facts[..., CONCEPT_FACTS.index("held")] < 0.5)
+        goal_like = (readable.sum(1) >= 2) & (placed | ~present).all(1)
+        if not goal_like.any():
+            return relations
+        frames = goal_like.nonzero()[:, 0]
+        window, board = self.board_masks(pixels[frames].float())
+        cases = [(k, a, b) for k, f in enumerate(frames.tolist()) for a in readable[f].nonzero()[:, 0].tolist()
+                 for b in readable[f].nonzero()[:, 0].tolist() if a != b]
+        k, a, b = (torch.tensor(x) for x in zip(*cases, strict=True))
+        logits = self.pair_reader(torch.cat([window[k], board[k, a][:, None], board[k, b][:, None]], 1))
+        relations[frames[k], b, a] = torch.sigmoid(logits)
+        return relations
 
     def concept_tokens(self, concepts: torch.Tensor) -> torch.Tensor:
         """[B, NUM_CLASSES, len(CONCEPTS)] -> the tokens [B, num_tokens, hidden]."""

@@ -19,7 +19,7 @@ from services.vlm_server.model import (
     build_tokenizer,
     grow_vision_tower,
 )
-from services.vlm_server.vision import CLASS_NAMES, CONCEPTS, NUM_CLASSES, ColorSlotVisionModel
+from services.vlm_server.vision import CLASS_NAMES, CONCEPTS, NUM_CLASSES, RELATIONS, ColorSlotVisionModel
 
 HEIGHTS = TinyLlavaSpec(vision="board-heights", image_size=112, vision_hidden=32, vision_layers=1, text_hidden=32,
                         text_layers=1, text_heads=2)
@@ -40,13 +40,16 @@ def test_tokens_come_from_the_read_concepts_and_forcing_replaces_them():
         assert (read[:, len(CLASS_NAMES) - 3:] == 0).all()  # the surfaces carry no concepts
         tokens = tower(pixels).last_hidden_state
         assert torch.allclose(tokens, tower.concept_tokens(read), atol=1e-5)
+        absent = read[..., CONCEPTS.index("present")] <= 0.5
+        assert (read[absent] == 0).all()  # a colour read as absent is a row of zeros
         true = torch.zeros_like(read)
         true[:, 0, :3] = 1.0  # red: present, in the board, held (whatever the pixels show)
+        true[:, 1, 1:3] = 1.0  # orange not present: its facts do not count
         with tower.forcing(true):
-            forced = tower(pixels).last_hidden_state
-        mixed = read.clone()
-        mixed[:, 0] = true[:, 0]  # the colours not marked present are read as at run time
-        assert torch.allclose(forced, tower.concept_tokens(mixed), atol=1e-5)
+            forced = tower(torch.zeros_like(pixels)).last_hidden_state  # the pixels are not read
+        only_red = true.clone()
+        only_red[:, 1] = 0.0
+        assert torch.allclose(forced, tower.concept_tokens(only_red), atol=1e-5)
         assert (forced - tokens).abs().max() > 1e-3
         assert torch.allclose(tower(pixels).last_hidden_state, tokens, atol=1e-5)  # forcing ends with the block
     with pytest.raises(ValueError, match=r"concepts must be \[images, "):
@@ -106,9 +109,13 @@ def test_true_concepts_the_concept_head_and_teacher_forced_training(tmp_path):
         k = CLASS_NAMES.index(color)
         assert goal[k].tolist()[:5] == [1.0, 1.0, 0.0, 1.0, 0.0]  # present, in the board, not held, upright
         assert goal[k, CONCEPTS.index("top")] > 0
+        for other in label.colors:  # the goal frame knows which pieces go in before this one
+            assert goal[k, CONCEPTS.index(f"after {other}")] == float(label.precedes.get((other, color), False))
         facts = label.facts[color]
         assert current[k, 1:4].tolist() == [float(facts["at_goal"]), float(facts["held"]), float(facts["upright"])]
         assert (current[k, CONCEPTS.index("top")] > 0) == facts["at_goal"]
+    if not all(label.facts[c]["at_goal"] for c in label.colors):  # a frame off the goal carries no relations
+        assert (current[:, CONCEPTS.index(RELATIONS[0]):] == 0).all()
     absent = [CLASS_NAMES.index(c) for c in CLASS_NAMES if c not in label.colors]
     assert (goal[absent] == 0).all()
     episode = json.loads((data / "episodes" / f"{row['task']}_{row['init_seed']}.json").read_text())
@@ -133,7 +140,8 @@ def test_true_concepts_the_concept_head_and_teacher_forced_training(tmp_path):
 
     config = TrainConfig(data=[str(data)], out=str(tmp_path / "vlm"), init=str(tmp_path / "concepts"),
                          epochs=1, batch_size=4, max_examples=8, held_out_from=4, eval_examples=4,
-                         kinds=["propose"], teacher_concepts=True, tower_lr=1e-3, checkpoint_every=0)
+                         kinds=["propose"], teacher_concepts=True, concept_noise=0.05, tower_lr=1e-3,
+                         checkpoint_every=0)
     trained = train(config, progress=False)
     assert trained["steps"] >= 1 and trained["held_out"]["states"] > 0
     after = VLMPolicy.load(tmp_path / "vlm").model.model.vision_tower.state_dict()
@@ -151,5 +159,74 @@ def test_true_concepts_the_concept_head_and_teacher_forced_training(tmp_path):
     with pytest.raises(ValueError, match="exclude each other"):
         train(TrainConfig(**{**config.__dict__, "perception_weight": 0.5, "out": str(tmp_path / "x")}),
               progress=False)
+    with pytest.raises(ValueError, match="concept_noise 0.05 needs teacher_concepts"):
+        train(TrainConfig(**{**config.__dict__, "teacher_concepts": False, "out": str(tmp_path / "z")}),
+              progress=False)
     with pytest.raises(ValueError, match="needs a board-concepts tower"):
         train(TrainConfig(**{**config.__dict__, "init": str(heights), "out": str(tmp_path / "y")}), progress=False)
+
+
+def test_corrupted_concepts_make_the_readers_mistakes_at_the_rate_asked():
+    from services.vlm_server.perception import corrupt_concepts
+
+    true = torch.zeros(400, NUM_CLASSES, len(CONCEPTS))
+    true[:, :4, CONCEPTS.index("present")] = 1.0  # four colours in every frame, the rest absent
+    true[:, :4, CONCEPTS.index("upright")] = 1.0
+    true[:, :4, CONCEPTS.index("top")] = 0.25
+    true[:, :4, CONCEPTS.index("top_read")] = 1.0
+    noisy = corrupt_concepts(true, 0.1, torch.Generator().manual_seed(0))
+    assert torch.equal(corrupt_concepts(true, 0.1, torch.Generator().manual_seed(0)), noisy)  # seeded
+    assert true[:, 4:].abs().sum() == 0  # the input is left alone
+    present = noisy[..., CONCEPTS.index("present")]
+    seen = present[:, 4:len(COLORS)].mean()  # absent colours seen
+    missed = (present[:, :4] == 0).float().mean()
+    assert 0.07 < seen < 0.13 and 0.07 < missed < 0.13
+    kept = present[:, :4] == 1
+    flipped = (noisy[:, :4, CONCEPTS.index("upright")] == 0)[kept].float().mean()
+    assert 0.07 < flipped < 0.13
+    tops = noisy[:, :4, CONCEPTS.index("top")][kept]
+    assert 0.005 < (tops - 0.25).abs().mean() < 0.05  # off by about 0.3 voxel of 16
+    assert (noisy[:, len(COLORS):] == 0).all()  # the surfaces carry nothing
+    assert torch.equal(corrupt_concepts(true, 0.0, torch.Generator().manual_seed(0))[..., :5], true[..., :5])
+
+
+def test_grafting_takes_the_planner_side_from_one_tower_and_the_readers_from_another():
+    from services.vlm_server.model import graft_perception
+
+    tok = build_tokenizer()
+    planner, perception = build_tiny_model(CONCEPT_SPEC, tok, seed=1), build_tiny_model(CONCEPT_SPEC, tok, seed=2)
+    lm_before = {k: v.clone() for k, v in planner.model.language_model.state_dict().items()}
+    mine = {k: v.clone() for k, v in planner.model.vision_tower.state_dict().items()}
+    theirs = perception.model.vision_tower.state_dict()
+    graft_perception(planner, perception)
+    grafted = planner.model.vision_tower.state_dict()
+    planner_side = [k for k in grafted if k.startswith(("concept_embed.", "concept_slots", "concept_mixer."))]
+    readers = [k for k in grafted if k.startswith(("concept_head.", "pair_reader.", "height_reader.", "classifier."))]
+    assert planner_side and readers
+    assert all(torch.equal(grafted[k], mine[k]) for k in planner_side)
+    assert all(torch.equal(grafted[k], theirs[k]) for k in readers)
+    assert all(torch.equal(v, lm_before[k]) for k, v in planner.model.language_model.state_dict().items())
+    with pytest.raises(ValueError, match="grafting needs two board-concepts towers, the perception has"):
+        graft_perception(planner, build_tiny_model(HEIGHTS, tok, seed=1))
+    wider = TinyLlavaSpec(**{**CONCEPT_SPEC.__dict__, "vision_hidden": 48})
+    with pytest.raises(ValueError, match=r"the same settings to graft, they differ in \[.*hidden_size"):
+        graft_perception(planner, build_tiny_model(wider, tok, seed=1))
+
+
+def test_graft_perception_command_writes_a_loadable_checkpoint(tmp_path):
+    from orchestrator.cli import main
+
+    tok = build_tokenizer()
+    for name, seed in (("planner", 1), ("perception", 2)):
+        VLMPolicy(build_tiny_model(CONCEPT_SPEC, tok, seed=seed), build_processor(tok, CONCEPT_SPEC), "test").save(
+            tmp_path / name)
+    assert main(["graft-perception", "--planner", str(tmp_path / "planner"), "--perception",
+                 str(tmp_path / "perception"), "--out", str(tmp_path / "out")]) == 0
+    out = VLMPolicy.load(tmp_path / "out").model.model.vision_tower.state_dict()
+    reader = VLMPolicy.load(tmp_path / "perception").model.model.vision_tower.state_dict()
+    assert torch.equal(out["pair_reader.net.0.weight"], reader["pair_reader.net.0.weight"])
+    assert json.loads((tmp_path / "out" / "graft_record.json").read_text())["planner"] == str(tmp_path / "planner")
+    with pytest.raises(SystemExit, match="graft-perception: grafting needs"):
+        VLMPolicy(build_tiny_model(HEIGHTS, tok, seed=1), build_processor(tok, HEIGHTS), "test").save(tmp_path / "h")
+        main(["graft-perception", "--planner", str(tmp_path / "planner"), "--perception", str(tmp_path / "h"),
+              "--out", str(tmp_path / "bad")])
