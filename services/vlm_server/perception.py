@@ -592,23 +592,28 @@ def fit_concept_head(tower, processor, settings: ConceptPretraining) -> dict:
     from .vision import CONCEPT_FACTS, CONCEPTS
 
     # presence on every colour's slot; the facts on the present pieces' slots only (one
-    # boundary for both costs at_goal 3 points and upright 5: absent slots look unlike either)
+    # boundary for both costs at_goal 3 points and upright 5: absent slots look unlike either).
+    # Fitted on the goal frames too: there more pieces hide under others (a head fitted on
+    # current frames alone found 87 % of the goal's pieces, 92 % of those in place elsewhere)
     every, present, facts = [], [], []
-    tokens = _slot_tokens(tower, processor, [s[0][1] for s in fitted])
-    for (_, label), t in zip(fitted, tokens, strict=True):
-        for color in COLORS:
-            every.append(t[COLORS.index(color)])
-            present.append([float(color in label.colors)])
-            if color in label.colors:
-                facts.append((t[COLORS.index(color)], [float(label.facts[color].get(f, False))
-                                                       for f in CONCEPT_FACTS[1:]]))
+    goal_facts = {"at_goal": True, "held": False, "upright": True, "misplaced": False}
+    tokens = _slot_tokens(tower, processor, [p for s in fitted for p in s[0][:2]])
+    for k, (_, label) in enumerate(fitted):
+        for t, truth in ((tokens[2 * k], dict.fromkeys(label.colors, goal_facts)), (tokens[2 * k + 1], label.facts)):
+            for color in COLORS:
+                every.append(t[COLORS.index(color)])
+                present.append([float(color in label.colors)])
+                if color in label.colors:
+                    facts.append((t[COLORS.index(color)], [float(truth[color].get(f, False))
+                                                           for f in CONCEPT_FACTS[1:]]))
     presence = _fit_linear(torch.stack(every), torch.tensor(present))
     head = _fit_linear(torch.stack([x for x, _ in facts]), torch.tensor([y for _, y in facts]))
     with torch.no_grad():
         tower.concept_head.weight.copy_(torch.cat([presence.weight, head.weight]))
         tower.concept_head.bias.copy_(torch.cat([presence.bias, head.bias]))
     tower.clear_token_cache()
-    predicted: dict[str, list[bool]] = {name: [] for name in (*CONCEPT_FACTS, "upright_off_goal", "top_order")}
+    predicted: dict[str, list[bool]] = {name: [] for name in (*CONCEPT_FACTS, "present_in_goal", "upright_off_goal",
+                                                              "top_order")}
     truth: dict[str, list[bool]] = {name: [] for name in predicted}
     for start in range(0, len(scored), 64):
         chunk = scored[start:start + 64]
@@ -618,6 +623,8 @@ def fit_concept_head(tower, processor, settings: ConceptPretraining) -> dict:
             for color in COLORS:
                 predicted["present"].append(bool(current[COLORS.index(color), 0] > 0.5))
                 truth["present"].append(color in label.colors)
+                predicted["present_in_goal"].append(bool(goal[COLORS.index(color), 0] > 0.5))
+                truth["present_in_goal"].append(color in label.colors)
             for color in label.colors:
                 row = current[COLORS.index(color)]
                 for j, name in enumerate(CONCEPT_FACTS[1:], 1):

@@ -80,7 +80,7 @@ class ColorSlotVisionConfig(PretrainedConfig):
                  occupancy_grid: int = 8, global_tokens: int = 4, mask_pool: int = 1, shade_bins: int = 0,
                  board_box: Sequence[float] | None = None, pair_distances: Sequence[int] = (),
                  pair_shade_bins: int = 4, height_channels: int = 0, height_min_area: float = 2.0,
-                 concept_hidden: int = 0, **kwargs) -> None:
+                 concept_hidden: int = 0, presence_threshold: float = 0.5, **kwargs) -> None:
         super().__init__(**kwargs)
         if image_size % (TOKEN_GRID * 4):
             raise ValueError(f"image_size must be a multiple of {TOKEN_GRID * 4}, got {image_size}")
@@ -138,6 +138,11 @@ class ColorSlotVisionConfig(PretrainedConfig):
             raise ValueError(f"concept_hidden must be 0 or the tower's hidden_size {hidden_size} (the tokens' width), "
                              f"got {concept_hidden}")
         self.concept_hidden = int(concept_hidden)
+        # the concept head's presence above which a colour's row is read (below: a row of
+        # zeros); lower finds more hidden pieces and sees more colours that are not there
+        if not 0 < presence_threshold < 1:
+            raise ValueError(f"presence_threshold must be in (0, 1), got {presence_threshold}")
+        self.presence_threshold = float(presence_threshold)
 
     @property
     def patch_size(self) -> int:
@@ -550,10 +555,15 @@ class ColorSlotVisionModel(PreTrainedModel):
             pixels = pixel_values.to(self.slot_embedding.dtype)
             slots, features, (tops, in_window) = self._slot_inputs_and_tops(pixels)
             facts = torch.sigmoid(self.concept_head(self._tokens_of(slots, features)[:, : len(COLORS)]).float())
-            present = facts[..., CONCEPTS.index("present")] > 0.5
+            present = facts[..., CONCEPTS.index("present")] > self.config.presence_threshold
             relations = self.read_relations(pixels, present, present & (in_window > 0.5), facts)
-            concepts = torch.cat([facts, (tops.clamp(min=0) / CONCEPT_TOP_RANGE * in_window)[..., None],
-                                  in_window[..., None], relations], -1)
+            # as perception.true_concepts has them: a top only for a piece read in its
+            # place, "top_read" for one in the board (in place or stuck); a held piece or
+            # one on the table that shows in the window has neither
+            at_goal = facts[..., CONCEPT_FACTS.index("at_goal")] > 0.5
+            in_board = (at_goal | (facts[..., CONCEPT_FACTS.index("misplaced")] > 0.5)).float() * in_window
+            top = tops.clamp(min=0) / CONCEPT_TOP_RANGE * in_window * at_goal
+            concepts = torch.cat([facts, top[..., None], in_board[..., None], relations], -1)
             concepts = concepts * present[..., None]
             surfaces = concepts.new_zeros(concepts.shape[0], NUM_CLASSES - len(COLORS), len(CONCEPTS))
             return torch.cat([concepts, surfaces], 1)

@@ -42,6 +42,15 @@ def test_tokens_come_from_the_read_concepts_and_forcing_replaces_them():
         assert torch.allclose(tokens, tower.concept_tokens(read), atol=1e-5)
         absent = read[..., CONCEPTS.index("present")] <= 0.5
         assert (read[absent] == 0).all()  # a colour read as absent is a row of zeros
+        # as the true concepts: a top only in place, top_read only in the board
+        at_goal, misplaced = (read[..., CONCEPTS.index(f)] > 0.5 for f in ("at_goal", "misplaced"))
+        assert (read[..., CONCEPTS.index("top")][~at_goal] == 0).all()
+        assert (read[..., CONCEPTS.index("top_read")][~(at_goal | misplaced)] == 0).all()
+        tower.config.presence_threshold = 0.999
+        strict = tower.read_concepts(pixels)[..., : len(COLORS), 0]
+        assert ((strict == 0) | (strict > 0.999)).all()  # a row is kept above the threshold only
+        assert (strict == 0).sum() >= absent[:, : len(COLORS)].sum()
+        tower.config.presence_threshold = 0.5
         true = torch.zeros_like(read)
         true[:, 0, :3] = 1.0  # red: present, in the board, held (whatever the pixels show)
         true[:, 1, 1:3] = 1.0  # orange not present: its facts do not count
@@ -82,6 +91,8 @@ def test_a_board_heights_tower_grows_into_concepts_keeping_what_it_reads():
 def test_concept_settings_are_checked():
     from services.vlm_server.vision import ColorSlotVisionConfig
 
+    with pytest.raises(ValueError, match=r"presence_threshold must be in \(0, 1\), got 1.5"):
+        ColorSlotVisionConfig(image_size=112, hidden_size=32, presence_threshold=1.5)
     with pytest.raises(ValueError, match="concept_hidden needs height_channels"):
         ColorSlotVisionConfig(image_size=112, hidden_size=32, concept_hidden=32)
     with pytest.raises(ValueError, match="concept_hidden must be 0 or the tower's hidden_size 32"):
