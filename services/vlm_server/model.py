@@ -135,8 +135,9 @@ VISION_TOWERS: dict[str, VisionTower] = {
     # trained on rendered goals by `reflectvlm pretrain-heights`): the goal's order
     "board-heights": VisionTower(_board_height_config, _color_slot_processor, "full", _pretrain_pixels),
     # board-heights read into a few concepts per colour (vision.CONCEPTS: present, the
-    # facts, the top) from which alone the tokens are made: the language model can be
-    # trained on the true concepts and runs on the read ones (`pretrain-concepts`)
+    # facts, the top, the pieces that must go in before it) from which alone the tokens
+    # are made: the language model can be trained on the true concepts and runs on the
+    # read ones (`pretrain-concepts`, `pretrain-relations`, `graft-perception`)
     "board-concepts": VisionTower(_board_concept_config, _color_slot_processor, "full", _pretrain_pixels),
 }
 

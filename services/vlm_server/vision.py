@@ -547,10 +547,12 @@ class ColorSlotVisionModel(PreTrainedModel):
         """What the frames show, per class: [B, NUM_CLASSES, len(CONCEPTS)] in [0, 1]
         (the surfaces' rows zero): presence and the facts from the slot tokens by the
         concept head, the tops from the height reader (read once, for the slots and
-        here). A colour read as absent is a row of zeros: the language model then sees
+        here), the relations from the pair reader on a frame that shows the goal
+        (:meth:`read_relations`). A colour read as absent is a row of zeros: the language model then sees
         exactly what teacher forcing showed it for the colours not in a puzzle. The
         perception under the bottleneck is fixed here (trained by pretrain-vision,
-        pretrain-heights and pretrain-concepts): no gradients flow into it."""
+        pretrain-heights, pretrain-concepts and pretrain-relations): no gradients flow
+        into it."""
         with torch.no_grad():
             pixels = pixel_values.to(self.slot_embedding.dtype)
             slots, features, (tops, in_window) = self._slot_inputs_and_tops(pixels)
