@@ -298,22 +298,27 @@ def _render_goals(args: argparse.Namespace) -> int:
     return 0
 
 
-def _pretrain_heights(args: argparse.Namespace) -> int:
+def _pretrain_goal_reader(args: argparse.Namespace, settings_type, pretrain, error_prefix: str) -> int:
+    """pretrain-heights and pretrain-relations: the same options, settings and report."""
     import torch
 
-    from services.vlm_server.heights import HeightPretraining, pretrain_heights_checkpoint
-
     torch.set_num_threads(args.threads)
-    settings = HeightPretraining(goals=args.goals, held_out_goals=args.held_out_goals, epochs=args.epochs,
-                                 batch_size=args.batch_size, lr=args.lr, max_goals=args.max_goals,
-                                 held_out_from=args.held_out_from, seed=args.seed)
+    settings = settings_type(goals=args.goals, held_out_goals=args.held_out_goals, epochs=args.epochs,
+                             batch_size=args.batch_size, lr=args.lr, max_goals=args.max_goals,
+                             held_out_from=args.held_out_from, seed=args.seed)
     try:
-        record = pretrain_heights_checkpoint(settings, args.out, args.init, progress=not args.quiet)
+        record = pretrain(settings, args.out, args.init, progress=not args.quiet)
     except ValueError as exc:
-        raise SystemExit(str(exc)) from exc
+        raise SystemExit(f"{error_prefix}{exc}") from exc
     print(json.dumps({k: v for k, v in record.items() if k not in ("settings", "libraries", "machine", "history")},
                      indent=2))
     return 0
+
+
+def _pretrain_heights(args: argparse.Namespace) -> int:
+    from services.vlm_server.heights import HeightPretraining, pretrain_heights_checkpoint
+
+    return _pretrain_goal_reader(args, HeightPretraining, pretrain_heights_checkpoint, "")
 
 
 def _pretrain_concepts(args: argparse.Namespace) -> int:
@@ -351,21 +356,9 @@ def _goal_reader_arguments(parser: argparse.ArgumentParser, init_help: str, epoc
 
 
 def _pretrain_relations(args: argparse.Namespace) -> int:
-    import torch
-
     from services.vlm_server.relations import RelationPretraining, pretrain_relations_checkpoint
 
-    torch.set_num_threads(args.threads)
-    settings = RelationPretraining(goals=args.goals, held_out_goals=args.held_out_goals, epochs=args.epochs,
-                                   batch_size=args.batch_size, lr=args.lr, max_goals=args.max_goals,
-                                   held_out_from=args.held_out_from, seed=args.seed)
-    try:
-        record = pretrain_relations_checkpoint(settings, args.out, args.init, progress=not args.quiet)
-    except ValueError as exc:
-        raise SystemExit(f"pretrain-relations: {exc}") from exc
-    print(json.dumps({k: v for k, v in record.items() if k not in ("settings", "libraries", "machine", "history")},
-                     indent=2))
-    return 0
+    return _pretrain_goal_reader(args, RelationPretraining, pretrain_relations_checkpoint, "pretrain-relations: ")
 
 
 def _graft_perception(args: argparse.Namespace) -> int:
@@ -669,7 +662,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     pr = sub.add_parser("pretrain-relations", help="train a board-concepts tower's pair reader (which piece must "
                         "go in before which) on rendered goals")
-    _goal_reader_arguments(pr, "a board-concepts checkpoint (pretrain-concepts)", 4, "ordered pairs of colours per step")
+    _goal_reader_arguments(pr, "a board-concepts checkpoint (pretrain-concepts)", 4,
+                           "ordered pairs of colours per step")
     pr.set_defaults(func=_pretrain_relations)
 
     gp = sub.add_parser("graft-perception", help="a board-concepts checkpoint from the language model and concept "

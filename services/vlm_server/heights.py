@@ -256,9 +256,7 @@ def pretrain_heights_checkpoint(settings: HeightPretraining, out: str | Path, in
         model, processor = grow_vision_tower(model, processor, spec)
         tower = model.model.vision_tower
         torch.manual_seed(settings.seed)
-        for module in tower.height_reader.modules():  # PyTorch's default start, as the probe measured it
-            if isinstance(module, (nn.Conv2d, nn.Linear)):
-                module.reset_parameters()
+        tower.height_reader.restart()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     report = train_height_reader(tower, processor, settings, out / "resume", progress)

@@ -471,6 +471,10 @@ def pretrain_checkpoint(settings: TowerPretraining, out: str | Path, init: str |
     return record
 
 
+# What the goal frame shows of every piece: in its place, upright, not held
+GOAL_FACTS = {"at_goal": True, "held": False, "upright": True, "misplaced": False}
+
+
 def true_concepts(label: StateLabels, goal: bool) -> torch.Tensor:
     """What a frame truly shows, in the board-concepts tower's terms
     ([NUM_CLASSES, len(vision.CONCEPTS)], the surfaces' rows zero): the goal frame has
@@ -484,10 +488,7 @@ def true_concepts(label: StateLabels, goal: bool) -> torch.Tensor:
     shows_goal = goal or all(label.facts[c]["at_goal"] and not label.facts[c]["held"] for c in label.colors)
     first_relation = CONCEPTS.index(RELATIONS[0])
     for color in label.colors:
-        if goal:
-            facts = {"at_goal": True, "held": False, "upright": True, "misplaced": False}
-        else:
-            facts = label.facts[color]
+        facts = GOAL_FACTS if goal else label.facts[color]
         in_board = bool(facts["at_goal"])
         facts = {**facts, "present": True}
         row = CLASS_NAMES.index(color)
@@ -547,7 +548,8 @@ def corrupt_concepts(concepts: torch.Tensor, p: float, generator: torch.Generato
     relations = slice(CONCEPTS.index(RELATIONS[0]), len(CONCEPTS))
     # (row, column colour): two different colours of the puzzle
     pairs = present[:, :, None] & present[:, None, :] & ~torch.eye(len(COLORS), dtype=torch.bool)
-    flips = pairs & (torch.rand(pairs.shape, generator=generator) < p) & colors[..., relations].any(2).any(1)[:, None, None]
+    shows_goal = colors[..., relations].any(2).any(1)[:, None, None]  # frames with relations read
+    flips = pairs & (torch.rand(pairs.shape, generator=generator) < p) & shows_goal
     colors[..., relations] = torch.where(flips, 1 - colors[..., relations], colors[..., relations])
     noise = (torch.rand(colors.shape, generator=generator) < 0.5).float()
     noise[..., 0] = 1.0
@@ -596,10 +598,9 @@ def fit_concept_head(tower, processor, settings: ConceptPretraining) -> dict:
     # Fitted on the goal frames too: there more pieces hide under others (a head fitted on
     # current frames alone found 87 % of the goal's pieces, 92 % of those in place elsewhere)
     every, present, facts = [], [], []
-    goal_facts = {"at_goal": True, "held": False, "upright": True, "misplaced": False}
     tokens = _slot_tokens(tower, processor, [p for s in fitted for p in s[0][:2]])
     for k, (_, label) in enumerate(fitted):
-        for t, truth in ((tokens[2 * k], dict.fromkeys(label.colors, goal_facts)), (tokens[2 * k + 1], label.facts)):
+        for t, truth in ((tokens[2 * k], dict.fromkeys(label.colors, GOAL_FACTS)), (tokens[2 * k + 1], label.facts)):
             for color in COLORS:
                 every.append(t[COLORS.index(color)])
                 present.append([float(color in label.colors)])
@@ -692,9 +693,7 @@ def pretrain_concepts_checkpoint(settings: ConceptPretraining, out: str | Path, 
         torch.manual_seed(settings.seed)
         model, processor = grow_vision_tower(model, processor, spec)
         tower = model.model.vision_tower
-        for module in tower.pair_reader.modules():  # the height reader's start (PyTorch's default)
-            if isinstance(module, (torch.nn.Conv2d, torch.nn.Linear)):
-                module.reset_parameters()
+        tower.pair_reader.restart()
     started = time.time()
     report = fit_concept_head(tower.eval(), processor, settings)
     out = Path(out)

@@ -15,7 +15,6 @@ frames that show a goal (``vision.RELATIONS``).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from dataclasses import asdict, dataclass
@@ -27,26 +26,17 @@ from torch import nn
 
 from services.common.actions import COLORS
 
-from .heights import GoalCases, goal_cases, train_reader_epochs
+from .heights import GoalCases, HeightPretraining, goal_cases, train_reader_epochs
 from .perception import must_precede
 from .vision import ColorSlotVisionModel
 
 
 @dataclass
-class RelationPretraining:
-    goals: list[str]  # render-goals directories of training boards
-    held_out_goals: list[str]  # of held-out boards, scored after every epoch
-    epochs: int = 4
-    batch_size: int = 64  # ordered pairs of colours per step
-    lr: float = 2e-3
-    max_goals: int | None = None  # training goal frames used (all when None)
-    held_out_from: int = 900
-    seed: int = 0
+class RelationPretraining(HeightPretraining):
+    """The height reader's settings (goal shards, batches of cases, a constant
+    learning rate, resumable by epoch), for the pair reader."""
 
-    def fingerprint(self) -> str:
-        """What a resume point must agree on: all but ``epochs`` (constant learning rate)."""
-        fields = {k: v for k, v in asdict(self).items() if k != "epochs"}
-        return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]
+    epochs: int = 4
 
 
 @dataclass

@@ -302,6 +302,13 @@ class _MaskedWindowReader(nn.Module):
         weight = self.net[0].weight
         return self.net(x.to(weight.dtype))[:, 0].float()
 
+    def restart(self) -> None:
+        """Back to PyTorch's default start (the tower's own init is for its other
+        layers; scripts/probe_goal_view.py measured the reader from this one)."""
+        for module in self.modules():
+            if isinstance(module, (nn.Conv2d, nn.Linear)):
+                module.reset_parameters()
+
 
 class HeightReader(_MaskedWindowReader):
     """One piece's top above the base, in voxels, from the board's window (RGB) and
@@ -455,8 +462,9 @@ class ColorSlotVisionModel(PreTrainedModel):
         return slots, features
 
     def _slot_inputs_and_tops(self, pixels: torch.Tensor):
-        """:meth:`slot_inputs` and the height reader's (tops, present) it computed on the
-        way (None without a reader), so the concepts need not read them again."""
+        """:meth:`slot_inputs` and what it read on the way for the height reader: (tops,
+        present, window, window masks) (None without a reader), so the concepts need not
+        read them again."""
         # Masks and moments in float32 whatever the weights' dtype: in bfloat16 a centre
         # moves by whole pixels and the extent thresholds flip.
         full_pixels = pixels.float()
@@ -485,7 +493,7 @@ class ColorSlotVisionModel(PreTrainedModel):
         pooled, full, *board_stats = stats
         # the full frame's layout as before board_box and shade_bins existed, so older checkpoints load unchanged
         slots = torch.cat([full[..., :-3], pooled, full[..., -3:], *board_stats], -1).to(dtype)
-        return slots, features.to(dtype), tops if self.config.height_channels else None
+        return slots, features.to(dtype), (*tops, window, board) if self.config.height_channels else None
 
     def forward(self, pixel_values: torch.Tensor, output_hidden_states: bool | None = None,
                 return_dict: bool | None = True, **kwargs) -> BaseModelOutputWithPooling:
@@ -555,10 +563,10 @@ class ColorSlotVisionModel(PreTrainedModel):
         into it."""
         with torch.no_grad():
             pixels = pixel_values.to(self.slot_embedding.dtype)
-            slots, features, (tops, in_window) = self._slot_inputs_and_tops(pixels)
+            slots, features, (tops, in_window, window, board) = self._slot_inputs_and_tops(pixels)
             facts = torch.sigmoid(self.concept_head(self._tokens_of(slots, features)[:, : len(COLORS)]).float())
             present = facts[..., CONCEPTS.index("present")] > self.config.presence_threshold
-            relations = self.read_relations(pixels, present, present & (in_window > 0.5), facts)
+            relations = self.read_relations(window, board, present, present & (in_window > 0.5), facts)
             # as perception.true_concepts has them: a top only for a piece read in its
             # place, "top_read" for one in the board (in place or stuck); a held piece or
             # one on the table that shows in the window has neither
@@ -570,25 +578,24 @@ class ColorSlotVisionModel(PreTrainedModel):
             surfaces = concepts.new_zeros(concepts.shape[0], NUM_CLASSES - len(COLORS), len(CONCEPTS))
             return torch.cat([concepts, surfaces], 1)
 
-    def read_relations(self, pixels: torch.Tensor, present: torch.Tensor, readable: torch.Tensor,
-                       facts: torch.Tensor) -> torch.Tensor:
-        """[B, len(COLORS), len(COLORS)]: entry (b, a) the chance that colour a must go in
-        before colour b, read on the frames that show a goal (every ``present`` colour
-        read in its place, none held, at least two ``readable`` in the window; each
-        [B, len(COLORS)] bool) for every ordered pair of readable colours; zero
-        elsewhere."""
-        relations = pixels.new_zeros(len(pixels), len(COLORS), len(COLORS), dtype=torch.float32)
+    def read_relations(self, window: torch.Tensor, board: torch.Tensor, present: torch.Tensor,
+                       readable: torch.Tensor, facts: torch.Tensor) -> torch.Tensor:
+        """From :meth:`board_masks`' window and masks: [B, len(COLORS), len(COLORS)],
+        entry (b, a) the chance that colour a must go in before colour b, read on the
+        frames that show a goal (every ``present`` colour read in its place, none held,
+        at least two ``readable`` in the window; each [B, len(COLORS)] bool) for every
+        ordered pair of readable colours; zero elsewhere."""
+        relations = window.new_zeros(len(window), len(COLORS), len(COLORS), dtype=torch.float32)
         placed = (facts[..., CONCEPT_FACTS.index("at_goal")] > 0.5) & (facts[..., CONCEPT_FACTS.index("held")] < 0.5)
         goal_like = (readable.sum(1) >= 2) & (placed | ~present).all(1)
         if not goal_like.any():
             return relations
-        frames = goal_like.nonzero()[:, 0]
-        window, board = self.board_masks(pixels[frames].float())
-        cases = [(k, a, b) for k, f in enumerate(frames.tolist()) for a in readable[f].nonzero()[:, 0].tolist()
+        cases = [(f, a, b) for f in goal_like.nonzero()[:, 0].tolist()
+                 for a in readable[f].nonzero()[:, 0].tolist()
                  for b in readable[f].nonzero()[:, 0].tolist() if a != b]
-        k, a, b = (torch.tensor(x) for x in zip(*cases, strict=True))
-        logits = self.pair_reader(torch.cat([window[k], board[k, a][:, None], board[k, b][:, None]], 1))
-        relations[frames[k], b, a] = torch.sigmoid(logits)
+        f, a, b = (torch.tensor(x) for x in zip(*cases, strict=True))
+        logits = self.pair_reader(torch.cat([window[f], board[f, a][:, None], board[f, b][:, None]], 1))
+        relations[f, b, a] = torch.sigmoid(logits)
         return relations
 
     def concept_tokens(self, concepts: torch.Tensor) -> torch.Tensor:

@@ -68,12 +68,13 @@ def test_the_reader_trains_resumes_and_the_checkpoint_reads_relations_on_goal_fr
     facts = torch.zeros(1, len(COLORS), len(CONCEPT_FACTS))
     facts[0, :3, CONCEPT_FACTS.index("at_goal")] = 1.0
     with torch.no_grad():
-        relations = tower.read_relations(pixels, present, present, facts)
+        window, board = tower.board_masks(pixels)
+        relations = tower.read_relations(window, board, present, present, facts)
         assert relations.shape == (1, len(COLORS), len(COLORS)) and relations[0, :3, :3].sum() > 0
         assert (relations[0, 3:] == 0).all() and (relations[0, :, 3:] == 0).all()
         assert (relations[0].diagonal() == 0).all()
         facts[0, 1, CONCEPT_FACTS.index("held")] = 1.0  # one piece held: not the goal
-        assert (tower.read_relations(pixels, present, present, facts) == 0).all()
+        assert (tower.read_relations(window, board, present, present, facts) == 0).all()
         read = tower.read_concepts(pixels)
     absent = read[0, :, CONCEPTS.index("present")] <= 0.5
     assert (read[0, absent, first:] == 0).all()
