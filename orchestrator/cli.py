@@ -260,7 +260,8 @@ def _eval_vlm(args: argparse.Namespace) -> int:
     examples = [e for e in load_examples(args.data) if e.kind == args.kind and is_held_out(e.task, args.held_out_from)]
     try:
         metrics = evaluate_accuracy(VLMPolicy.load(args.checkpoint), examples[: args.states], progress=not args.quiet,
-                                    true_concepts=args.true_concepts)
+                                    true_concepts=args.true_concepts,
+                                    true_readings=[r.strip() for r in args.true_readings.split(",") if r.strip()])
     except ValueError as exc:
         raise SystemExit(f"eval-vlm: {exc}") from exc
     print(json.dumps(metrics, indent=2))
@@ -306,6 +307,11 @@ def _pretrain_goal_reader(args: argparse.Namespace, settings_type, pretrain, err
     settings = settings_type(goals=args.goals, held_out_goals=args.held_out_goals, epochs=args.epochs,
                              batch_size=args.batch_size, lr=args.lr, max_goals=args.max_goals,
                              held_out_from=args.held_out_from, seed=args.seed)
+    return _run_reader_pretraining(args, settings, pretrain, error_prefix)
+
+
+def _run_reader_pretraining(args: argparse.Namespace, settings, pretrain, error_prefix: str) -> int:
+    """Train a reader into ``args.out`` from ``args.init``; print its record but the history."""
     try:
         record = pretrain(settings, args.out, args.init, progress=not args.quiet)
     except ValueError as exc:
@@ -336,6 +342,19 @@ def _pretrain_concepts(args: argparse.Namespace) -> int:
         raise SystemExit(f"pretrain-concepts: {exc}") from exc
     print(json.dumps({k: v for k, v in record.items() if k not in ("settings", "libraries", "machine")}, indent=2))
     return 0
+
+
+def _pretrain_upright(args: argparse.Namespace) -> int:
+    import torch
+
+    from services.vlm_server.upright import UprightPretraining, pretrain_upright_checkpoint
+
+    torch.set_num_threads(args.threads)
+    settings = UprightPretraining(data=args.data, held_out=args.held_out_data, states=args.states,
+                                  held_out_states=args.held_out_states, epochs=args.epochs, batch_size=args.batch_size,
+                                  lr=args.lr, channels=args.channels, crop=args.crop,
+                                  held_out_from=args.held_out_from, seed=args.seed)
+    return _run_reader_pretraining(args, settings, pretrain_upright_checkpoint, "pretrain-upright: ")
 
 
 def _goal_reader_arguments(parser: argparse.ArgumentParser, init_help: str, epochs: int, batch_help: str) -> None:
@@ -666,6 +685,25 @@ def build_parser() -> argparse.ArgumentParser:
                            "ordered pairs of colours per step")
     pr.set_defaults(func=_pretrain_relations)
 
+    pu = sub.add_parser("pretrain-upright", help="train a board-concepts tower's upright reader (whether a piece "
+                        "off its goal stands upright, from a crop around it) on collected frames")
+    pu.add_argument("--data", action="append", required=True, help="collect output dir(s) with piece_facts")
+    pu.add_argument("--held-out-data", required=True, help="collect output dir of held-out boards, scored each epoch")
+    pu.add_argument("--init", required=True, help="a board-concepts checkpoint (one without the reader gets one)")
+    pu.add_argument("--out", required=True)
+    pu.add_argument("--states", type=int, default=8000, help="training states whose pieces off the goal it sees")
+    pu.add_argument("--held-out-states", type=int, default=1000)
+    pu.add_argument("--epochs", type=int, default=6)
+    pu.add_argument("--batch-size", type=int, default=64, help="pieces per step")
+    pu.add_argument("--lr", type=float, default=2e-3)
+    pu.add_argument("--channels", type=int, default=24, help="the reader's width")
+    pu.add_argument("--crop", type=int, default=48, help="side of the crop around a piece, pixels")
+    pu.add_argument("--held-out-from", type=int, default=900)
+    pu.add_argument("--seed", type=int, default=0)
+    pu.add_argument("--threads", type=int, default=2)
+    pu.add_argument("--quiet", action="store_true")
+    pu.set_defaults(func=_pretrain_upright)
+
     gp = sub.add_parser("graft-perception", help="a board-concepts checkpoint from the language model and concept "
                         "embedding of one (train-vlm --teacher-concepts) and the readers of another (pretrain-*)")
     gp.add_argument("--planner", required=True, help="board-concepts checkpoint trained on the true concepts")
@@ -694,6 +732,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev_vlm.add_argument("--threads", type=int, default=2)
     ev_vlm.add_argument("--true-concepts", action="store_true",
                         help="board-concepts tower: score it on each frame's true concepts (perfect perception)")
+    ev_vlm.add_argument("--true-readings", default="",
+                        help="board-concepts tower: these readings true, the rest read, e.g. present,upright "
+                             "(any of present, at_goal, held, upright, misplaced, top, relations)")
     ev_vlm.add_argument("--quiet", action="store_true")
     ev_vlm.set_defaults(func=_eval_vlm)
 

@@ -135,6 +135,8 @@ class DaggerConfig:
     epochs: float = 1.0
     batch_size: int = 16
     lr: float = 1e-4
+    tower_lr: float | None = None  # the vision tower's own learning rate (None: lr)
+    readout_weight: float = 0.0  # the colour-list read-out's auxiliary loss (train-vlm --readout-weight)
     train_threads: int = 1
     max_examples: int = 0
     expert_examples: int = 0  # expert examples drawn into each round's training set (0: all of --data)
@@ -234,7 +236,8 @@ class DaggerConfig:
         flags = {"iterations": "--iterations", "trajectories": "--trajectories", "workers": "--workers", "p": "--p",
                  "horizon": "--horizon", "init": "--init", "tasks": "--tasks", "init_seeds": "--init-seeds",
                  "max_steps": "--max-steps", "image_size": "--image-size", "lora_rank": "--lora-rank",
-                 "epochs": "--epochs", "batch_size": "--batch-size", "lr": "--lr", "train_threads": "--train-threads",
+                 "epochs": "--epochs", "batch_size": "--batch-size", "lr": "--lr", "tower_lr": "--tower-lr",
+                 "readout_weight": "--readout-weight", "train_threads": "--train-threads",
                  "max_examples": "--max-examples", "expert_examples": "--expert-examples",
                  "checkpoint_every": "--checkpoint-every",
                  "held_out_from": "--held-out-from", "eval_examples": "--eval-examples",
@@ -735,7 +738,8 @@ class _Phases:
             aggregated = self.state.info(k, "aggregate")
             config = TrainConfig(data=list(aggregated["train_data"]), out=str(out),
                                  init=str(init), lora=c.lora, lora_rank=c.lora_rank, epochs=c.epochs,
-                                 batch_size=c.batch_size, lr=c.lr, held_out_from=c.held_out_from,
+                                 batch_size=c.batch_size, lr=c.lr, tower_lr=c.tower_lr,
+                                 readout_weight=c.readout_weight, held_out_from=c.held_out_from,
                                  eval_examples=c.eval_examples, seed=c.seed + k, threads=c.train_threads,
                                  max_examples=c.max_examples, checkpoint_every=c.checkpoint_every,
                                  replay_data=list(aggregated["expert_data"]), replay_examples=c.expert_examples)
@@ -1280,6 +1284,8 @@ class DaggerRunRequest(RequestModel):
     lora: bool = False
     epochs: float = Field(1.0, gt=0)
     lr: float = Field(1e-4, gt=0)
+    tower_lr: float | None = Field(None, gt=0, description="the vision tower's own learning rate (default: lr)")
+    readout_weight: float = Field(0.0, ge=0, description="weight of the colour-list read-out's auxiliary loss")
     batch_size: int = Field(16, ge=1)
     expert_examples: int = Field(0, ge=0, description="expert examples drawn into each round's training set (0: all)")
     eval_tasks: int = Field(10, ge=0, le=100)
@@ -1343,6 +1349,7 @@ class DaggerRunner:
                 data=tuple(self._path(d) for d in req.data), tasks=req.tasks, init_seeds=req.init_seeds,
                 max_steps=req.max_steps, image_size=req.image_size, eval_max_steps=req.eval_max_steps,
                 reflect_data=req.reflect_data, lora=req.lora, epochs=req.epochs, lr=req.lr,
+                tower_lr=req.tower_lr, readout_weight=req.readout_weight,
                 batch_size=req.batch_size, expert_examples=req.expert_examples, eval_tasks=req.eval_tasks,
                 eval_seeds=req.eval_seeds,
                 eval_modes=tuple(req.eval_modes) if req.eval_modes else None, vlm_url=req.vlm_url,

@@ -35,7 +35,8 @@ def _dagger(args: argparse.Namespace) -> int:
             p=args.p, horizon=args.horizon, init=args.init, data=tuple(args.data or ()), tasks=args.tasks,
             init_seeds=args.init_seeds, max_steps=args.max_steps, image_size=args.image_size,
             reflect_data=not args.no_reflect_data, lora=args.lora, lora_rank=args.lora_rank, epochs=args.epochs,
-            batch_size=args.batch_size, lr=args.lr, train_threads=args.train_threads,
+            batch_size=args.batch_size, lr=args.lr, tower_lr=args.tower_lr, readout_weight=args.readout_weight,
+            train_threads=args.train_threads,
             max_examples=args.max_examples, expert_examples=args.expert_examples,
             checkpoint_every=args.checkpoint_every,
             held_out_from=args.held_out_from, eval_examples=args.eval_examples, eval_tasks=args.eval_tasks,
@@ -142,6 +143,9 @@ def add_dagger_commands(sub) -> None:
     dg.add_argument("--epochs", type=float, default=1.0)
     dg.add_argument("--batch-size", type=int, default=16)
     dg.add_argument("--lr", type=float, default=1e-4)
+    dg.add_argument("--tower-lr", type=float, help="the vision tower's own learning rate (default: --lr)")
+    dg.add_argument("--readout-weight", type=float, default=0.0,
+                    help="weight of the colour-list read-out's auxiliary loss (as train-vlm's)")
     dg.add_argument("--train-threads", type=int, default=1, help="torch threads of training and evaluation")
     dg.add_argument("--max-examples", type=int, default=0, help="subsample each training set (0: all)")
     dg.add_argument("--expert-examples", type=int, default=0,

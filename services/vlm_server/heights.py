@@ -49,10 +49,15 @@ class HeightPretraining:
     seed: int = 0
 
     def fingerprint(self) -> str:
-        """What a resume point must agree on: all but ``epochs`` (the learning rate is
-        constant, so a finished run asked for more epochs goes on from its last)."""
-        fields = {k: v for k, v in asdict(self).items() if k != "epochs"}
-        return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]
+        return reader_fingerprint(self)
+
+
+def reader_fingerprint(settings) -> str:
+    """What a reader's resume point must agree on: every setting (a dataclass) but
+    ``epochs`` (the learning rate is constant, so a finished run asked for more epochs
+    goes on from its last)."""
+    fields = {k: v for k, v in asdict(settings).items() if k != "epochs"}
+    return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]
 
 
 @dataclass
@@ -154,12 +159,12 @@ def order_scores(predicted: torch.Tensor, data: GoalCases) -> dict:
             "top_error_voxels": round(error, 3), "cases": len(data.tops), "hidden_colours": data.skipped}
 
 
-def _predict(reader: nn.Module, data: GoalCases, batch: int = 256) -> torch.Tensor:
+def predict_cases(reader: nn.Module, inputs, cases: int, batch: int = 256) -> torch.Tensor:
+    """A reader's outputs on all ``cases`` (``inputs(rows)`` makes a batch of them), in
+    eval mode and without gradients."""
     reader.eval()
     with torch.no_grad():
-        out = [reader(data.inputs(torch.arange(i, min(i + batch, len(data.tops)))))
-               for i in range(0, len(data.tops), batch)]
-    return torch.cat(out)
+        return torch.cat([reader(inputs(torch.arange(i, min(i + batch, cases)))) for i in range(0, cases, batch)])
 
 
 def train_height_reader(tower: ColorSlotVisionModel, processor, settings: HeightPretraining,
@@ -180,7 +185,7 @@ def train_height_reader(tower: ColorSlotVisionModel, processor, settings: Height
         reader, settings, len(train.tops), resume, progress, "heights",
         lambda rows, flip: nn.functional.smooth_l1_loss(reader(train.inputs(rows, flip)) / TOP_SCALE,
                                                         train.tops[rows] / TOP_SCALE),
-        lambda: order_scores(_predict(reader, scored), scored))
+        lambda: order_scores(predict_cases(reader, scored.inputs, len(scored.tops)), scored))
     reader.eval()
     return {"train_goals": len(train.seeds), "train_cases": len(train.tops), "held_out_goals": len(scored.seeds),
             "history": history, "final": history[-1] if history else None,

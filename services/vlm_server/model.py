@@ -316,12 +316,17 @@ def graft_perception(planner, perception):
     pretrain-heights, -concepts, -relations): every tower weight but the concept
     embedding and mixer comes from ``perception``. So the language model and the
     readers can be trained at the same time, on their own targets. Changes
-    ``planner`` in place and returns it."""
+    ``planner`` in place and returns it. An upright reader the perception has (and
+    the planner not, or another one) comes with it, its settings too."""
     towers = planner.model.vision_tower, perception.model.vision_tower
     for name, tower in zip(("planner", "perception"), towers, strict=True):
         if not getattr(tower.config, "concept_hidden", 0):
             raise ValueError(f"grafting needs two board-concepts towers, the {name} has {type(tower).__name__}"
                              + (" without concepts" if isinstance(tower, vision.ColorSlotVisionModel) else ""))
+    reader = towers[1].config
+    if reader.upright_channels and (reader.upright_channels, reader.upright_crop) != (
+            towers[0].config.upright_channels, towers[0].config.upright_crop):
+        towers[0].add_upright_reader(reader.upright_channels, reader.upright_crop)
     differ = [k for k in towers[0].config.to_diff_dict() | towers[1].config.to_diff_dict()
               if k not in ("transformers_version", "_name_or_path")
               and not _same_setting(getattr(towers[0].config, k, None), getattr(towers[1].config, k, None))]

@@ -26,7 +26,7 @@ from torch import nn
 
 from services.common.actions import COLORS
 
-from .heights import GoalCases, HeightPretraining, goal_cases, train_reader_epochs
+from .heights import GoalCases, HeightPretraining, goal_cases, predict_cases, train_reader_epochs
 from .perception import must_precede
 from .vision import ColorSlotVisionModel
 
@@ -84,13 +84,6 @@ def relation_scores(logits: torch.Tensor, data: PairCases) -> dict:
             "colour_sets_exact": round(float(np.mean(list(per_colour.values()))), 4)}
 
 
-def _predict(reader: nn.Module, data: PairCases, batch: int = 256) -> torch.Tensor:
-    reader.eval()
-    with torch.no_grad():
-        return torch.cat([reader(data.inputs(torch.arange(i, min(i + batch, len(data.precedes)))))
-                          for i in range(0, len(data.precedes), batch)])
-
-
 def train_pair_reader(tower: ColorSlotVisionModel, processor, settings: RelationPretraining,
                       resume: Path | None = None, progress: bool = True) -> dict:
     """Train ``tower.pair_reader`` in place; held-out scores after every epoch. With
@@ -112,7 +105,7 @@ def train_pair_reader(tower: ColorSlotVisionModel, processor, settings: Relation
         reader, settings, len(train.precedes), resume, progress, "relations",
         lambda rows, flip: nn.functional.binary_cross_entropy_with_logits(reader(train.inputs(rows, flip)),
                                                                           train.precedes[rows]),
-        lambda: relation_scores(_predict(reader, scored), scored))
+        lambda: relation_scores(predict_cases(reader, scored.inputs, len(scored.precedes)), scored))
     return {"train_goals": len(train.goals.seeds), "train_pairs": len(train.precedes),
             "held_out_goals": len(scored.goals.seeds), "history": history,
             "final": history[-1] if history else None, "train_seconds": round(elapsed, 1)}

@@ -181,15 +181,16 @@ class FrameCache:
         return stacked.float() / 255 if self._uint8 else stacked
 
 
-def _forced_concepts(tower, batch: list[Example], noise: float = 0.0, seed: int = 0):
+def _forced_concepts(tower, batch: list[Example], noise: float = 0.0, seed: int = 0, readings: Sequence[str] = ()):
     """The tower forced to every image's true concepts, in the batch's image order,
-    corrupted with ``noise`` (seeded: a resumed run sees the same concepts)."""
+    corrupted with ``noise`` (seeded: a resumed run sees the same concepts); only the
+    ``readings`` among them when some are named (the rest read)."""
     from .perception import corrupt_concepts, frame_concepts
 
     concepts = torch.stack([frame_concepts(p) for e in batch for p in e.images])
     if noise:
         concepts = corrupt_concepts(concepts, noise, torch.Generator().manual_seed(seed))
-    return tower.forcing(concepts)
+    return tower.forcing(concepts, readings)
 
 
 def _tokens_per_image(processor) -> int:
@@ -505,18 +506,21 @@ def _load_progress(resume: Path, config: TrainConfig, model, optimizer, schedule
 
 
 def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: int = 8,
-                      progress: bool = True, true_concepts: bool = False) -> dict:
+                      progress: bool = True, true_concepts: bool = False, true_readings: Sequence[str] = ()) -> dict:
     """A proposal is right when it is in the expert's acceptable set; exact match is
     beside it; both broken down by the expert's verb. Where the states carry their
     labels, the pick-up states also by regime (``perception.pick_up_regime``) with what
     was picked when wrong (the picked piece's expert status, or the other verb).
     ``true_concepts``: a board-concepts tower sees each frame's true concepts instead
-    of reading them (what the policy plans given perfect perception)."""
+    of reading them (what the policy plans given perfect perception); ``true_readings``
+    (vision.ORACLE_READINGS): only these true, the rest read (what each reader costs)."""
     from .perception import pick_up_regime, state_labels
 
     tower = _base_model(policy.model).model.vision_tower
-    if true_concepts and not getattr(tower.config, "concept_hidden", 0):
+    if (true_concepts or true_readings) and not getattr(tower.config, "concept_hidden", 0):
         raise ValueError(f"true_concepts needs a board-concepts tower, this model has {type(tower).__name__}")
+    if true_concepts and true_readings:
+        raise ValueError(f"true_concepts takes every reading: true_readings {list(true_readings)} would narrow it")
 
     right, exact = Counter(), Counter()
     totals = Counter()
@@ -526,7 +530,8 @@ def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: in
         chunk = examples[start : start + batch_size]
         requests = [ScoreRequest(e.prompt, [np.asarray(_image(p)) for p in e.images], candidates_for(e.colors))
                     for e in chunk]
-        with _forced_concepts(tower, chunk) if true_concepts else nullcontext():
+        forced = true_concepts or true_readings
+        with _forced_concepts(tower, chunk, readings=true_readings) if forced else nullcontext():
             scores = policy.score(requests)
         for example, ranked in zip(chunk, scores, strict=True):
             best = ranked[0][0]

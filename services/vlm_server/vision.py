@@ -70,6 +70,8 @@ CONCEPT_FACTS = ("present", "at_goal", "held", "upright", "misplaced")
 RELATIONS = tuple(f"after {c}" for c in COLORS)
 CONCEPTS = (*CONCEPT_FACTS, "top", "top_read", *RELATIONS)  # top: read in the board's window / CONCEPT_TOP_RANGE
 CONCEPT_TOP_RANGE = 16.0  # voxels (a tall goal is about 10)
+# what can be taken from the true concepts while the rest is read (ColorSlotVisionModel.forcing)
+ORACLE_READINGS = (*CONCEPT_FACTS, "top", "relations")
 
 
 class ColorSlotVisionConfig(PretrainedConfig):
@@ -80,7 +82,8 @@ class ColorSlotVisionConfig(PretrainedConfig):
                  occupancy_grid: int = 8, global_tokens: int = 4, mask_pool: int = 1, shade_bins: int = 0,
                  board_box: Sequence[float] | None = None, pair_distances: Sequence[int] = (),
                  pair_shade_bins: int = 4, height_channels: int = 0, height_min_area: float = 2.0,
-                 concept_hidden: int = 0, presence_threshold: float = 0.5, **kwargs) -> None:
+                 concept_hidden: int = 0, presence_threshold: float = 0.5, upright_channels: int = 0,
+                 upright_crop: int = 48, **kwargs) -> None:
         super().__init__(**kwargs)
         if image_size % (TOKEN_GRID * 4):
             raise ValueError(f"image_size must be a multiple of {TOKEN_GRID * 4}, got {image_size}")
@@ -143,6 +146,17 @@ class ColorSlotVisionConfig(PretrainedConfig):
         if not 0 < presence_threshold < 1:
             raise ValueError(f"presence_threshold must be in (0, 1), got {presence_threshold}")
         self.presence_threshold = float(presence_threshold)
+        # > 0: whether a piece off its goal stands upright is read by a small CNN over a
+        # crop of the frame around it at full resolution and its mask (UprightReader)
+        # instead of the concept head (a lying piece held in the gripper is 9x27 pixels
+        # against 18x43 upright at 224: the slot token's moments blur it)
+        if upright_channels and not concept_hidden:
+            raise ValueError("upright_channels needs concept_hidden: the reader reads the concepts' upright")
+        if upright_channels < 0 or upright_crop < 16 or upright_crop % 4:
+            raise ValueError(f"upright_channels must be >= 0 and upright_crop a multiple of 4 from 16, "
+                             f"got {upright_channels} and {upright_crop}")
+        self.upright_channels = int(upright_channels)
+        self.upright_crop = int(upright_crop)
 
     @property
     def patch_size(self) -> int:
@@ -334,6 +348,15 @@ class PairReader(_MaskedWindowReader):
         super().__init__(channels, masks=2)
 
 
+class UprightReader(_MaskedWindowReader):
+    """Whether a piece off its goal stands upright (logit), from a crop of the frame
+    around the piece (RGB, at the input's full resolution) and its soft mask: [N, 4,
+    crop, crop] -> [N]. Trained by ``reflectvlm pretrain-upright`` on collected frames."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__(channels, masks=1)
+
+
 def height_features(tops: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
     """Per colour [B, len(COLORS)] tops (voxels) and presence (0/1) -> slot features
     [B, NUM_CLASSES, HEIGHT_FEATURES] (zero for the surfaces and absent colours)."""
@@ -381,26 +404,34 @@ class ColorSlotVisionModel(PreTrainedModel):
             self.concept_globals = nn.Parameter(torch.randn(config.global_tokens, d) * 0.02)
             self.concept_mixer = nn.TransformerEncoder(layer, config.num_hidden_layers, enable_nested_tensor=False)
             self.concept_norm = nn.LayerNorm(d)
+        if config.upright_channels:
+            self.upright_reader = UprightReader(config.upright_channels)
         self._forced: torch.Tensor | None = None
+        self._forced_readings: tuple[str, ...] = ()
         self._token_cache: OrderedDict[bytes, torch.Tensor] = OrderedDict()
         self.post_init()
 
     @contextmanager
-    def forcing(self, concepts: torch.Tensor):
+    def forcing(self, concepts: torch.Tensor, readings: Sequence[str] = ()):
         """Teacher forcing: inside, the tokens of the next forward passes are made from
         ``concepts`` [images, NUM_CLASSES, len(CONCEPTS)] (one row per image of the batch
         in order) instead of the concepts read off the pixels; the pixels are not read
         at all, so a forced step costs the language model's time only. A colour whose
-        ``present`` is 0 is a row of zeros, as :meth:`read_concepts` gives it."""
+        ``present`` is 0 is a row of zeros, as :meth:`read_concepts` gives it.
+        ``readings`` (names in ORACLE_READINGS): only these come from ``concepts``, the
+        rest are read off the pixels as usual (which reader's mistakes cost what)."""
         if not self.config.concept_hidden:
             raise ValueError("forcing concepts needs a board-concepts tower (concept_hidden > 0)")
         if concepts.dim() != 3 or tuple(concepts.shape[1:]) != (NUM_CLASSES, len(CONCEPTS)):
             raise ValueError(f"concepts must be [images, {NUM_CLASSES}, {len(CONCEPTS)}], got {tuple(concepts.shape)}")
-        self._forced = concepts
+        unknown = sorted(set(readings) - set(ORACLE_READINGS))
+        if unknown:
+            raise ValueError(f"readings must be among {', '.join(ORACLE_READINGS)}, got {', '.join(unknown)}")
+        self._forced, self._forced_readings = concepts, tuple(readings)
         try:
             yield self
         finally:
-            self._forced = None
+            self._forced, self._forced_readings = None, ()
 
     def clear_token_cache(self) -> None:
         """Forget the cached tokens (after changing weights in place)."""
@@ -463,8 +494,8 @@ class ColorSlotVisionModel(PreTrainedModel):
 
     def _slot_inputs_and_tops(self, pixels: torch.Tensor):
         """:meth:`slot_inputs` and what it read on the way for the height reader: (tops,
-        present, window, window masks) (None without a reader), so the concepts need not
-        read them again."""
+        present, window, window masks, the frame's masks at mask_pool) (None without a
+        reader), so the concepts need not read them again."""
         # Masks and moments in float32 whatever the weights' dtype: in bfloat16 a centre
         # moves by whole pixels and the extent thresholds flip.
         full_pixels = pixels.float()
@@ -493,7 +524,7 @@ class ColorSlotVisionModel(PreTrainedModel):
         pooled, full, *board_stats = stats
         # the full frame's layout as before board_box and shade_bins existed, so older checkpoints load unchanged
         slots = torch.cat([full[..., :-3], pooled, full[..., -3:], *board_stats], -1).to(dtype)
-        return slots, features.to(dtype), (*tops, window, board) if self.config.height_channels else None
+        return slots, features.to(dtype), (*tops, window, board, masks) if self.config.height_channels else None
 
     def forward(self, pixel_values: torch.Tensor, output_hidden_states: bool | None = None,
                 return_dict: bool | None = True, **kwargs) -> BaseModelOutputWithPooling:
@@ -501,7 +532,10 @@ class ColorSlotVisionModel(PreTrainedModel):
             if len(self._forced) != len(pixel_values):
                 raise ValueError(f"forced concepts for {len(self._forced)} images, the batch has {len(pixel_values)}")
             forced = self._forced.to(pixel_values.device, torch.float32)
-            tokens = self.concept_tokens(forced * (forced[..., CONCEPTS.index("present"), None] > 0.5))
+            if self._forced_readings:
+                tokens = self.concept_tokens(self.read_concepts(pixel_values, forced, self._forced_readings))
+            else:
+                tokens = self.concept_tokens(forced * (forced[..., CONCEPTS.index("present"), None] > 0.5))
         elif self.training or torch.is_grad_enabled():
             tokens = self._tokens(pixel_values)
         else:
@@ -551,7 +585,8 @@ class ColorSlotVisionModel(PreTrainedModel):
         global_tokens = self.global_proj(pooled.flatten(2).transpose(1, 2)) + self.global_embedding
         return self.norm(self.mixer(torch.cat([slot_tokens, global_tokens], 1)))
 
-    def read_concepts(self, pixel_values: torch.Tensor) -> torch.Tensor:
+    def read_concepts(self, pixel_values: torch.Tensor, truth: torch.Tensor | None = None,
+                      readings: Sequence[str] = ()) -> torch.Tensor:
         """What the frames show, per class: [B, NUM_CLASSES, len(CONCEPTS)] in [0, 1]
         (the surfaces' rows zero): presence and the facts from the slot tokens by the
         concept head, the tops from the height reader (read once, for the slots and
@@ -560,23 +595,76 @@ class ColorSlotVisionModel(PreTrainedModel):
         exactly what teacher forcing showed it for the colours not in a puzzle. The
         perception under the bottleneck is fixed here (trained by pretrain-vision,
         pretrain-heights, pretrain-concepts and pretrain-relations): no gradients flow
-        into it."""
+        into it. ``readings`` (ORACLE_READINGS) are taken from ``truth`` (true concepts
+        of the same shape as the result) instead of being read; what is derived from
+        them (which colours are read, which frames show the goal) follows."""
         with torch.no_grad():
             pixels = pixel_values.to(self.slot_embedding.dtype)
-            slots, features, (tops, in_window, window, board) = self._slot_inputs_and_tops(pixels)
+            slots, features, (tops, in_window, window, board, masks) = self._slot_inputs_and_tops(pixels)
             facts = torch.sigmoid(self.concept_head(self._tokens_of(slots, features)[:, : len(COLORS)]).float())
+            truth = None if truth is None else truth[:, : len(COLORS)].to(facts)
+            for name in readings:
+                if name in CONCEPT_FACTS:
+                    facts[..., CONCEPT_FACTS.index(name)] = truth[..., CONCEPT_FACTS.index(name)]
             present = facts[..., CONCEPTS.index("present")] > self.config.presence_threshold
-            relations = self.read_relations(window, board, present, present & (in_window > 0.5), facts)
+            if self.config.upright_channels and "upright" not in readings:
+                upright = CONCEPT_FACTS.index("upright")
+                off_goal = present & (facts[..., CONCEPT_FACTS.index("at_goal")] <= 0.5)
+                rows, colors = off_goal.nonzero(as_tuple=True)
+                if len(rows):
+                    crops = self.piece_crops(pixels.float(), masks, rows, colors)
+                    facts[rows, colors, upright] = torch.sigmoid(self.upright_reader(crops))
+            if "relations" in readings:
+                relations = truth[..., CONCEPTS.index(RELATIONS[0]):]
+            else:
+                relations = self.read_relations(window, board, present, present & (in_window > 0.5), facts)
             # as perception.true_concepts has them: a top only for a piece read in its
             # place, "top_read" for one in the board (in place or stuck); a held piece or
             # one on the table that shows in the window has neither
             at_goal = facts[..., CONCEPT_FACTS.index("at_goal")] > 0.5
             in_board = (at_goal | (facts[..., CONCEPT_FACTS.index("misplaced")] > 0.5)).float() * in_window
             top = tops.clamp(min=0) / CONCEPT_TOP_RANGE * in_window * at_goal
+            if "top" in readings:
+                top, in_board = truth[..., CONCEPTS.index("top")], truth[..., CONCEPTS.index("top_read")]
             concepts = torch.cat([facts, top[..., None], in_board[..., None], relations], -1)
             concepts = concepts * present[..., None]
             surfaces = concepts.new_zeros(concepts.shape[0], NUM_CLASSES - len(COLORS), len(CONCEPTS))
             return torch.cat([concepts, surfaces], 1)
+
+    def piece_crops(self, pixels: torch.Tensor, masks: torch.Tensor, rows: torch.Tensor, colors: torch.Tensor
+                    ) -> torch.Tensor:
+        """For each (frame ``rows[i]``, colour ``colors[i]``): the square of side
+        ``upright_crop`` of ``pixels`` [B, 3, H, W] (float32, full resolution) centred on
+        the colour's pixels (where its mask in ``masks`` [B, NUM_CLASSES, h, w], the
+        frame's masks at mask_pool, is over a half; zeros beyond the frame), with that
+        colour's mask read again at full resolution: [N, 4, crop, crop]."""
+        side, (h, w) = self.config.upright_crop, pixels.shape[-2:]
+        if not len(rows):
+            return pixels.new_zeros(0, 4, side, side)
+        scale = h / masks.shape[-2]
+        weights = masks[rows, colors]
+        weights = weights * (weights > 0.5) + 1e-6  # a colour with no confident pixel: the frame's centre
+        ys = torch.arange(weights.shape[-2], dtype=weights.dtype)[:, None]
+        xs = torch.arange(weights.shape[-1], dtype=weights.dtype)[None, :]
+        total = weights.sum((1, 2))
+        cy = ((weights * ys).sum((1, 2)) / total + 0.5) * scale
+        cx = ((weights * xs).sum((1, 2)) / total + 0.5) * scale
+        padded = nn.functional.pad(pixels, (side, side, side, side))
+        top = (cy - side / 2).round().long().clamp(-side, h) + side
+        left = (cx - side / 2).round().long().clamp(-side, w) + side
+        crops = torch.stack([padded[r, :, t:t + side, x:x + side]
+                             for r, t, x in zip(rows.tolist(), top.tolist(), left.tolist(), strict=True)])
+        mask = self.classifier(crops).softmax(1)[torch.arange(len(colors)), colors]
+        return torch.cat([crops, mask[:, None]], 1)
+
+    def add_upright_reader(self, channels: int, crop: int) -> None:
+        """Give a board-concepts tower an upright reader (started afresh) and record it
+        in the config, so the checkpoint saved next builds and loads it."""
+        if not self.config.concept_hidden:
+            raise ValueError("an upright reader needs a board-concepts tower (concept_hidden > 0)")
+        self.config.upright_channels, self.config.upright_crop = int(channels), int(crop)
+        self.upright_reader = UprightReader(channels).to(self.slot_embedding.device)
+        self.clear_token_cache()
 
     def read_relations(self, window: torch.Tensor, board: torch.Tensor, present: torch.Tensor,
                        readable: torch.Tensor, facts: torch.Tensor) -> torch.Tensor:

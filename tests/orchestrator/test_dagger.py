@@ -60,7 +60,7 @@ def test_the_loop_trains_evaluates_and_resumes_after_a_crash_without_enqueueing_
     settings = settings_for(tok, heartbeat_ttl_s=5)
     config = small_config(tmp_path / "runs" / f"loop-{tok}", checkpoint,
                           eval_modes=("propose", "reflect-sim", "reflect-diffusion"),
-                          dynamics_checkpoint=str(dynamics_checkpoint))
+                          dynamics_checkpoint=str(dynamics_checkpoint), tower_lr=2e-4)
 
     def crash(iteration, phase):
         if phase == "enqueue":
@@ -92,6 +92,7 @@ def test_the_loop_trains_evaluates_and_resumes_after_a_crash_without_enqueueing_
     state = DaggerState(run / "state.json", json.loads((run / "state.json").read_text()))
     assert state.data["status"] == "completed" and list(state.iteration(1)["phases"]) == list(PHASES)
     record = json.loads((run / "iter_1" / "checkpoint" / "training_record.json").read_text())
+    assert record["config"]["tower_lr"] == 2e-4 and "--tower-lr 0.0002" in config.command()
     assert record["data"]["kinds"] == {"propose": record["data"]["train_examples"] // 2,
                                        "reflect": record["data"]["train_examples"] // 2}
     from services.vlm_server.model import VLMPolicy

@@ -19,7 +19,8 @@ from services.vlm_server.model import (
     build_tokenizer,
     grow_vision_tower,
 )
-from services.vlm_server.vision import CLASS_NAMES, CONCEPTS, NUM_CLASSES, RELATIONS, ColorSlotVisionModel
+from services.vlm_server.vision import (CLASS_NAMES, CONCEPTS, NUM_CLASSES, ORACLE_READINGS, RELATIONS,
+                                        ColorSlotVisionModel)
 
 HEIGHTS = TinyLlavaSpec(vision="board-heights", image_size=112, vision_hidden=32, vision_layers=1, text_hidden=32,
                         text_layers=1, text_heads=2)
@@ -165,6 +166,27 @@ def test_true_concepts_the_concept_head_and_teacher_forced_training(tmp_path):
     held_out = [e for e in load_examples([str(data)]) if e.kind == "propose" and e.task == 4]
     read, true = (evaluate_accuracy(policy, held_out, progress=False, true_concepts=t) for t in (False, True))
     assert read["states"] == true["states"] == len(held_out)
+    # some readings true, the rest read: all of them true is the true concepts, one is that one only
+    from services.vlm_server.train import _image
+
+    tower = policy.model.model.vision_tower
+    pixels = policy.processor.image_processor([_image(p) for p in (goal_path, current_path)],
+                                              return_tensors="pt")["pixel_values"]
+    truth = torch.stack([goal, current])
+    assert torch.allclose(tower.read_concepts(pixels, truth, ORACLE_READINGS), truth)
+    read_only, present_true = tower.read_concepts(pixels), tower.read_concepts(pixels, truth, ["present"])
+    assert ((present_true[:, :, 0] > 0) == (truth[:, :, 0] > 0)).all()
+    both = (read_only[..., 0] > 0) & (present_true[..., 0] > 0)
+    # the facts and tops where both see the colour: the same head read them
+    first_relation = CONCEPTS.index(RELATIONS[0])
+    assert torch.allclose(read_only[both][:, 1:first_relation], present_true[both][:, 1:first_relation])
+    partly = evaluate_accuracy(policy, held_out, progress=False, true_readings=["present", "upright"])
+    assert partly["states"] == len(held_out)
+    with pytest.raises(ValueError, match="readings must be among .*got colour"):
+        with tower.forcing(truth, ["colour"]):
+            pass
+    with pytest.raises(ValueError, match="would narrow it"):
+        evaluate_accuracy(policy, held_out, progress=False, true_concepts=True, true_readings=["present"])
     with pytest.raises(ValueError, match="true_concepts needs a board-concepts tower"):
         evaluate_accuracy(VLMPolicy.load(heights), held_out, progress=False, true_concepts=True)
     with pytest.raises(ValueError, match="exclude each other"):
@@ -219,6 +241,14 @@ def test_grafting_takes_the_planner_side_from_one_tower_and_the_readers_from_ano
     assert all(torch.equal(v, lm_before[k]) for k, v in planner.model.language_model.state_dict().items())
     with pytest.raises(ValueError, match="grafting needs two board-concepts towers, the perception has"):
         graft_perception(planner, build_tiny_model(HEIGHTS, tok, seed=1))
+    # an upright reader only the perception has comes with it
+    with_reader = build_tiny_model(CONCEPT_SPEC, tok, seed=3)
+    with_reader.model.vision_tower.add_upright_reader(8, 32)
+    graft_perception(planner, with_reader)
+    tower = planner.model.vision_tower
+    assert (tower.config.upright_channels, tower.config.upright_crop) == (8, 32)
+    assert all(torch.equal(v, with_reader.model.vision_tower.upright_reader.state_dict()[k])
+               for k, v in tower.upright_reader.state_dict().items())
     wider = TinyLlavaSpec(**{**CONCEPT_SPEC.__dict__, "vision_hidden": 48})
     with pytest.raises(ValueError, match=r"the same settings to graft, they differ in \[.*hidden_size"):
         graft_perception(planner, build_tiny_model(wider, tok, seed=1))
