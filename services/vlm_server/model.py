@@ -573,7 +573,9 @@ def candidates_for(colors: Sequence[str]) -> list[str]:
 
 
 def checkpoint_version(path: Path) -> str:
-    """A stable id of a checkpoint: the directory name and a hash of its weights."""
+    """A stable id of a checkpoint: the directory name and a hash of its weights and
+    settings (whole files: two checkpoints that differ only in a reader stored past
+    the first megabyte got one id when only that was hashed)."""
     digest = hashlib.sha256()
     for file in sorted(path.glob("*.safetensors")) + sorted(path.glob("*.json")):
         if file.name == "training_record.json":
@@ -581,5 +583,6 @@ def checkpoint_version(path: Path) -> str:
         digest.update(file.name.encode())
         digest.update(str(file.stat().st_size).encode())
         with open(file, "rb") as f:
-            digest.update(f.read(1 << 20))
+            for block in iter(lambda: f.read(1 << 24), b""):
+                digest.update(block)
     return f"{path.name}@{digest.hexdigest()[:12]}"

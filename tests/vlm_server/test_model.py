@@ -136,3 +136,19 @@ def test_cuda_without_a_gpu_is_a_load_error_that_says_so(saved):
         load_policy(saved, device="cuda")
     with pytest.raises(ModelLoadError, match="dtype must be one of"):
         load_policy(saved, dtype="float8")
+
+
+def test_the_checkpoint_version_changes_with_any_weight_and_not_with_the_training_record(tmp_path):
+    from services.vlm_server.model import checkpoint_version
+
+    one, two = tmp_path / "a" / "ckpt", tmp_path / "b" / "ckpt"
+    weights = bytearray(3 << 20)  # past the first megabytes too
+    for path in (one, two):
+        path.mkdir(parents=True)
+        (path / "model.safetensors").write_bytes(bytes(weights))
+        (path / "config.json").write_text("{}")
+    (two / "training_record.json").write_text('{"steps": 1}')
+    assert checkpoint_version(one) == checkpoint_version(two)
+    weights[(5 << 19)] = 1  # one byte at 2.5 MB
+    (two / "model.safetensors").write_bytes(bytes(weights))
+    assert checkpoint_version(one) != checkpoint_version(two)
