@@ -94,7 +94,8 @@ def upright_scores(logits: torch.Tensor, data: UprightCases) -> dict:
     right = (logits > 0) == (data.upright > 0.5)
 
     def share(mask: torch.Tensor) -> dict:
-        return {"cases": int(mask.sum()), "accuracy": round(float(right[mask].float().mean()), 4) if mask.any() else None}
+        accuracy = round(float(right[mask].float().mean()), 4) if mask.any() else None
+        return {"cases": int(mask.sum()), "accuracy": accuracy}
 
     truth = data.upright > 0.5
     return {"pieces": len(right), "accuracy": round(float(right.float().mean()), 4),
