@@ -374,6 +374,21 @@ def _goal_reader_arguments(parser: argparse.ArgumentParser, init_help: str, epoc
     parser.add_argument("--quiet", action="store_true")
 
 
+def _collected_reader_arguments(parser: argparse.ArgumentParser, init_help: str, states: int, states_help: str,
+                                scored_when: str) -> None:
+    """The options of the commands that fit a reader on collected frames (their piece_facts)."""
+    parser.add_argument("--data", action="append", required=True, help="collect output dir(s) with piece_facts")
+    parser.add_argument("--held-out-data", required=True,
+                        help=f"collect output dir of held-out boards, {scored_when}")
+    parser.add_argument("--init", required=True, help=init_help)
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--states", type=int, default=states, help=states_help)
+    parser.add_argument("--held-out-states", type=int, default=1000)
+    parser.add_argument("--held-out-from", type=int, default=900)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=2)
+
+
 def _pretrain_relations(args: argparse.Namespace) -> int:
     from services.vlm_server.relations import RelationPretraining, pretrain_relations_checkpoint
 
@@ -668,15 +683,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     pc = sub.add_parser("pretrain-concepts", help="fit a board-heights tower's concept head (each colour's facts "
                         "from its slot token); grows the tower into board-concepts and scores what it reads")
-    pc.add_argument("--data", action="append", required=True, help="collect output dir(s) with piece_facts")
-    pc.add_argument("--held-out-data", required=True, help="collect output dir of held-out boards, scored at the end")
-    pc.add_argument("--init", required=True, help="a board-heights checkpoint (pretrain-heights)")
-    pc.add_argument("--out", required=True)
-    pc.add_argument("--states", type=int, default=4000, help="training states the head is fitted on")
-    pc.add_argument("--held-out-states", type=int, default=1000)
-    pc.add_argument("--held-out-from", type=int, default=900)
-    pc.add_argument("--seed", type=int, default=0)
-    pc.add_argument("--threads", type=int, default=2)
+    _collected_reader_arguments(pc, "a board-heights checkpoint (pretrain-heights)", 4000,
+                                "training states the head is fitted on", "scored at the end")
     pc.set_defaults(func=_pretrain_concepts)
 
     pr = sub.add_parser("pretrain-relations", help="train a board-concepts tower's pair reader (which piece must "
@@ -687,20 +695,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     pu = sub.add_parser("pretrain-upright", help="train a board-concepts tower's upright reader (whether a piece "
                         "off its goal stands upright, from a crop around it) on collected frames")
-    pu.add_argument("--data", action="append", required=True, help="collect output dir(s) with piece_facts")
-    pu.add_argument("--held-out-data", required=True, help="collect output dir of held-out boards, scored each epoch")
-    pu.add_argument("--init", required=True, help="a board-concepts checkpoint (one without the reader gets one)")
-    pu.add_argument("--out", required=True)
-    pu.add_argument("--states", type=int, default=8000, help="training states whose pieces off the goal it sees")
-    pu.add_argument("--held-out-states", type=int, default=1000)
+    _collected_reader_arguments(pu, "a board-concepts checkpoint (one without the reader gets one)", 8000,
+                                "training states whose pieces off the goal it sees", "scored each epoch")
     pu.add_argument("--epochs", type=int, default=6)
     pu.add_argument("--batch-size", type=int, default=64, help="pieces per step")
     pu.add_argument("--lr", type=float, default=2e-3)
     pu.add_argument("--channels", type=int, default=24, help="the reader's width")
     pu.add_argument("--crop", type=int, default=48, help="side of the crop around a piece, pixels")
-    pu.add_argument("--held-out-from", type=int, default=900)
-    pu.add_argument("--seed", type=int, default=0)
-    pu.add_argument("--threads", type=int, default=2)
     pu.add_argument("--quiet", action="store_true")
     pu.set_defaults(func=_pretrain_upright)
 

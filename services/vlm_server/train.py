@@ -522,6 +522,7 @@ def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: in
     if true_concepts and true_readings:
         raise ValueError(f"true_concepts takes every reading: true_readings {list(true_readings)} would narrow it")
 
+    forced = true_concepts or true_readings
     right, exact = Counter(), Counter()
     totals = Counter()
     regimes: dict[str, Counter] = {}
@@ -530,7 +531,6 @@ def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: in
         chunk = examples[start : start + batch_size]
         requests = [ScoreRequest(e.prompt, [np.asarray(_image(p)) for p in e.images], candidates_for(e.colors))
                     for e in chunk]
-        forced = true_concepts or true_readings
         with _forced_concepts(tower, chunk, readings=true_readings) if forced else nullcontext():
             scores = policy.score(requests)
         for example, ranked in zip(chunk, scores, strict=True):

@@ -105,8 +105,9 @@ def upright_scores(logits: torch.Tensor, data: UprightCases) -> dict:
 
 def train_upright_reader(tower: ColorSlotVisionModel, processor, settings: UprightPretraining,
                          resume: Path | None = None, progress: bool = True) -> dict:
-    """Train ``tower.upright_reader`` in place; held-out scores after every epoch (and
-    the concept head's reading of the same pieces before, for comparison)."""
+    """Train ``tower.upright_reader`` in place; held-out scores after every epoch. With
+    ``resume``, a point is written after every epoch and a run started again goes on
+    from the last one."""
     started = time.time()
     fitted, scored_states = _training_and_held_out_states(settings.data, settings.held_out, settings.held_out_from,
                                                           settings.states, settings.held_out_states, settings.seed)
