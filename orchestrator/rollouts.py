@@ -37,7 +37,7 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from services.common.actions import DONE
+from services.common.actions import DONE, parse_action
 from services.common.files import write_atomic
 from services.common.schemas import PolicyResponse, ProposeRequest, TaskSpec
 from services.vlm_server.prompts import HISTORY_LENGTH
@@ -137,6 +137,9 @@ def dagger_episode(sim: SimClient, policy: PolicyClient | None, job: RolloutJob,
             "reason": result.reason,
             "task_status": expert.task_status,
             "piece_status": dict(expert.piece_status),
+            # the perception labels, as collect records them: the states the learner
+            # reached train and score the readers too (pretrain-*, eval-vlm --true-readings)
+            "piece_facts": {color: facts.model_dump() for color, facts in expert.piece_facts.items()},
         })
         executed.append(action)
         state, image, success = result.state, result.image, result.success
@@ -318,12 +321,38 @@ def aggregate(out_dir: Path, names: Sequence[str], dataset_dir: Path, kinds: Seq
         "learner_steps": learner,
         "learner_fraction": round(learner / steps, 4) if steps else 0.0,
         "examples": {**{k: sum(1 for e in examples if e["kind"] == k) for k in KINDS}, "total": len(examples)},
+        "learner": learner_agreement(episodes),
         "kinds": list(kinds),
         "llava": LLAVA_FILE,
     }
     _write_json(dataset_dir / LLAVA_FILE, examples)
     _write_json(dataset_dir / "manifest.json", manifest)
     return manifest
+
+
+def learner_agreement(episodes: Iterable[dict]) -> dict:
+    """How the learner did on the states its rollouts reached (with p 1, the closed
+    loop's own states): the share of its proposals in the expert's acceptable set, by
+    the expert's verb, and how many episodes ran to their step limit (the loops the
+    closed loop dies in; their states are what the next round learns from)."""
+    asked, agreed, by_verb = 0, 0, {}
+    episodes = list(episodes)
+    for episode in episodes:
+        for step in episode["steps"]:
+            if step.get("learner_action") is None:
+                continue
+            verb = parse_action(step["expert_action"]).verb
+            right = step["learner_action"] in step["acceptable"]
+            asked, agreed = asked + 1, agreed + right
+            counts = by_verb.setdefault(verb, [0, 0])
+            counts[0], counts[1] = counts[0] + 1, counts[1] + right
+    return {
+        "steps": asked,
+        "accuracy": round(agreed / asked, 4) if asked else None,
+        "by_expert_verb": {verb: {"steps": n, "accuracy": round(right / n, 4)}
+                           for verb, (n, right) in sorted(by_verb.items())},
+        "episodes_at_step_limit": sum(1 for e in episodes if not e["success"] and e["num_steps"] >= e["max_steps"]),
+    }
 
 
 def filter_dataset(source: Path, dataset_dir: Path, kinds: Sequence[str]) -> dict:

@@ -13,7 +13,15 @@ import pytest
 import redis
 
 from orchestrator.jobs import JobQueue, QueueUnavailable, RolloutJob
-from orchestrator.rollouts import STAGING_PREFIX, aggregate, complete_jobs, execute_rollout, is_complete, job_path
+from orchestrator.rollouts import (
+    STAGING_PREFIX,
+    aggregate,
+    complete_jobs,
+    execute_rollout,
+    is_complete,
+    job_path,
+    learner_agreement,
+)
 from tests.helpers import free_port
 from tests.orchestrator.dagger_helpers import (
     REDIS_DB_URL,
@@ -88,6 +96,9 @@ def test_a_job_delivered_twice_at_once_leaves_one_copy(tmp_path, checkpoint):
     assert not list(rollouts.glob(f"{STAGING_PREFIX}*"))  # the loser removed its copy
     manifest = aggregate(rollouts, [job.dir_name], tmp_path / "dataset")
     assert manifest["episodes"] == 1 and manifest["examples"]["total"] == 2 * manifest["steps"]
+    assert manifest["learner"]["steps"] == manifest["steps"]  # p 0.5 asks the learner at every step
+    episode = json.loads(next((complete_jobs(rollouts)[job.dir_name] / "episodes").glob("*.json")).read_text())
+    assert set(episode["steps"][0]["piece_facts"]) == set(episode["colors"])  # perception labels, as collect's
     only_propose = aggregate(rollouts, [job.dir_name], tmp_path / "propose-only", kinds=("propose",))
     assert only_propose["examples"] == {"propose": manifest["steps"], "reflect": 0, "total": manifest["steps"]}
 
@@ -227,3 +238,21 @@ def test_queue_collector_reports_jobs_by_state_and_whether_redis_answers(tmp_pat
     down.register(QueueCollector(settings_for(tok, redis_url=f"redis://127.0.0.1:{free_port()}/0")))
     assert down.get_sample_value("reflectvlm_dagger_queue_up") == 0
     assert down.get_sample_value("reflectvlm_dagger_jobs", {"state": "queued"}) is None
+
+
+def test_learner_agreement_counts_the_learners_answers_by_the_experts_verb():
+    """Steps without a learner answer (p 0) are not counted; an episode that ran to its
+    limit without success is a loop, one that succeeded on its last step is not."""
+    def step(expert, learner, acceptable=None):
+        return {"expert_action": expert, "learner_action": learner, "acceptable": acceptable or [expert]}
+
+    looping = {"success": False, "num_steps": 3, "max_steps": 3, "steps": [
+        step("pick up red", "pick up red"), step("put down red", "insert red"), step("put down red", "insert red")]}
+    finished = {"success": True, "num_steps": 2, "max_steps": 2, "steps": [
+        step("pick up blue", "pick up green", ["pick up blue", "pick up green"]), step("insert blue", None)]}
+    summary = learner_agreement([looping, finished])
+    assert summary["steps"] == 4 and summary["accuracy"] == 0.5
+    assert summary["by_expert_verb"] == {"pick up": {"steps": 2, "accuracy": 1.0},
+                                         "put down": {"steps": 2, "accuracy": 0.0}}
+    assert summary["episodes_at_step_limit"] == 1
+    assert learner_agreement([]) == {"steps": 0, "accuracy": None, "by_expert_verb": {}, "episodes_at_step_limit": 0}
