@@ -43,6 +43,7 @@ from .model import (
 )
 
 _COLORS_IN_PROMPT = re.compile(r"following list: ([a-z, ]+)\.")
+_PLAN_IN_PROMPT = re.compile(r"planned by the model is (.+?), from which we are going")  # prompts.REFLECT_TEMPLATE
 
 
 @dataclass
@@ -109,6 +110,12 @@ class Example:
         if not match:
             raise ValueError(f"no colour list in prompt: {self.prompt[-120:]!r}")
         return [c.strip() for c in match.group(1).split(",")]
+
+    @property
+    def plan(self) -> list[str]:
+        """A reflect example's plan (its first action is what propose chose); [] for a propose example."""
+        match = _PLAN_IN_PROMPT.search(self.prompt)
+        return [a.strip() for a in match.group(1).split(",")] if match and self.kind == "reflect" else []
 
 
 def load_examples(data_dirs: Sequence[str | Path]) -> list[Example]:
@@ -524,6 +531,7 @@ def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: in
 
     forced = true_concepts or true_readings
     right, exact = Counter(), Counter()
+    revision = Counter()  # reflect examples: the plan's first action against the reflected one
     totals = Counter()
     regimes: dict[str, Counter] = {}
     bar = tqdm(range(0, len(examples), batch_size), desc="eval", unit="batch", disable=not progress)
@@ -539,6 +547,8 @@ def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: in
             totals[verb] += 1
             right[verb] += best in example.acceptable
             exact[verb] += best == example.answer
+            if example.plan:
+                count_revision(revision, example.plan[0], best, example.acceptable)
             label = state_labels(example.root, example.task, example.init_seed, example.t) \
                 if verb == "pick up" and example.root else None
             if label is not None:
@@ -558,6 +568,26 @@ def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: in
             regime: {"states": c["states"], "accuracy": c["right"] / c["states"],
                      "wrong_picks": {k: v for k, v in c.most_common() if k not in ("states", "right")}}
             for regime, c in sorted(regimes.items())},
+        **({"reflection": revision_summary(revision)} if revision else {}),
     }
+
+
+def count_revision(counts: Counter, proposed: str, reflected: str, acceptable: Sequence[str]) -> None:
+    """One reflect example: was the plan's first action (the proposal) right, was it revised, and how."""
+    proposed_right, reflected_right = proposed in acceptable, reflected in acceptable
+    counts["states"] += 1
+    counts["proposed_right"] += proposed_right
+    if reflected != proposed:
+        counts["revised"] += 1
+        counts["fixed" if reflected_right and not proposed_right else
+               "broken" if proposed_right and not reflected_right else "wrong_to_wrong"] += 1
+
+
+def revision_summary(counts: Counter) -> dict:
+    """What reflection did on these states: the proposals' accuracy beside the reflected
+    actions' (``accuracy`` above), how often it revised, and revisions by outcome."""
+    n = counts["states"]
+    return {"states": n, "proposed_accuracy": counts["proposed_right"] / n, "revised": counts["revised"] / n,
+            "fixed": counts["fixed"], "broken": counts["broken"], "wrong_to_wrong": counts["wrong_to_wrong"]}
 
 

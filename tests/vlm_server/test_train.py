@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections import Counter
 from pathlib import Path
 
 import httpx
@@ -20,10 +21,13 @@ from services.vlm_server.app import create_vlm_app
 from services.vlm_server.model import ScoreRequest, VLMPolicy, candidates_for
 from services.vlm_server.train import (
     TrainConfig,
+    Example,
     collate,
+    count_revision,
     evaluate_accuracy,
     load_examples,
     loss_sharing_prefix,
+    revision_summary,
     train,
     training_sets,
 )
@@ -157,6 +161,28 @@ def test_accuracy_counts_acceptable_and_exact(trained):
     assert 0 <= metrics["exact_match"] <= metrics["accuracy"] <= 1
     assert set(metrics["by_verb"]) <= {"insert", "pick up"}
     assert metrics["pick_up_by_regime"] == {}  # these states carry no perception labels (test_perception's do)
+
+
+def test_a_reflect_example_gives_back_its_plan_and_a_propose_example_none():
+    plan = ["pick up red", "insert red", "put down blue"]
+    reflect = Example(prompts.reflect_prompt(["pick up blue"], plan, COLORS), ["g", "c", "f"], "insert red",
+                      "reflect", 5, ["insert red"])
+    propose = Example(prompts.propose_prompt(["pick up blue"], COLORS), ["g", "c"], "insert red", "propose", 5,
+                      ["insert red"])
+    assert reflect.plan == plan
+    assert propose.plan == []
+
+
+def test_revisions_are_counted_by_what_they_did_to_the_proposal():
+    counts = Counter()
+    count_revision(counts, "pick up red", "pick up red", ["pick up red"])  # kept, right
+    count_revision(counts, "pick up red", "pick up blue", ["pick up blue"])  # fixed
+    count_revision(counts, "pick up red", "insert red", ["pick up red"])  # broken
+    count_revision(counts, "pick up red", "insert red", ["put down red"])  # wrong to wrong
+    count_revision(counts, "insert red", "insert red", ["put down red"])  # kept, wrong
+    summary = revision_summary(counts)
+    assert summary == {"states": 5, "proposed_accuracy": 0.4, "revised": 0.6, "fixed": 1, "broken": 1,
+                       "wrong_to_wrong": 1}
 
 
 def test_lora_fine_tune_saves_an_adapter_that_loads_over_its_base(trained, tmp_path):
