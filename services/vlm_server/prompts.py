@@ -3,6 +3,7 @@ clients send structured fields (history, plan, colours), never prompt text."""
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 
 from services.common.actions import sort_colors
@@ -29,6 +30,7 @@ REFLECT_TEMPLATE = (
     "chosen from the following list: {colors}. You can modify the initial plan if it leads to an undesired future "
     "state."
 )
+_PLAN_IN_REFLECT_PROMPT = re.compile(r"planned by the model is (.+?), from which we are going")  # REFLECT_TEMPLATE
 NUMBER_WORDS = ("zero", "one", "two", "three", "four", "five", "six", "seven", "eight", "nine", "ten")
 PROPOSE_IMAGES = ("goal", "current")
 REFLECT_IMAGES = ("goal", "current", "future")
@@ -46,6 +48,14 @@ def format_colors(colors: Sequence[str]) -> str:
 
 def format_plan(plan: Sequence[str]) -> str:
     return ", ".join(plan) if plan else NO_HISTORY
+
+
+def plan_in_prompt(prompt: str) -> list[str]:
+    """The plan a :func:`reflect_prompt` carries (the inverse of :func:`format_plan`); [] for any other prompt."""
+    match = _PLAN_IN_REFLECT_PROMPT.search(prompt)
+    if not match or match.group(1) == NO_HISTORY:
+        return []
+    return [action.strip() for action in match.group(1).split(",")]
 
 
 def propose_prompt(history: Sequence[str], colors: Sequence[str]) -> str:

@@ -41,9 +41,9 @@ from .model import (
     build_tokenizer,
     candidates_for,
 )
+from .prompts import plan_in_prompt
 
 _COLORS_IN_PROMPT = re.compile(r"following list: ([a-z, ]+)\.")
-_PLAN_IN_PROMPT = re.compile(r"planned by the model is (.+?), from which we are going")  # prompts.REFLECT_TEMPLATE
 
 
 @dataclass
@@ -114,8 +114,7 @@ class Example:
     @property
     def plan(self) -> list[str]:
         """A reflect example's plan (its first action is what propose chose); [] for a propose example."""
-        match = _PLAN_IN_PROMPT.search(self.prompt)
-        return [a.strip() for a in match.group(1).split(",")] if match and self.kind == "reflect" else []
+        return plan_in_prompt(self.prompt) if self.kind == "reflect" else []
 
 
 def load_examples(data_dirs: Sequence[str | Path]) -> list[Example]:

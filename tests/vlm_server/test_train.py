@@ -171,6 +171,7 @@ def test_a_reflect_example_gives_back_its_plan_and_a_propose_example_none():
                       ["insert red"])
     assert reflect.plan == plan
     assert propose.plan == []
+    assert prompts.plan_in_prompt(prompts.reflect_prompt([], [], COLORS)) == []  # an empty plan reads "none"
 
 
 def test_revisions_are_counted_by_what_they_did_to_the_proposal():
