@@ -1,6 +1,6 @@
 """The orchestrator's REST API (DESIGN.md 3.4): episodes and batch evaluations.
 
-* ``POST /v1/episodes`` ``{task, init_seed, mode, horizon=5, max_steps=50}`` ->
+* ``POST /v1/episodes`` ``{task, init_seed, mode, horizon=5, reflect_rounds=1, max_steps=50}`` ->
   ``{episode_id}``; the episode runs in this replica's bounded thread pool and its
   record is rewritten in Redis after every step.
 * ``GET /v1/episodes/{id}`` -> the record (status ``running``, ``completed`` or
@@ -45,6 +45,7 @@ from .dagger import DaggerEvalRequest, DaggerRunner, DaggerRunRequest  # the DAg
 from .episode import MAX_STEPS, run_episode
 from .jobs import QueueCollector
 from .planners import PLANNERS, Planner, create_planner
+from .planners.vlm import MAX_REFLECT_ROUNDS
 from .store import EpisodeStore, StoreUnavailable, new_id, now
 
 VERSION = "0.1.0"
@@ -60,6 +61,8 @@ class EpisodeRequest(RequestModel):
     init_seed: int = Field(0, ge=0, description="seed of the initial table layout")
     mode: str = Field(description="planner mode (a registered name: expert, random, propose, reflect-sim, mcts, ...)")
     horizon: int = Field(5, ge=1, le=50, description="reflection horizon H (reflect-* modes)")
+    reflect_rounds: int = Field(1, ge=1, le=MAX_REFLECT_ROUNDS,
+                                description="reflect-* modes: reflect again on a revised plan, up to this many rounds")
     max_steps: int = Field(MAX_STEPS, ge=1, description="step limit of the episode")
     mcts_iterations: int | None = Field(None, ge=1, le=10_000, description="search iterations per step (mcts)")
     seed: int = Field(0, ge=0, description="planner seed (random)")
@@ -78,6 +81,7 @@ class EvaluationRequest(RequestModel):
     max_steps: int = Field(MAX_STEPS, ge=1)
     concurrency: int = Field(2, ge=1, le=64, description="episodes in parallel")
     horizon: int = Field(5, ge=1, le=50)
+    reflect_rounds: int = Field(1, ge=1, le=MAX_REFLECT_ROUNDS)
     mcts_iterations: int | None = Field(None, ge=1, le=10_000)
     filmstrips: int = Field(0, ge=0, description="draw filmstrips for the first N tasks (in the run directory)")
 
@@ -178,12 +182,13 @@ class Services:
                                    "(set REFLECTVLM_ORCH_DYNAMICS_URL)")
 
     def planner(self, mode: str, horizon: int = 5, mcts_iterations: int | None = None, seed: int = 0,
-                sim: Any | None = None) -> Planner:
+                sim: Any | None = None, reflect_rounds: int = 1) -> Planner:
         guard = self.stopping
         deps: dict[str, Any] = {
             "sim": _StopGuard(sim if sim is not None else self.sim, guard),
             "policy": _StopGuard(self.policy, guard),
             "horizon": horizon,
+            "reflect_rounds": reflect_rounds,
             "seed": seed,
         }
         if self.dynamics is not None:
@@ -272,7 +277,8 @@ class EpisodeRunner:
                 raise Cancelled("the orchestrator replica shut down before the episode started")
             doc["started_at"] = now()
             self.store.save_episode(episode_id, doc)
-            planner = self.services.planner(req.mode, req.horizon, req.mcts_iterations, req.seed)
+            planner = self.services.planner(req.mode, req.horizon, req.mcts_iterations, req.seed,
+                                            reflect_rounds=req.reflect_rounds)
 
             def on_step(record: Any) -> None:
                 last.update(record.to_json())
@@ -380,7 +386,8 @@ class EvaluationRunner:
                 options["filmstrips"] = req.filmstrips
             summary = evaluate(
                 req.modes, task_seeds, init_seeds,
-                lambda mode: self.services.planner(mode, req.horizon, req.mcts_iterations, sim=self._make_sim()),
+                lambda mode: self.services.planner(mode, req.horizon, req.mcts_iterations, sim=self._make_sim(),
+                                                   reflect_rounds=req.reflect_rounds),
                 self._make_sim, run_dir, **options,
             )
             if self.services.stopping.is_set():

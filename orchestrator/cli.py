@@ -73,6 +73,7 @@ def _eval(args: argparse.Namespace) -> int:
     from orchestrator.clients import HttpPolicyClient, HttpSimClient
     from orchestrator.evaluate import evaluate, markdown_table
     from orchestrator.planners import PLANNERS, create_planner
+    from orchestrator.planners.vlm import MAX_REFLECT_ROUNDS
     from orchestrator.processes import start_service
     from services.sim_worker.assembly.tasksets import EVAL_INIT_SEEDS, task_set
 
@@ -86,6 +87,8 @@ def _eval(args: argparse.Namespace) -> int:
     if not 1 <= args.seeds <= len(EVAL_INIT_SEEDS):
         raise SystemExit(f"--seeds must be 1..{len(EVAL_INIT_SEEDS)}, got {args.seeds}")
     init_seeds = list(EVAL_INIT_SEEDS[: args.seeds])
+    if not 1 <= args.reflect_rounds <= MAX_REFLECT_ROUNDS:
+        raise SystemExit(f"--reflect-rounds must be 1..{MAX_REFLECT_ROUNDS}, got {args.reflect_rounds}")
     needs = set().union(*(PLANNERS[m].needs for m in modes))
     calls = _service_call_options()
     out = Path(args.out)
@@ -159,7 +162,8 @@ def _eval(args: argparse.Namespace) -> int:
 
         def make_planner(mode: str):
             return create_planner(mode, sim=make_sim(), policy=make_policy(), dynamics=make_dynamics(),
-                                  horizon=args.horizon, iterations=args.mcts_iterations, zero_shot=zero_shot, seed=0)
+                                  horizon=args.horizon, reflect_rounds=args.reflect_rounds,
+                                  iterations=args.mcts_iterations, zero_shot=zero_shot, seed=0)
 
         summary = evaluate(modes, seeds, init_seeds, make_planner, make_sim, out, concurrency=args.concurrency,
                            max_steps=args.max_steps, progress=not args.quiet, filmstrips=args.filmstrips)
@@ -586,6 +590,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--dynamics-checkpoint", help="dynamics checkpoint directory (default: the server settings')")
     ev.add_argument("--zero-shot-url", help="OpenAI-compatible base URL for mode zero-shot (default: our VLM server)")
     ev.add_argument("--horizon", type=int, default=5, help="reflection horizon H")
+    ev.add_argument("--reflect-rounds", type=int, default=1,
+                    help="reflect-* modes: reflect again on a revised plan, up to R rounds per step (the paper: 1)")
     ev.add_argument("--mcts-iterations", type=int, default=50)
     ev.add_argument("--torch-threads", type=int, default=1, help="torch threads of the VLM (in process or started)")
     ev.add_argument("--filmstrips", type=int, default=3, help="keep frames and draw filmstrips for the first N tasks")

@@ -68,6 +68,7 @@ class StepRecord:
     plan: list[str] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     imagined: bool = False  # a future image was imagined at this step (frame future_NNN)
+    reflections: int = 0  # reflect calls at this step (reflect-* modes; more than 1 with reflect_rounds > 1)
 
 
 @dataclass
@@ -150,6 +151,7 @@ def run_episode(
             if decision.future_image is not None:
                 frames.put(future_frame(index), decision.future_image)
         step.imagined = decision.future_image is not None
+        step.reflections = decision.reflections
         record.steps.append(step)
         if on_step is not None:
             on_step(record)

@@ -123,7 +123,7 @@ def evaluate(
         bar.close()
     wanted = {EpisodeKey(mode, seed, init) for mode in modes for seed in task_seeds for init in init_seeds}
     rows = [row for key, row in load_results(out_dir).items() if key in wanted]
-    summary = summarize(rows)
+    summary = summarize(rows, max_steps)
     summary["wall_s"] = round(time.perf_counter() - started, 2)
     summary["episodes_run_now"] = len(todo)
     (out_dir / SUMMARY).write_text(json.dumps(summary, indent=2) + "\n")
@@ -131,8 +131,9 @@ def evaluate(
     return summary
 
 
-def summarize(rows: list[dict]) -> dict:
-    """Per mode: success mean and std over init seeds, steps, time per step."""
+def summarize(rows: list[dict], max_steps: int = MAX_STEPS) -> dict:
+    """Per mode: success mean and std over init seeds, steps, episodes that ran to
+    the ``max_steps`` limit unsolved, how often reflection revised, time per step."""
     modes: dict[str, dict] = {}
     for mode in sorted({r["mode"] for r in rows}):
         mine = [r for r in rows if r["mode"] == mode]
@@ -147,6 +148,7 @@ def summarize(rows: list[dict]) -> dict:
         for r in completed:
             for name, seconds in r["time_s"].items():
                 components[name] = components.get(name, 0.0) + seconds
+        step_rows = [s for r in completed for s in r.get("steps", [])]
         modes[mode] = {
             "episodes": len(mine),
             "completed": len(completed),
@@ -160,8 +162,12 @@ def summarize(rows: list[dict]) -> dict:
             "success_by_seed": rates,
             "steps_mean": statistics.fmean(steps) if steps else 0.0,
             "steps_median": statistics.median(steps) if steps else 0.0,
+            "at_step_limit": sum(1 for r in completed if not r["success"] and r["num_steps"] >= max_steps),
             "steps_successful_mean": statistics.fmean([r["num_steps"] for r in completed if r["success"]] or [0]),
             "time_per_step_s": {k: v / total_steps for k, v in sorted(components.items())},
+            # how often reflection changed the proposal, and its calls per step (0 for modes that never reflect)
+            "revised_per_step": sum(1 for s in step_rows if s.get("proposed")) / max(1, len(step_rows)),
+            "reflections_per_step": sum(s.get("reflections", 0) for s in step_rows) / max(1, len(step_rows)),
             "pieces_histogram": _histogram(r["num_pieces"] for r in completed),
             "steps_histogram": _histogram(r["num_steps"] for r in completed),
             "unsolved": [
@@ -182,7 +188,8 @@ def _histogram(values) -> dict[str, int]:
 
 def markdown_table(summary: dict) -> str:
     components = sorted({c for m in summary["modes"].values() for c in m["time_per_step_s"]})
-    header = ["mode", "episodes", "success % (mean ± std over seeds)", "steps (mean)", "time/step s"]
+    header = ["mode", "episodes", "success % (mean ± std over seeds)", "steps (mean)", "at step limit",
+              "revised/step", "time/step s"]
     header += [f"{c} s/step" for c in components] + ["failed", "models"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for mode, m in summary["modes"].items():
@@ -192,6 +199,8 @@ def markdown_table(summary: dict) -> str:
             str(m["completed"]),
             f"{m['success_rate']:.1f} ± {m['success_std']:.1f}",
             f"{m['steps_mean']:.1f}",
+            str(m.get("at_step_limit", "-")),  # summaries written before these figures lack them
+            f"{m['revised_per_step']:.3f}" if "revised_per_step" in m else "-",
             f"{sum(per_step.values()):.3f}",
         ]
         cells += [f"{per_step.get(c, 0.0):.3f}" for c in components]

@@ -34,6 +34,7 @@ class PlannerDecision:
     timings: dict[str, float] = field(default_factory=dict)  # seconds by component
     model_versions: dict[str, str] = field(default_factory=dict)
     invalid: str | None = None  # the planner produced no legal action (e.g. an unparsable answer): why
+    reflections: int = 0  # reflect calls made for this decision
 
 
 class Planner(ABC):

@@ -16,7 +16,7 @@ from services.common.schemas import ImagineRequest
 
 from ..clients import DynamicsClient, PolicyClient
 from .base import Observation, register
-from .vlm import DEFAULT_HORIZON, Imagination, Imagined, ReflectivePlanner
+from .vlm import DEFAULT_HORIZON, DEFAULT_REFLECT_ROUNDS, Imagination, Imagined, ReflectivePlanner
 
 SEED_MODULUS = 2**31
 
@@ -64,12 +64,13 @@ class ReflectDiffusionPlanner(ReflectivePlanner):
     needs = frozenset({"policy", "dynamics"})
 
     def __init__(self, policy: PolicyClient, dynamics: DynamicsClient | None = None, horizon: int = DEFAULT_HORIZON,
-                 seed: int = 0, num_inference_steps: int | None = None, **_: Any):
+                 seed: int = 0, num_inference_steps: int | None = None,
+                 reflect_rounds: int = DEFAULT_REFLECT_ROUNDS, **_: Any):
         if dynamics is None:  # say what is missing rather than fail on the first imagined step
             raise ValueError("mode 'reflect-diffusion' needs the dynamics role: an HttpDynamicsClient of a "
                              "running dynamics_server (`reflectvlm serve dynamics-server`; the API: "
                              "REFLECTVLM_ORCH_DYNAMICS_URL) or a LocalDynamics")
-        super().__init__(policy, DiffusionImagination(dynamics, seed, num_inference_steps), horizon)
+        super().__init__(policy, DiffusionImagination(dynamics, seed, num_inference_steps), horizon, reflect_rounds)
 
 
 __all__ = ["DiffusionImagination", "ReflectDiffusionPlanner", "imagination_seed"]

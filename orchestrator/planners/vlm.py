@@ -23,6 +23,8 @@ from ..clients import PolicyClient, SimClient
 from .base import Observation, Planner, PlannerDecision, register
 
 DEFAULT_HORIZON = 5  # the paper's H
+DEFAULT_REFLECT_ROUNDS = 1  # the paper reflects once per step
+MAX_REFLECT_ROUNDS = 5  # what the API accepts: each round costs up to H proposals and H imagined steps
 
 
 def propose_request(obs: Observation, image: ImagePayload, history: list[str], top_k: int | None = None
@@ -95,48 +97,78 @@ class SimImagination(Imagination):
 
 
 class ReflectivePlanner(Planner):
-    """Algorithm 2 over any :class:`Imagination`."""
+    """Algorithm 2 over any :class:`Imagination`, with up to ``rounds`` reflections
+    per step (beyond the paper, whose reflection is one round): after a revision the
+    revised action's plan is imagined and reflected on again, until the reflection
+    keeps the plan's first action, answers an action already reflected on, or the
+    rounds are spent. The last reflection's action is executed."""
 
-    def __init__(self, policy: PolicyClient, imagination: Imagination, horizon: int = DEFAULT_HORIZON):
+    def __init__(self, policy: PolicyClient, imagination: Imagination, horizon: int = DEFAULT_HORIZON,
+                 rounds: int = DEFAULT_REFLECT_ROUNDS):
         if horizon < 1:
             raise ValueError(f"the reflection horizon must be at least 1, got {horizon}")
+        if rounds < 1:
+            raise ValueError(f"reflection rounds must be at least 1, got {rounds}")
         self.policy = policy
         self.imagination = imagination
         self.horizon = horizon
+        self.rounds = rounds
 
     def act(self, obs: Observation) -> PlannerDecision:
         timer = Timer()
         versions: dict[str, str] = {}
+        plan, future = self.imagine_plan(obs, None, timer, versions)
+        proposal = plan[0]
+        reflected = {proposal}
+        reflections = 0
+        while True:
+            started = time.perf_counter()
+            revised = self.reflect(obs, future, plan)
+            timer.add("vlm", started)
+            reflections += 1
+            versions["vlm"] = revised.model_version
+            if revised.action == plan[0] or revised.action in reflected or reflections >= self.rounds:
+                break
+            reflected.add(revised.action)
+            plan, future = self.imagine_plan(obs, revised.action, timer, versions)
+        versions.update(self.imagination.model_versions())
+        return PlannerDecision(
+            action=revised.action,
+            proposed=proposal if revised.action != proposal else None,
+            plan=plan,
+            future_image=future,
+            timings=timer.seconds,
+            model_versions=versions,
+            reflections=reflections,
+        )
+
+    def imagine_plan(self, obs: Observation, first: str | None, timer: Timer, versions: dict[str, str]
+                     ) -> tuple[list[str], ImagePayload]:
+        """Up to H actions from the current image, each proposed on the image the last
+        one leads to (``first``, when given, is the plan's first action instead of a
+        proposal), and the image at the plan's end."""
         started = time.perf_counter()
         now = self.imagination.start(obs)
         timer.add(self.imagination.component, started)
         plan: list[str] = []
         for _ in range(self.horizon):
-            started = time.perf_counter()
-            answer = self.policy.propose(propose_request(obs, now.image, obs.history + plan))
-            timer.add("vlm", started)
-            versions["vlm"] = answer.model_version
-            plan.append(answer.action)
-            if answer.action == DONE:
+            if first is not None and not plan:
+                action = first
+            else:
+                started = time.perf_counter()
+                answer = self.policy.propose(propose_request(obs, now.image, obs.history + plan))
+                timer.add("vlm", started)
+                versions["vlm"] = answer.model_version
+                action = answer.action
+            plan.append(action)
+            if action == DONE:
                 break
             started = time.perf_counter()
-            now = self.imagination.advance(obs, now, answer.action)
+            now = self.imagination.advance(obs, now, action)
             timer.add(self.imagination.component, started)
             if now.success:
                 break
-        started = time.perf_counter()
-        revised = self.reflect(obs, now.image, plan)
-        timer.add("vlm", started)
-        versions["vlm"] = revised.model_version
-        versions.update(self.imagination.model_versions())
-        return PlannerDecision(
-            action=revised.action,
-            proposed=plan[0] if revised.action != plan[0] else None,
-            plan=plan,
-            future_image=now.image,
-            timings=timer.seconds,
-            model_versions=versions,
-        )
+        return plan, now.image
 
     def reflect(self, obs: Observation, future: ImagePayload, plan: list[str]) -> PolicyResponse:
         return self.policy.reflect(ReflectRequest(goal_image=obs.goal_image, image=obs.image, future_image=future,
@@ -149,5 +181,6 @@ class ReflectSimPlanner(ReflectivePlanner):
 
     needs = frozenset({"policy", "sim"})
 
-    def __init__(self, policy: PolicyClient, sim: SimClient, horizon: int = DEFAULT_HORIZON, **_: Any):
-        super().__init__(policy, SimImagination(sim), horizon)
+    def __init__(self, policy: PolicyClient, sim: SimClient, horizon: int = DEFAULT_HORIZON,
+                 reflect_rounds: int = DEFAULT_REFLECT_ROUNDS, **_: Any):
+        super().__init__(policy, SimImagination(sim), horizon, reflect_rounds)

@@ -18,6 +18,7 @@ from orchestrator.up import redis_answers  # noqa: E402
 from services.common.settings import OrchestratorSettings  # noqa: E402
 from services.sim_worker.simulator import Simulator  # noqa: E402
 from tests.helpers import free_port  # noqa: E402
+from tests.orchestrator.scripted import ScriptedPolicy  # noqa: E402
 
 REDIS_URL = os.environ.get("REFLECTVLM_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
 TASK = {"seed": 3}  # a small board the expert solves in a few steps
@@ -142,6 +143,25 @@ def test_bad_requests_are_422_saying_what_is_valid(api) -> None:
     assert resp.status_code == 422 and "eval100" in resp.json()["error"]
     resp = httpx.post(f"{api}/v1/evaluations", json={"modes": ["expert", "telepathy"], "tasks": "eval1"})
     assert resp.status_code == 422 and "telepathy" in resp.json()["error"]
+
+
+def test_reflect_rounds_reach_the_planner_and_are_bounded(live_server, sim, prefix, tmp_path) -> None:
+    # the reflection swaps the first two colours' pick-ups: every round revises, so R rounds are made per step
+    def swap(req):
+        first, second = (f"pick up {c}" for c in req.colors[:2])
+        return {first: second, second: first}.get(req.plan[0], req.plan[0])
+
+    policy = ScriptedPolicy(lambda req: f"pick up {req.colors[0]}", revise=swap)
+    base = live_server(create_orchestrator_app(settings(prefix, tmp_path), sim=sim, policy=policy))
+    episode_id = start_episode(base, mode="reflect-sim", horizon=1, reflect_rounds=2, max_steps=1)
+    record = wait_done(base, "episodes", episode_id)
+    assert record["status"] == "completed", record
+    (step,) = record["steps"]
+    assert step["reflections"] == 2 and step["proposed"] is None  # round 2 swapped back to the proposal
+    for rounds in (0, 6):
+        resp = httpx.post(f"{base}/v1/episodes", json={"task": TASK, "mode": "reflect-sim", "reflect_rounds": rounds})
+        assert resp.status_code == 422, resp.text
+        assert resp.json()["detail"][0]["field"] == "body.reflect_rounds" and resp.json()["detail"][0]["got"] == rounds
 
 
 def test_a_failing_service_fails_the_episode_with_its_reason(live_server, prefix, tmp_path) -> None:

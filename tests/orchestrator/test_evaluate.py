@@ -6,7 +6,7 @@ import json
 
 from orchestrator.cli import main
 from orchestrator.clients import HttpSimClient
-from orchestrator.evaluate import evaluate, load_results
+from orchestrator.evaluate import evaluate, load_results, markdown_table, summarize
 from orchestrator.planners import create_planner
 from services.sim_worker.simulator import Simulator
 
@@ -26,6 +26,24 @@ def test_in_process_evaluation_and_resume(tmp_path):
                      progress=False)
     assert again["episodes_run_now"] == 0
     assert "| expert |" in (tmp_path / "results.md").read_text()
+
+
+def test_summary_counts_revisions_reflections_and_episodes_at_the_step_limit():
+    def row(seed, success, steps):
+        return {"mode": "reflect-sim", "status": "completed", "init_seed": 0, "task": {"seed": seed},
+                "success": success, "num_steps": len(steps), "num_pieces": 2, "time_s": {"vlm": 1.0}, "steps": steps}
+
+    revised = {"proposed": "pick up red", "reflections": 2}
+    kept = {"proposed": None, "reflections": 1}
+    rows = [row(1, True, [revised, kept, kept]), row(2, False, [kept] * 4), row(3, False, [revised])]
+    mode = summarize(rows, max_steps=4)["modes"]["reflect-sim"]
+    assert mode["at_step_limit"] == 1  # task 2; task 3 stopped early unsolved
+    assert abs(mode["revised_per_step"] - 2 / 8) < 1e-9 and abs(mode["reflections_per_step"] - 10 / 8) < 1e-9
+    line = markdown_table({"modes": {"reflect-sim": mode}}).splitlines()[2]
+    assert "| 1 | 0.250 |" in line
+    # a summary written before these figures still renders
+    old = {k: v for k, v in mode.items() if k not in ("at_step_limit", "revised_per_step")}
+    assert "| - | - |" in markdown_table({"modes": {"reflect-sim": old}})
 
 
 def test_unreachable_simulator_fails_episodes_with_a_reason_and_a_rerun_completes_them(tmp_path):

@@ -12,36 +12,11 @@ from orchestrator.planners import create_planner
 from orchestrator.planners.base import Observation
 from orchestrator.planners.mcts import Edge, Node, SearchTree
 from services.common.actions import legal_actions
-from services.common.schemas import ActionCandidate, PolicyResponse, ProposeRequest, ReflectRequest, TaskSpec
+from services.common.schemas import TaskSpec
 from services.sim_worker.simulator import Simulator
+from tests.orchestrator.scripted import ScriptedPolicy
 
 TASK = TaskSpec(seed=1000005)
-
-
-class ScriptedPolicy:
-    """Proposes ``choose(request)`` first, then every other legal action; reflects
-    with ``revise(request)`` (default: keep the plan's first action)."""
-
-    def __init__(self, choose, revise=None):
-        self.choose, self.revise = choose, revise
-        self.proposals: list[ProposeRequest] = []
-        self.reflections: list[ReflectRequest] = []
-
-    def _answer(self, best: str, colors: list[str], top_k: int | None) -> PolicyResponse:
-        ranked = [best] + [a for a in legal_actions(colors) if a != best]
-        ranked = ranked[:top_k] if top_k else ranked
-        return PolicyResponse(action=best, model_version="scripted",
-                              candidates=[ActionCandidate(action=a, logprob=-float(i)) for i, a in enumerate(ranked)],
-                              latency_ms=0.0)
-
-    def propose(self, request: ProposeRequest) -> PolicyResponse:
-        self.proposals.append(request)
-        return self._answer(self.choose(request), request.colors, request.top_k)
-
-    def reflect(self, request: ReflectRequest) -> PolicyResponse:
-        self.reflections.append(request)
-        best = self.revise(request) if self.revise else request.plan[0]
-        return self._answer(best, request.colors, request.top_k)
 
 
 @pytest.fixture(scope="module")
@@ -110,6 +85,36 @@ def test_reflect_sim_stops_imagining_at_done():
     finally:
         sim.close()
     assert decision.plan == ["done"] and len(policy.proposals) == 1 and decision.action == "done"
+
+
+def test_a_second_reflection_round_imagines_and_judges_the_revised_plan(sim):
+    reset = sim.reset(TASK, 0)
+    first, second = (f"pick up {c}" for c in reset.colors[:2])
+    policy = ScriptedPolicy(lambda req: first, revise=lambda req: second if req.plan[0] == first else req.plan[0])
+    decision = create_planner("reflect-sim", policy=policy, sim=sim, horizon=2, reflect_rounds=3).act(
+        observation(sim, reset))
+
+    # round 1 revises the proposal; round 2 keeps the revised plan's first action, so no round 3
+    assert [r.plan[0] for r in policy.reflections] == [first, second]
+    assert decision.reflections == 2 and decision.action == second and decision.proposed == first
+    # the revised plan starts with the revision and goes on with proposals on its imagined images
+    assert decision.plan == [second, first] == policy.reflections[1].plan
+    assert policy.reflections[1].future_image == sim.rollout(TASK, reset.state, decision.plan).image
+    assert decision.future_image == policy.reflections[1].future_image
+
+
+def test_reflection_rounds_stop_at_an_action_already_judged_and_at_their_limit(sim):
+    reset = sim.reset(TASK, 0)
+    first, second = (f"pick up {c}" for c in reset.colors[:2])
+    swap = {first: second, second: first}
+    for rounds, reflections, action in ((1, 1, second), (2, 2, first), (5, 2, first)):
+        policy = ScriptedPolicy(lambda req: first, revise=lambda req: swap[req.plan[0]])
+        decision = create_planner("reflect-sim", policy=policy, sim=sim, horizon=1, reflect_rounds=rounds).act(
+            observation(sim, reset))
+        assert (decision.reflections, decision.action) == (reflections, action), rounds
+        assert decision.proposed == (None if action == first else first)
+    with pytest.raises(ValueError, match="reflection rounds must be at least 1, got 0"):
+        create_planner("reflect-sim", policy=policy, sim=sim, reflect_rounds=0)
 
 
 def test_search_tree_bookkeeping():

@@ -1,0 +1,33 @@
+"""A scripted policy role for planner tests: what planners do with answers is under
+test, not the model."""
+
+from __future__ import annotations
+
+from services.common.actions import legal_actions
+from services.common.schemas import ActionCandidate, PolicyResponse, ProposeRequest, ReflectRequest
+
+
+class ScriptedPolicy:
+    """Proposes ``choose(request)`` first, then every other legal action; reflects
+    with ``revise(request)`` (default: keep the plan's first action)."""
+
+    def __init__(self, choose, revise=None):
+        self.choose, self.revise = choose, revise
+        self.proposals: list[ProposeRequest] = []
+        self.reflections: list[ReflectRequest] = []
+
+    def _answer(self, best: str, colors: list[str], top_k: int | None) -> PolicyResponse:
+        ranked = [best] + [a for a in legal_actions(colors) if a != best]
+        ranked = ranked[:top_k] if top_k else ranked
+        return PolicyResponse(action=best, model_version="scripted",
+                              candidates=[ActionCandidate(action=a, logprob=-float(i)) for i, a in enumerate(ranked)],
+                              latency_ms=0.0)
+
+    def propose(self, request: ProposeRequest) -> PolicyResponse:
+        self.proposals.append(request)
+        return self._answer(self.choose(request), request.colors, request.top_k)
+
+    def reflect(self, request: ReflectRequest) -> PolicyResponse:
+        self.reflections.append(request)
+        best = self.revise(request) if self.revise else request.plan[0]
+        return self._answer(best, request.colors, request.top_k)
