@@ -119,7 +119,7 @@ class ReflectivePlanner(Planner):
         versions: dict[str, str] = {}
         plan, future = self.imagine_plan(obs, None, timer, versions)
         proposal = plan[0]
-        reflected = {proposal}
+        reflected = {proposal}  # the first actions of every plan judged so far, this plan's included
         reflections = 0
         while True:
             started = time.perf_counter()
@@ -127,7 +127,7 @@ class ReflectivePlanner(Planner):
             timer.add("vlm", started)
             reflections += 1
             versions["vlm"] = revised.model_version
-            if revised.action == plan[0] or revised.action in reflected or reflections >= self.rounds:
+            if revised.action in reflected or reflections >= self.rounds:  # kept, repeated, or out of rounds
                 break
             reflected.add(revised.action)
             plan, future = self.imagine_plan(obs, revised.action, timer, versions)
