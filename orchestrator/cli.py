@@ -199,7 +199,7 @@ def _collect(args: argparse.Namespace) -> int:
         request = CollectRequest(out_dir=Path(args.out), tasks=args.tasks, inits=args.inits, limit=args.limit,
                                  workers=args.workers, horizon=args.horizon, image_size=args.image_size,
                                  max_steps=args.max_steps, policy=args.policy, sim_urls=tuple(args.sim_url or ()),
-                                 noise=args.noise)
+                                 noise=args.noise, sim_options=_service_call_options() if args.sim_url else {})
         manifest = collect(request, progress=not args.quiet)
     except ValueError as exc:
         raise SystemExit(str(exc)) from exc
@@ -452,7 +452,8 @@ def _collect_transitions(args: argparse.Namespace) -> int:
         request = TransitionRequest(out_dir=Path(args.out), tasks=args.tasks, inits=args.inits, p=parse_p(args.p),
                                     workers=args.workers, image_size=args.image_size, max_steps=args.max_steps,
                                     limit=args.limit, held_out_from=args.held_out_from,
-                                    sim_urls=tuple(args.sim_url or ()))
+                                    sim_urls=tuple(args.sim_url or ()),
+                                    sim_options=_service_call_options() if args.sim_url else {})
         manifest = collect_transitions(request, progress=not args.quiet)
     except ValueError as exc:
         raise SystemExit(str(exc)) from exc

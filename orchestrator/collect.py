@@ -185,6 +185,7 @@ class CollectRequest:
     policy: str = "expert"
     sim_urls: tuple[str, ...] = ()
     noise: float = 0.25  # noisy-expert: probability of a random action per step; hasty-expert: of a rushed pick-up
+    sim_options: dict[str, Any] = field(default_factory=dict, repr=False)  # HttpSimClient's timeout, retries, token
 
     def __post_init__(self) -> None:
         checks = [
@@ -320,12 +321,13 @@ def collect_episode(sim: SimClient, policy: Policy, key: EpisodeKey, out_dir: Pa
 _worker: dict[str, Any] = {}
 
 
-def _init_worker(sim_urls: tuple[str, ...], image_size: int, policy: str, noise: float = 0.0) -> None:
+def _init_worker(sim_urls: tuple[str, ...], image_size: int, policy: str, noise: float = 0.0,
+                 sim_options: dict[str, Any] | None = None) -> None:
     """Runs once in each spawned worker: its own simulator, closed when the process exits."""
     if sim_urls:
         from .clients import HttpSimClient
 
-        sim = HttpSimClient(list(sim_urls))
+        sim = HttpSimClient(list(sim_urls), **(sim_options or {}))
     else:
         from services.sim_worker.simulator import Simulator
 
@@ -388,7 +390,7 @@ def run_rollouts(request: CollectRequest, todo: Sequence[EpisodeKey], progress: 
     workers = min(request.workers, len(todo))
     with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker,
                              initargs=(tuple(request.sim_urls), request.image_size, request.policy,
-                                       request.noise)) as pool:
+                                       request.noise, request.sim_options)) as pool:
         futures: dict[Future, EpisodeKey] = {
             pool.submit(_run_job, key, out_dir, request.image_size, request.max_steps): key for key in todo
         }

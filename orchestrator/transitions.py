@@ -29,6 +29,7 @@ import time
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from tqdm import tqdm
 
@@ -90,6 +91,7 @@ class TransitionRequest:
     limit: int = 0
     held_out_from: int = HELD_OUT_FROM
     sim_urls: tuple[str, ...] = ()
+    sim_options: dict[str, Any] = field(default_factory=dict, repr=False)  # HttpSimClient's timeout, retries, token
 
     def __post_init__(self) -> None:
         checks = [
@@ -165,7 +167,8 @@ def run_episodes(request: TransitionRequest, todo: list[tuple[EpisodeKey, float]
     started = time.perf_counter()
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(min(request.workers, len(todo)), mp_context=context, initializer=collect._init_worker,
-                             initargs=(tuple(request.sim_urls), request.image_size, "expert")) as pool:
+                             initargs=(tuple(request.sim_urls), request.image_size, "expert", 0.0,
+                                       request.sim_options)) as pool:
         futures: dict[Future, tuple[EpisodeKey, float]] = {
             pool.submit(_run_job, key, p, out_dir, request.image_size, request.max_steps): (key, p)
             for key, p in todo

@@ -157,6 +157,26 @@ def test_collect_through_a_sim_worker_over_http(collected, live_server, tmp_path
         assert (out / "frames" / "3_0" / frame.name).read_bytes() == frame.read_bytes()
 
 
+
+def test_collect_sends_the_service_token_to_a_sim_worker_that_needs_one(live_server, tmp_path, monkeypatch):
+    from services.common.settings import SimWorkerSettings
+    from services.sim_worker.app import create_sim_app
+
+    url = live_server(create_sim_app(SimWorkerSettings(port=0, auth_token="s3cret")))
+    monkeypatch.setenv("REFLECTVLM_ORCH_SERVICE_RETRIES", "0")
+    argv = [*ARGS, "--workers", "1", "--sim-url", url, "--limit", "1"]
+    assert main([*argv, "--out", str(tmp_path / "without")]) == 1  # 401: the workers sent no token
+    refused = json.loads((tmp_path / "without" / MANIFEST_FILE).read_text())
+    assert refused["episodes_failed"] == 1 and refused["episodes"] == 0
+    monkeypatch.setenv("REFLECTVLM_ORCH_SERVICE_AUTH_TOKEN", "s3cret")
+    accepted = collect(tmp_path / "with", 1, "--sim-url", url, "--limit", "1")
+    assert accepted["episodes"] == 1 and accepted["episodes_failed"] == 0
+    transitions = ["collect-transitions", "--tasks", "seeds:3-3", "--p", "1.0", "--workers", "1", "--sim-url", url,
+                   "--max-steps", "3", "--quiet", "--out", str(tmp_path / "transitions")]
+    assert main(transitions) == 0
+    assert json.loads((tmp_path / "transitions" / "manifest.json").read_text())["episodes_new"] == 1
+
+
 # ------------------------------------------------------------------ pure builder
 
 
