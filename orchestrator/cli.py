@@ -404,24 +404,29 @@ def _graft_perception(args: argparse.Namespace) -> int:
 
     from services.vlm_server.model import VLMPolicy, graft_perception
 
+    readers = [r.strip() for r in args.readers.split(",") if r.strip()]
     planner, perception = VLMPolicy.load(args.planner), VLMPolicy.load(args.perception)
     try:
-        graft_perception(planner.model, perception.model)
+        graft_perception(planner.model, perception.model, readers)
     except ValueError as exc:
         raise SystemExit(f"graft-perception: {exc}") from exc
     out = Path(args.out)
     planner.save(out)
-    records = {}
-    for role, source in (("planner", args.planner), ("perception", args.perception)):
-        for name in ("training_record.json", "heights_record.json", "concepts_record.json", "relations_record.json"):
-            if (Path(source) / name).exists():
-                if role == "planner" and name == "training_record.json":
-                    shutil.copyfile(Path(source) / name, out / name)
-                records.setdefault(role, []).append(name)
+    records: dict[str, list[str]] = {}
+    # each reader's record from the checkpoint its weights came from; the training record from the planner
+    for name, reader in (("training_record.json", None), ("heights_record.json", "heights"),
+                         ("concepts_record.json", "concepts"), ("relations_record.json", "relations"),
+                         ("upright_record.json", "upright")):
+        grafted = reader is not None and (not readers or reader in readers)
+        role, source = ("perception", args.perception) if grafted else ("planner", args.planner)
+        if (Path(source) / name).exists():
+            shutil.copyfile(Path(source) / name, out / name)
+            records.setdefault(role, []).append(name)
     (out / "graft_record.json").write_text(json.dumps({"planner": args.planner, "perception": args.perception,
-                                                       "records": records}, indent=2) + "\n")
-    print(f"wrote {out}: the language model and concept embedding of {args.planner}, the readers of "
-          f"{args.perception}")
+                                                       "readers": readers or "all", "records": records},
+                                                      indent=2) + "\n")
+    taken = f"the {', '.join(readers)} reader(s)" if readers else "the readers"
+    print(f"wrote {out}: {args.planner} with {taken} of {args.perception}")
     return 0
 
 
@@ -717,6 +722,9 @@ def build_parser() -> argparse.ArgumentParser:
     gp.add_argument("--planner", required=True, help="board-concepts checkpoint trained on the true concepts")
     gp.add_argument("--perception", required=True, help="board-concepts checkpoint whose readers were trained")
     gp.add_argument("--out", required=True)
+    gp.add_argument("--readers", default="", help="only these readers of --perception, the rest of the planner's "
+                    "tower kept, e.g. upright (any of heights, concepts, relations, upright; default: every weight "
+                    "but the planner side)")
     gp.set_defaults(func=_graft_perception)
 
     pv = sub.add_parser("probe-vlm", help="perception probes on a colour-slot checkpoint's frozen vision tower, "

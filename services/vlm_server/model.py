@@ -310,30 +310,46 @@ def grow_vision_tower(model, processor, spec: TinyLlavaSpec):
 _CONCEPT_PLANNER = ("concept_embed.", "concept_slots", "concept_globals", "concept_mixer.", "concept_norm.")
 
 
-def graft_perception(planner, perception):
+# The readers a graft can take alone (``graft_perception(..., readers=...)``): name -> the
+# tower's module. Without a choice every tower weight but the planner side is taken.
+GRAFT_READERS = {"heights": "height_reader", "concepts": "concept_head", "relations": "pair_reader",
+                 "upright": "upright_reader"}
+
+
+def graft_perception(planner, perception, readers: Sequence[str] = ()):
     """``planner`` (a board-concepts model trained on the true concepts) with the
     perception of ``perception`` (a board-concepts model whose readers were trained:
     pretrain-heights, -concepts, -relations): every tower weight but the concept
     embedding and mixer comes from ``perception``. So the language model and the
     readers can be trained at the same time, on their own targets. Changes
     ``planner`` in place and returns it. An upright reader the perception has (and
-    the planner not, or another one) comes with it, its settings too."""
+    the planner not, or another one) comes with it, its settings too. ``readers``
+    (names in GRAFT_READERS): only these readers come from ``perception``, the rest of
+    the planner's tower stays (one reader retrained, the others kept)."""
     towers = planner.model.vision_tower, perception.model.vision_tower
     for name, tower in zip(("planner", "perception"), towers, strict=True):
         if not getattr(tower.config, "concept_hidden", 0):
             raise ValueError(f"grafting needs two board-concepts towers, the {name} has {type(tower).__name__}"
                              + (" without concepts" if isinstance(tower, vision.ColorSlotVisionModel) else ""))
+    unknown = sorted(set(readers) - set(GRAFT_READERS))
+    if unknown:
+        raise ValueError(f"readers must be among {', '.join(GRAFT_READERS)}, got {', '.join(unknown)}")
     reader = towers[1].config
-    if reader.upright_channels and (reader.upright_channels, reader.upright_crop) != (
-            towers[0].config.upright_channels, towers[0].config.upright_crop):
+    if "upright" in readers and not reader.upright_channels:
+        raise ValueError("the perception has no upright reader to graft (reflectvlm pretrain-upright)")
+    if reader.upright_channels and (not readers or "upright" in readers) and (
+            reader.upright_channels, reader.upright_crop) != (towers[0].config.upright_channels,
+                                                              towers[0].config.upright_crop):
         towers[0].add_upright_reader(reader.upright_channels, reader.upright_crop)
     differ = [k for k in towers[0].config.to_diff_dict() | towers[1].config.to_diff_dict()
               if k not in ("transformers_version", "_name_or_path")
+              and not (readers and "upright" not in readers and k in ("upright_channels", "upright_crop"))
               and not _same_setting(getattr(towers[0].config, k, None), getattr(towers[1].config, k, None))]
     if differ:
         raise ValueError(f"the two towers must have the same settings to graft, they differ in {sorted(differ)}")
+    modules = tuple(f"{GRAFT_READERS[r]}." for r in readers)
     read = {k: v.to(towers[0].slot_embedding.dtype) for k, v in towers[1].state_dict().items()
-            if not k.startswith(_CONCEPT_PLANNER)}
+            if (k.startswith(modules) if readers else not k.startswith(_CONCEPT_PLANNER))}
     towers[0].load_state_dict({**towers[0].state_dict(), **read})
     towers[0].clear_token_cache()
     return planner

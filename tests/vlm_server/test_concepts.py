@@ -254,6 +254,33 @@ def test_grafting_takes_the_planner_side_from_one_tower_and_the_readers_from_ano
         graft_perception(planner, build_tiny_model(wider, tok, seed=1))
 
 
+def test_grafting_one_reader_keeps_the_rest_of_the_planners_tower():
+    from services.vlm_server.model import graft_perception
+
+    tok = build_tokenizer()
+    planner, perception = build_tiny_model(CONCEPT_SPEC, tok, seed=1), build_tiny_model(CONCEPT_SPEC, tok, seed=2)
+    planner.model.vision_tower.add_upright_reader(8, 32)
+    perception.model.vision_tower.add_upright_reader(8, 48)  # another crop: its settings come with it
+    mine = {k: v.clone() for k, v in planner.model.vision_tower.state_dict().items()}
+    theirs = perception.model.vision_tower.state_dict()
+    graft_perception(planner, perception, ["upright"])
+    tower = planner.model.vision_tower
+    assert (tower.config.upright_channels, tower.config.upright_crop) == (8, 48)
+    grafted = tower.state_dict()
+    taken = [k for k in grafted if k.startswith("upright_reader.")]
+    kept = [k for k in grafted if not k.startswith("upright_reader.")]
+    assert taken and all(torch.equal(grafted[k], theirs[k]) for k in taken)
+    assert all(torch.equal(grafted[k], mine[k]) for k in kept)  # the pair reader, classifier, head: the planner's
+    assert not torch.equal(grafted["pair_reader.net.0.weight"], theirs["pair_reader.net.0.weight"])
+    graft_perception(planner, perception, ["relations"])  # the crops agree now; the pair reader alone
+    assert torch.equal(tower.state_dict()["pair_reader.net.0.weight"], theirs["pair_reader.net.0.weight"])
+    assert torch.equal(tower.state_dict()["classifier.net.0.weight"], mine["classifier.net.0.weight"])
+    with pytest.raises(ValueError, match="readers must be among heights, concepts, relations, upright, got eyes"):
+        graft_perception(planner, perception, ["eyes"])
+    with pytest.raises(ValueError, match="the perception has no upright reader"):
+        graft_perception(planner, build_tiny_model(CONCEPT_SPEC, tok, seed=3), ["upright"])
+
+
 def test_graft_perception_command_writes_a_loadable_checkpoint(tmp_path):
     from orchestrator.cli import main
 
@@ -267,6 +294,13 @@ def test_graft_perception_command_writes_a_loadable_checkpoint(tmp_path):
     reader = VLMPolicy.load(tmp_path / "perception").model.model.vision_tower.state_dict()
     assert torch.equal(out["pair_reader.net.0.weight"], reader["pair_reader.net.0.weight"])
     assert json.loads((tmp_path / "out" / "graft_record.json").read_text())["planner"] == str(tmp_path / "planner")
+    assert main(["graft-perception", "--planner", str(tmp_path / "planner"), "--perception",
+                 str(tmp_path / "perception"), "--out", str(tmp_path / "one"), "--readers", "relations"]) == 0
+    one = VLMPolicy.load(tmp_path / "one").model.model.vision_tower.state_dict()
+    mine = VLMPolicy.load(tmp_path / "planner").model.model.vision_tower.state_dict()
+    assert torch.equal(one["pair_reader.net.0.weight"], reader["pair_reader.net.0.weight"])
+    assert torch.equal(one["concept_head.weight"], mine["concept_head.weight"])
+    assert json.loads((tmp_path / "one" / "graft_record.json").read_text())["readers"] == ["relations"]
     with pytest.raises(SystemExit, match="graft-perception: grafting needs"):
         VLMPolicy(build_tiny_model(HEIGHTS, tok, seed=1), build_processor(tok, HEIGHTS), "test").save(tmp_path / "h")
         main(["graft-perception", "--planner", str(tmp_path / "planner"), "--perception", str(tmp_path / "h"),
