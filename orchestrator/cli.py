@@ -236,15 +236,16 @@ def _spec(values: list[str]) -> dict:
 def _train_vlm(args: argparse.Namespace) -> int:
     from services.vlm_server.train import TrainConfig, train
 
-    config = TrainConfig(data=args.data, out=args.out, init=args.init, lora=args.lora, lora_rank=args.lora_rank,
-                         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, held_out_from=args.held_out_from,
-                         eval_examples=args.eval_states, seed=args.seed, threads=args.threads,
-                         max_examples=args.max_examples, spec=_spec(args.spec),
-                         checkpoint_every=args.checkpoint_every, perception_weight=args.perception_weight,
-                         readout_weight=args.readout_weight, teacher_concepts=args.teacher_concepts,
-                         concept_noise=args.concept_noise,
-                         tower_lr=args.tower_lr, kinds=[k.strip() for k in args.kinds.split(",") if k.strip()])
     try:
+        config = TrainConfig(data=args.data, out=args.out, init=args.init, lora=args.lora, lora_rank=args.lora_rank,
+                             epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+                             held_out_from=args.held_out_from, eval_examples=args.eval_states, seed=args.seed,
+                             threads=args.threads,
+                             max_examples=args.max_examples, spec=_spec(args.spec),
+                             checkpoint_every=args.checkpoint_every, perception_weight=args.perception_weight,
+                             readout_weight=args.readout_weight, teacher_concepts=args.teacher_concepts,
+                             concept_noise=args.concept_noise,
+                             tower_lr=args.tower_lr, kinds=[k.strip() for k in args.kinds.split(",") if k.strip()])
         record = train(config, progress=not args.quiet)
     except ValueError as exc:
         raise SystemExit(f"train-vlm: {exc}") from exc

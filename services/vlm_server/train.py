@@ -86,6 +86,16 @@ class TrainConfig:
     concept_noise: float = 0.0
     tower_lr: float | None = None  # the vision tower's own learning rate (None: lr)
 
+    def __post_init__(self) -> None:
+        checks = [(self.lr > 0, f"lr must be > 0, got {self.lr}"),
+                  (self.tower_lr is None or self.tower_lr >= 0,
+                   f"tower_lr must be >= 0 (0: the tower stays as it is), got {self.tower_lr}"),
+                  (self.epochs > 0, f"epochs must be > 0, got {self.epochs}"),
+                  (self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}")]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(message)
+
     def fingerprint(self) -> str:
         """What a resume point must agree on (threads and checkpoint spacing may change)."""
         fields = {k: v for k, v in asdict(self).items() if k not in ("threads", "checkpoint_every")}

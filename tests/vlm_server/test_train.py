@@ -4,6 +4,7 @@ and serve with identical scores, accuracy against the expert's acceptable set.""
 from __future__ import annotations
 
 import json
+import re
 import time
 from collections import Counter
 from pathlib import Path
@@ -269,3 +270,18 @@ def test_replay_cap_draws_the_replayed_sets_down_and_keeps_the_rest_whole(tmp_pa
     assert [e.images for e in again] == [e.images for e in capped]  # the seed fixes the draw
     with pytest.raises(ValueError, match="replay_data must be a subset of data"):
         training_sets(TrainConfig(**base, replay_data=[str(tmp_path / "elsewhere")], replay_examples=2))
+
+
+def test_train_settings_out_of_range_say_what_was_expected(tmp_path):
+    from orchestrator.cli import main
+    from services.vlm_server.train import TrainConfig
+
+    for field, value, message in (("lr", 0.0, "lr must be > 0, got 0.0"),
+                                  ("tower_lr", -1e-4, "tower_lr must be >= 0 (0: the tower stays as it is)"),
+                                  ("epochs", 0, "epochs must be > 0, got 0"),
+                                  ("batch_size", 0, "batch_size must be >= 1, got 0")):
+        with pytest.raises(ValueError, match=re.escape(message)):
+            TrainConfig(data=[str(tmp_path)], out=str(tmp_path / "out"), **{field: value})
+    assert TrainConfig(data=[str(tmp_path)], out=str(tmp_path / "out"), tower_lr=0.0).tower_lr == 0.0
+    with pytest.raises(SystemExit, match=re.escape("train-vlm: tower_lr must be >= 0")):
+        main(["train-vlm", "--data", str(tmp_path), "--out", str(tmp_path / "out"), "--tower-lr", "-1"])
