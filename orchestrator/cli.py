@@ -403,7 +403,7 @@ def _pretrain_relations(args: argparse.Namespace) -> int:
 def _graft_perception(args: argparse.Namespace) -> int:
     import shutil
 
-    from services.vlm_server.model import VLMPolicy, graft_perception
+    from services.vlm_server.model import GRAFT_READERS, VLMPolicy, graft_perception
 
     readers = [r.strip() for r in args.readers.split(",") if r.strip()]
     planner, perception = VLMPolicy.load(args.planner), VLMPolicy.load(args.perception)
@@ -414,10 +414,10 @@ def _graft_perception(args: argparse.Namespace) -> int:
     out = Path(args.out)
     planner.save(out)
     records: dict[str, list[str]] = {}
-    # each reader's record from the checkpoint its weights came from; the training record from the planner
-    for name, reader in (("training_record.json", None), ("heights_record.json", "heights"),
-                         ("concepts_record.json", "concepts"), ("relations_record.json", "relations"),
-                         ("upright_record.json", "upright")):
+    # each reader's record (pretrain-<reader> writes <reader>_record.json) from the checkpoint its weights came
+    # from; the training record from the planner
+    for reader in (None, *GRAFT_READERS):
+        name = f"{reader or 'training'}_record.json"
         grafted = reader is not None and (not readers or reader in readers)
         role, source = ("perception", args.perception) if grafted else ("planner", args.planner)
         if (Path(source) / name).exists():

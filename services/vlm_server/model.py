@@ -335,15 +335,16 @@ def graft_perception(planner, perception, readers: Sequence[str] = ()):
     if unknown:
         raise ValueError(f"readers must be among {', '.join(GRAFT_READERS)}, got {', '.join(unknown)}")
     reader = towers[1].config
-    if "upright" in readers and not reader.upright_channels:
+    takes_upright = not readers or "upright" in readers
+    if readers and takes_upright and not reader.upright_channels:
         raise ValueError("the perception has no upright reader to graft (reflectvlm pretrain-upright)")
-    if reader.upright_channels and (not readers or "upright" in readers) and (
-            reader.upright_channels, reader.upright_crop) != (towers[0].config.upright_channels,
-                                                              towers[0].config.upright_crop):
+    if takes_upright and reader.upright_channels and (reader.upright_channels, reader.upright_crop) != (
+            towers[0].config.upright_channels, towers[0].config.upright_crop):
         towers[0].add_upright_reader(reader.upright_channels, reader.upright_crop)
+    ignored = ("transformers_version", "_name_or_path") + (() if takes_upright else ("upright_channels",
+                                                                                     "upright_crop"))
     differ = [k for k in towers[0].config.to_diff_dict() | towers[1].config.to_diff_dict()
-              if k not in ("transformers_version", "_name_or_path")
-              and not (readers and "upright" not in readers and k in ("upright_channels", "upright_crop"))
+              if k not in ignored
               and not _same_setting(getattr(towers[0].config, k, None), getattr(towers[1].config, k, None))]
     if differ:
         raise ValueError(f"the two towers must have the same settings to graft, they differ in {sorted(differ)}")

@@ -157,7 +157,6 @@ def test_collect_through_a_sim_worker_over_http(collected, live_server, tmp_path
         assert (out / "frames" / "3_0" / frame.name).read_bytes() == frame.read_bytes()
 
 
-
 def test_collect_sends_the_service_token_to_a_sim_worker_that_needs_one(live_server, tmp_path, monkeypatch):
     from services.common.settings import SimWorkerSettings
     from services.sim_worker.app import create_sim_app
