@@ -11,7 +11,7 @@
 # Not taken from the shell, on purpose: each service's HOST (0.0.0.0 inside its
 # container, the only place where it is not loopback), its PORT, and the URLs that
 # wire the services together (compose service names).
-# Compose-only knobs are REFLECTVLM_DEPLOY_* (README, "Deployment").
+# Compose-only knobs are REFLECTVLM_DEPLOY_* (docs/deployment.md).
 
 x-image: &image
   build:

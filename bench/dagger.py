@@ -35,9 +35,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 def run_config(workers: int, args, out_root: Path, run: str) -> dict:
     import redis
 
-    from orchestrator.jobs import JobQueue, RolloutJob
-    from orchestrator.rollouts import JOB_FILE, complete_jobs
-    from services.common.settings import WorkerSettings
+    from orchestrator.dagger.jobs import JobQueue, RolloutJob
+    from orchestrator.dagger.rollouts import JOB_FILE, complete_jobs
+    from orchestrator.settings import WorkerSettings
     from services.vlm_server.model import checkpoint_version
 
     tag = f"bench-{uuid.uuid4().hex[:8]}"

@@ -36,19 +36,21 @@ from fastapi.responses import JSONResponse, Response
 from prometheus_client import Counter, Gauge
 from pydantic import Field
 
+from services.common import VERSION
 from services.common.http import ClientError, NotReady, create_app, get_request_id
 from services.common.schemas import RequestModel, ResponseModel, TaskSpec
-from services.common.settings import OrchestratorSettings, WorkerSettings, env_var, load_settings
+from services.common.settings import env_var, load_settings
 
-from .clients import CallMetrics, HttpPolicyClient, HttpSimClient, PolicyClient, ServiceError, SimClient
-from .dagger import DaggerEvalRequest, DaggerRunner, DaggerRunRequest  # the DAgger routes (end of the app)
+from .clients import CallMetrics, PolicyClient, ServiceError, SimClient
+from .dagger.jobs import QueueCollector
+from .dagger.service import DaggerEvalRequest, DaggerRunner, DaggerRunRequest  # the DAgger routes (end of the app)
 from .episode import MAX_STEPS, run_episode
-from .jobs import QueueCollector
 from .planners import PLANNERS, Planner, create_planner
-from .planners.vlm import MAX_REFLECT_ROUNDS
+from .planners.vlm import DEFAULT_HORIZON, MAX_REFLECT_ROUNDS
+from .roles import Roles, RoleSources
+from .settings import OrchestratorSettings, WorkerSettings
 from .store import EpisodeStore, StoreUnavailable, new_id, now
 
-VERSION = "0.1.0"
 logger = logging.getLogger("reflectvlm.orchestrator")
 REPLICA = f"{socket.gethostname()}:{os.getpid()}"
 
@@ -60,7 +62,7 @@ class EpisodeRequest(RequestModel):
     task: TaskSpec
     init_seed: int = Field(0, ge=0, description="seed of the initial table layout")
     mode: str = Field(description="planner mode (a registered name: expert, random, propose, reflect-sim, mcts, ...)")
-    horizon: int = Field(5, ge=1, le=50, description="reflection horizon H (reflect-* modes)")
+    horizon: int = Field(DEFAULT_HORIZON, ge=1, le=50, description="reflection horizon H (reflect-* modes)")
     reflect_rounds: int = Field(1, ge=1, le=MAX_REFLECT_ROUNDS,
                                 description="reflect-* modes: reflect again on a revised plan, up to this many rounds")
     max_steps: int = Field(MAX_STEPS, ge=1, description="step limit of the episode")
@@ -80,7 +82,7 @@ class EvaluationRequest(RequestModel):
     seeds: int = Field(1, ge=1, description="seed runs (init_seed 0..N-1)")
     max_steps: int = Field(MAX_STEPS, ge=1)
     concurrency: int = Field(2, ge=1, le=64, description="episodes in parallel")
-    horizon: int = Field(5, ge=1, le=50)
+    horizon: int = Field(DEFAULT_HORIZON, ge=1, le=50)
     reflect_rounds: int = Field(1, ge=1, le=MAX_REFLECT_ROUNDS)
     mcts_iterations: int | None = Field(None, ge=1, le=10_000)
     filmstrips: int = Field(0, ge=0, description="draw filmstrips for the first N tasks (in the run directory)")
@@ -132,33 +134,24 @@ class Services:
                  policy: PolicyClient | None = None, dynamics: Any | None = None,
                  metrics: CallMetrics | None = None) -> None:
         self.settings = settings
-        self._client_options = {**settings.client_options(), "metrics": metrics}
-        self._owned: list[Any] = []
-        self.sim = sim if sim is not None else self._own(HttpSimClient(settings.sim_urls, **self._client_options))
-        self.policy = policy if policy is not None else self._own(
-            HttpPolicyClient(settings.vlm_url, **self._client_options))
-        self.dynamics = dynamics if dynamics is not None else self._dynamics_client()
+        # every role over HTTP (no model in an API process); no dynamics URL: reflect-diffusion is unavailable
+        self._roles = Roles(RoleSources(sim_urls=tuple(settings.sim_urls), vlm_urls=(settings.vlm_url,),
+                                        dynamics_urls=(settings.dynamics_url,) if settings.dynamics_url else (),
+                                        in_process=frozenset(),
+                                        call_options={**settings.client_options(), "metrics": metrics}),
+                            sim=sim, policy=policy, dynamics=dynamics)
+        self.sim = self._roles.sim()
+        self.policy = self._roles.policy()
+        self.dynamics = self._roles.dynamics() if self._roles.available("dynamics") else None
         self._zero_shot: Any | None = None
         self.stopping = threading.Event()
-
-    def _own(self, client: Any) -> Any:
-        self._owned.append(client)
-        return client
-
-    def _dynamics_client(self) -> Any | None:
-        if not self.settings.dynamics_url:
-            return None
-        from . import clients
-
-        cls = getattr(clients, "HttpDynamicsClient", None)
-        return None if cls is None else self._own(cls(self.settings.dynamics_url, **self._client_options))
 
     def zero_shot(self) -> Any:
         """The zero-shot endpoint settings: ``REFLECTVLM_ZERO_SHOT_*``, with this
         orchestrator's ``zero_shot_url`` / ``zero_shot_model`` on top when set; with no
         URL anywhere, the vlm_server this orchestrator uses (``<vlm_url>/v1``)."""
         if self._zero_shot is None:
-            from .planners.zero_shot import ZeroShotSettings
+            from .settings import ZeroShotSettings
 
             overrides: dict[str, Any] = {}
             if self.settings.zero_shot_url or env_var(ZeroShotSettings, "base_url") not in {
@@ -181,7 +174,7 @@ class Services:
             raise ClientError(422, f"mode {mode!r} needs the dynamics server, and this orchestrator has none "
                                    "(set REFLECTVLM_ORCH_DYNAMICS_URL)")
 
-    def planner(self, mode: str, horizon: int = 5, mcts_iterations: int | None = None, seed: int = 0,
+    def planner(self, mode: str, horizon: int = DEFAULT_HORIZON, mcts_iterations: int | None = None, seed: int = 0,
                 sim: Any | None = None, reflect_rounds: int = 1) -> Planner:
         guard = self.stopping
         deps: dict[str, Any] = {
@@ -201,8 +194,7 @@ class Services:
         return create_planner(mode, **deps)
 
     def close(self) -> None:
-        for client in self._owned:
-            client.close()
+        self._roles.close()
 
 
 _EXPECTED_FAILURES = (Cancelled, StoreUnavailable, ServiceError)  # logged without a traceback

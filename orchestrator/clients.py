@@ -242,3 +242,59 @@ class HttpDynamicsClient:
 
     def close(self) -> None:
         self._client.close()
+
+
+# --- the VLM server's administration (DAgger serves each new checkpoint) ------
+
+from pathlib import Path  # noqa: E402
+
+
+def served_version(vlm_url: str, timeout: float = 10.0, token: str | None = None) -> str | None:
+    """The model version the VLM server at ``vlm_url`` serves (``GET /v1/models``; None: it lists none)."""
+    resp = httpx.get(f"{vlm_url.rstrip('/')}/v1/models", timeout=timeout, headers=bearer_headers(token))
+    resp.raise_for_status()
+    data = resp.json().get("data") or []
+    return data[0]["id"] if data else None
+
+
+def reload_vlm(vlm_url: str, checkpoint: Path | str, expected_version: str | None = None, timeout: float = 600.0,
+               attempts: int = 5, token: str | None = None) -> dict:
+    """Make the VLM server at ``vlm_url`` serve ``checkpoint`` (a directory it sees;
+    ``POST /admin/reload``, with ``token`` as the bearer token when given), unless it
+    already does; returns ``{model_version, previous_version, reloaded}``. A
+    ServiceError says why it could not."""
+    url = vlm_url.rstrip("/")
+    try:
+        current = served_version(url, token=token)
+    except httpx.HTTPStatusError as exc:
+        status = exc.response.status_code
+        if status == 401:
+            raise ServiceError(f"the VLM server at {url} refused the bearer token (401): set "
+                               "REFLECTVLM_WORKER_SERVICE_AUTH_TOKEN to its REFLECTVLM_VLM_AUTH_TOKEN", status) from exc
+        raise ServiceError(f"the VLM server at {url} answered GET /v1/models with {status}: "
+                           f"{exc.response.text[:300]}", status) from exc
+    except httpx.HTTPError as exc:
+        raise ServiceError(f"the VLM server at {url} does not answer GET /v1/models ({exc}); start it "
+                           "(reflectvlm serve vlm-server) or drop --vlm-url", outcome="unavailable") from exc
+    if expected_version and current == expected_version:
+        return {"model_version": current, "previous_version": current, "reloaded": False}
+    last = ""
+    for attempt in range(attempts):
+        try:
+            resp = httpx.post(f"{url}/admin/reload", json={"checkpoint": str(checkpoint)}, timeout=timeout,
+                              headers=bearer_headers(token))
+        except httpx.HTTPError as exc:
+            last = f"{type(exc).__name__}: {exc}"
+        else:
+            if resp.status_code == 200:
+                body = resp.json()
+                if expected_version and body["model_version"] != expected_version:
+                    raise ServiceError(f"the VLM server at {url} loaded {checkpoint} as {body['model_version']!r}, "
+                                       f"expected {expected_version!r}: does it see the same files?")
+                return {**body, "reloaded": True}
+            if resp.status_code != 409:  # 409: another reload is running
+                raise ServiceError(f"the VLM server at {url} refused to load {checkpoint}: {resp.status_code} "
+                                   f"{resp.text[:300]}", resp.status_code)
+            last = "409 another reload is in progress"
+        time.sleep(min(10.0, 0.5 * 2**attempt))
+    raise ServiceError(f"could not reload the VLM server at {url} with {checkpoint}: {last}", outcome="unavailable")

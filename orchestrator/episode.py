@@ -14,12 +14,12 @@ from typing import Protocol
 from services.common.actions import DONE
 from services.common.images import payload_to_png_bytes, png_bytes_to_payload
 from services.common.schemas import ImagePayload, TaskSpec
+from services.vlm_server.prompts import HISTORY_LENGTH
 
 from .clients import SimClient
 from .planners.base import Observation, Planner
 
-HISTORY_LENGTH = 10  # the paper's prompt shows the last 10 executed actions
-MAX_STEPS = 50
+MAX_STEPS = 50  # the paper's step limit of an episode
 
 
 class FrameSink(Protocol):

@@ -29,7 +29,8 @@ from redis.retry import Retry
 
 from services.common.images import payload_to_png_bytes, png_bytes_to_payload
 from services.common.schemas import ImagePayload
-from services.common.settings import OrchestratorSettings
+
+from .settings import OrchestratorSettings
 
 DEFAULT_PREFIX = "reflectvlm"
 

@@ -37,15 +37,14 @@ import redis
 from services.common.settings import (
     REPO_ROOT,
     DynamicsServerSettings,
-    OrchestratorSettings,
     SimWorkerSettings,
     VLMServerSettings,
-    WorkerSettings,
     env_var,
     load_settings,
 )
 
 from .processes import ServiceProcess, free_port, log_tail, spawn_process, spawn_service, wait_ready
+from .settings import OrchestratorSettings, WorkerSettings
 
 DYNAMICS_PORT_OFFSET = 3
 DEFAULT_LOG_DIR = REPO_ROOT / "runs" / "up" / "logs"

@@ -55,7 +55,8 @@ def main() -> None:
     policy = VLMPolicy.load(args.checkpoint)
     tower = policy.model.model.vision_tower
     frames = FrameCache(policy.processor)
-    examples = [e for e in load_examples([args.data]) if e.kind == "propose" and is_held_out(e.task, args.held_out_from)]
+    examples = [e for e in load_examples([args.data])
+                if e.kind == "propose" and is_held_out(e.task, args.held_out_from)]
     right: dict[str, Counter] = {"true tops": Counter(), "read tops": Counter()}
     states = Counter()
     read_tops: dict[str, dict[str, float]] = {}

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -63,3 +63,17 @@ def create_planner(mode: str, **deps: Any) -> Planner:
     if cls is None:
         raise ValueError(f"unknown mode {mode!r}; registered modes: {', '.join(sorted(PLANNERS))}")
     return cls(**deps)
+
+
+def check_modes(modes: Sequence[str], what: str = "mode") -> list[str]:
+    """``modes`` as a list when every one is registered; else a ValueError that names the
+    unknown ones and the registered ones. The one mode check of the CLI, DAgger and the API."""
+    unknown = [m for m in modes if m not in PLANNERS]
+    if unknown:
+        raise ValueError(f"unknown {what}(s) {unknown}; registered modes: {', '.join(sorted(PLANNERS))}")
+    return list(modes)
+
+
+def parse_modes(values: Iterable[str], what: str = "mode") -> list[str]:
+    """Modes given repeated and comma-separated (``--mode propose,reflect-sim --mode expert``), checked."""
+    return check_modes([m.strip() for v in values for m in v.split(",") if m.strip()], what)

@@ -20,8 +20,6 @@ from typing import Any
 import httpx
 import numpy as np
 from PIL import Image
-from pydantic import Field, SecretStr, field_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from services.common.actions import COLORS, VERBS, ActionError, legal_actions, normalize_action
 from services.common.http import REQUEST_ID_HEADER, get_request_id
@@ -31,6 +29,7 @@ from services.common.settings import load_settings
 from services.vlm_server.prompts import IMAGE_TOKEN, propose_prompt
 
 from ..clients import ServiceError
+from ..settings import ZeroShotSettings
 from .base import Observation, Planner, PlannerDecision, register
 
 logger = logging.getLogger("reflectvlm.zero_shot")
@@ -43,42 +42,6 @@ ZERO_SHOT_SUFFIX = "You can only output the action, e.g., pick up red. Do not ou
 RETRY_STATUSES = frozenset({429, 503})  # "try again later": retried with backoff (Retry-After honoured)
 MAX_RETRY_AFTER_S = 30.0
 MAX_REASON_CHARS = 300
-
-
-class ZeroShotSettings(BaseSettings):
-    """The zero-shot VLM endpoint (``REFLECTVLM_ZERO_SHOT_*``)."""
-
-    model_config = SettingsConfigDict(env_prefix="REFLECTVLM_ZERO_SHOT_", extra="ignore", case_sensitive=False)
-
-    base_url: str = Field(
-        "http://127.0.0.1:8002/v1", min_length=1,
-        description="base URL of an OpenAI-compatible API (POST {base_url}/chat/completions)",
-    )
-    model: str = Field("reflectvlm", min_length=1, description="the model name sent with each request")
-    api_key: SecretStr | None = Field(None, description="sent as 'Authorization: Bearer <key>' when set")
-    timeout_s: float = Field(120.0, gt=0, le=3600, description="seconds one request may take")
-    image_side: int = Field(336, ge=16, le=4096, description="goal and current images are resized to this square")
-    max_tokens: int = Field(16, ge=1, le=32768, description="new tokens at most in the answer")
-    temperature: float = Field(0.0, ge=0, le=2, description="sampling temperature (the paper: 0)")
-    retries: int = Field(4, ge=0, le=20, description="retries after a connection error, 429 or 503")
-    backoff_s: float = Field(0.5, ge=0, le=60, description="first retry delay in seconds (doubles each retry)")
-
-    @field_validator("api_key", mode="before")
-    @classmethod
-    def _empty_key_is_none(cls, value: Any) -> Any:
-        return None if isinstance(value, str) and not value.strip() else value
-
-    @field_validator("base_url")
-    @classmethod
-    def _http_url(cls, value: str) -> str:
-        value = value.strip().rstrip("/")
-        if not value.startswith(("http://", "https://")):
-            raise ValueError(f"expected an http:// or https:// URL, got {value!r}")
-        return value
-
-    @property
-    def chat_url(self) -> str:
-        return f"{self.base_url}/chat/completions"
 
 
 class ZeroShotError(ServiceError):
@@ -277,7 +240,6 @@ __all__ = [
     "ZERO_SHOT_SUFFIX",
     "ZeroShotError",
     "ZeroShotPlanner",
-    "ZeroShotSettings",
     "chat_content",
     "parse_answer",
     "resize_image",

@@ -1,5 +1,5 @@
-"""Shared by every service: wire schemas, action grammar, image codec, settings and
-HTTP helpers.
+"""Shared by every service: wire schemas, action grammar, image codec, settings, the
+version and HTTP helpers.
 
 The pure parts are re-exported here. The HTTP helpers (``services.common.http``)
 pull in FastAPI and Prometheus, so they load only when first used.
@@ -42,6 +42,7 @@ from .schemas import (
     image_size_wh,
 )
 from .settings import ServiceSettings, SettingsError, SimWorkerSettings, load_settings
+from .version import VERSION
 
 _HTTP_NAMES = frozenset({"ClientError", "NotReady", "configure_logging", "create_app", "get_request_id", "run_server"})
 
@@ -59,6 +60,7 @@ __all__ = [
     "COLORS",
     "DONE",
     "VERBS",
+    "VERSION",
     "Action",
     "ActionError",
     "ClientError",

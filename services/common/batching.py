@@ -17,7 +17,8 @@ alone and the loop keeps running. Knows nothing about HTTP.
 The batcher is generic over what a batch runs: ``run(model, requests)`` (default
 ``model.score(requests)``) returns one answer per request, and ``name`` /
 ``metrics_prefix`` say whose queue it is (the dynamics server batches
-``/v1/imagine`` steps with the same class).
+``/v1/imagine`` steps with the same class). It is generic over the request type
+too (``Batcher[ScoreRequest]`` for the VLM), so it imports nothing of any model.
 """
 
 from __future__ import annotations
@@ -29,12 +30,9 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import Any, Generic, Protocol, TypeVar
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
-
-if TYPE_CHECKING:  # the batcher itself never touches torch
-    from services.vlm_server.model import ScoreRequest
 
 logger = logging.getLogger("reflectvlm.batching")
 
@@ -42,13 +40,17 @@ Ranked = list[tuple[str, float]]
 BATCH_SIZE_BUCKETS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 128, 256)
 BATCH_SECONDS_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
 
+RequestT = TypeVar("RequestT")  # what one submitter asks (the VLM's ``ScoreRequest``)
+RequestT_contra = TypeVar("RequestT_contra", contravariant=True)
 
-class Scorer(Protocol):
-    """What the batcher needs of a policy (``VLMPolicy`` meets it)."""
+
+class Scorer(Protocol[RequestT_contra]):
+    """What the batcher needs of a policy (``VLMPolicy`` meets it as a
+    ``Scorer[ScoreRequest]``)."""
 
     model_version: str
 
-    def score(self, requests: Sequence[ScoreRequest]) -> list[Ranked]: ...
+    def score(self, requests: Sequence[RequestT_contra]) -> list[Ranked]: ...
 
 
 class BatcherError(RuntimeError):
@@ -88,13 +90,13 @@ class ScoreResult:
         return self.ranked
 
 
-def _score(policy: Scorer, requests: Sequence[Any]) -> list[Any]:
+def _score(policy: Scorer[RequestT], requests: Sequence[RequestT]) -> list[Any]:
     return policy.score(requests)
 
 
 @dataclass
-class _Item:
-    request: ScoreRequest
+class _Item(Generic[RequestT]):
+    request: RequestT
     future: asyncio.Future
     enqueued: float = field(default_factory=time.perf_counter)
 
@@ -120,8 +122,9 @@ class BatcherMetrics:
         self.batch_errors = Counter(f"{prefix}_batch_errors", "forward passes that raised", registry=registry)
 
 
-class Batcher:
-    """Collects concurrent :class:`ScoreRequest`s into batched ``score`` calls.
+class Batcher(Generic[RequestT]):
+    """Collects concurrent requests (the VLM's ``ScoreRequest``s) into batched
+    ``score`` calls.
 
     ``policy`` returns the policy to use now (``None`` when none is loaded). ``run``
     replaces ``policy.score`` (any ``(model, requests) -> answers`` callable); ``name``
@@ -132,7 +135,7 @@ class Batcher:
 
     def __init__(
         self,
-        policy: Callable[[], Scorer | None],
+        policy: Callable[[], Scorer[RequestT] | None],
         *,
         max_batch_size: int = 16,
         max_wait_ms: float = 5.0,
@@ -154,7 +157,7 @@ class Batcher:
         self._call = run or _score
         self.name = name
         self.metrics = BatcherMetrics(registry, metrics_prefix)
-        self._queue: asyncio.Queue[_Item] | None = None
+        self._queue: asyncio.Queue[_Item[RequestT]] | None = None
         self._task: asyncio.Task | None = None
         self._last_batch_s = 0.05
         self.batches_run = 0
@@ -183,7 +186,7 @@ class Batcher:
                 item.future.set_exception(BatcherStopped(f"the {self.name} server is shutting down"))
         self.metrics.queue_depth.set(0)
 
-    async def __aenter__(self) -> Batcher:
+    async def __aenter__(self) -> Batcher[RequestT]:
         await self.start()
         return self
 
@@ -195,7 +198,7 @@ class Batcher:
         return self._queue.qsize() if self._queue is not None else 0
 
     # ------------------------------------------------------------------ submit
-    async def submit(self, request: ScoreRequest) -> ScoreResult:
+    async def submit(self, request: RequestT) -> ScoreResult:
         """Queue ``request`` and wait for its batch. Raises :class:`QueueFull` at
         once when the queue is full, :class:`BatcherStopped` when not running, and
         whatever the policy raised for this request."""
@@ -217,7 +220,7 @@ class Batcher:
         return max(1, math.ceil(batches * self._last_batch_s))
 
     # ------------------------------------------------------------------ loop
-    async def _collect(self) -> list[_Item]:
+    async def _collect(self) -> list[_Item[RequestT]]:
         assert self._queue is not None
         loop = asyncio.get_running_loop()
         batch = [await self._queue.get()]
@@ -256,7 +259,7 @@ class Batcher:
                     if not item.future.done():
                         item.future.set_exception(BatcherError("internal error in the batching loop"))
 
-    async def _run(self, batch: list[_Item]) -> None:
+    async def _run(self, batch: list[_Item[RequestT]]) -> None:
         policy = self._policy()
         if policy is None:
             for item in batch:

@@ -27,6 +27,7 @@ from services.common.actions import DONE
 from services.common.model_app import INVALID, UNAVAILABLE, ModelApp
 from services.common.schemas import ImagineRequest, ImagineResponse
 from services.common.settings import DynamicsServerSettings, load_settings
+from services.common.version import VERSION
 
 from .model import DynamicsModel, ModelLoadError
 from .service import (
@@ -39,7 +40,6 @@ from .service import (
     warm_up_step,
 )
 
-VERSION = "0.1.0"
 logger = logging.getLogger("reflectvlm.dynamics")
 
 

@@ -24,8 +24,9 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-INDEX_FILE = "transitions.jsonl"
 from services.sim_worker.assembly.tasksets import HELD_OUT_FROM, is_held_out  # the VLM uses the same split
+
+INDEX_FILE = "transitions.jsonl"
 
 
 @dataclass(frozen=True)

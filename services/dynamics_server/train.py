@@ -51,7 +51,7 @@ from services.common.resume import (
     write_resume_point,
 )
 
-from .data import FrameStore, Transition, load_transitions, split_by_board
+from .data import HELD_OUT_FROM, FrameStore, Transition, load_transitions, split_by_board
 from .model import DynamicsModel, SamplingConfig, TinyDynamicsSpec
 
 PHASES = ("vae", "unet", "decoder")
@@ -82,7 +82,7 @@ class DynamicsTrainConfig:
     decoder_loss: str = "l1"  # l1 | mse
     uncond_prob: float = 0.05
     train_text_encoder: bool | None = None  # None: when built from scratch
-    held_out_from: int = 900
+    held_out_from: int = HELD_OUT_FROM
     eval_batches: int = 4
     eval_states: int = 32  # held-out transitions imagined at the end (PSNR/SSIM in the record)
     max_transitions: int = 0

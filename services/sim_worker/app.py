@@ -26,11 +26,10 @@ from services.common.schemas import (
     image_size_wh,
 )
 from services.common.settings import SimWorkerSettings, load_settings
+from services.common.version import VERSION
 
 from .assembly.state import StateTokenError
 from .simulator import Simulator, TaskError
-
-VERSION = "0.1.0"
 
 
 def create_sim_app(settings: SimWorkerSettings | None = None, simulator: Simulator | None = None) -> FastAPI:

@@ -36,6 +36,7 @@ from services.common.schemas import (
     ReflectRequest,
 )
 from services.common.settings import VLMServerSettings, load_settings
+from services.common.version import VERSION
 
 from .model import ModelLoadError, VLMPolicy
 from .service import (
@@ -49,7 +50,6 @@ from .service import (
     warm_up_request,
 )
 
-VERSION = "0.1.0"
 OWNER = "reflectvlm"
 logger = logging.getLogger("reflectvlm.vlm")
 

@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from services.common.actions import parse_action, sort_colors
-from services.sim_worker.assembly.tasksets import is_held_out
+from services.sim_worker.assembly.tasksets import HELD_OUT_FROM, is_held_out
 
 from .prompts import HISTORY_LENGTH
 from .train import _COLORS_IN_PROMPT, load_examples
@@ -79,7 +79,7 @@ def _propose_examples(data: str | Path):
 
 
 def history_baseline_accuracy(train_data: Sequence[str | Path], held_out_data: str | Path,
-                              held_out_from: int = 900, states: int = 2000) -> dict:
+                              held_out_from: int = HELD_OUT_FROM, states: int = 2000) -> dict:
     """Fit on the training boards of every ``train_data`` directory; score the first
     ``states`` held-out propose states of ``held_out_data`` (the order eval-vlm
     scores), by verb."""

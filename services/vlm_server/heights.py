@@ -30,7 +30,7 @@ from torch import nn
 
 from services.common.actions import COLORS
 from services.common.resume import optimizer_tensors, read_resume_point, restore_optimizer, write_resume_point
-from services.sim_worker.assembly.tasksets import is_held_out
+from services.sim_worker.assembly.tasksets import HELD_OUT_FROM, is_held_out
 from services.sim_worker.goal_renders import load_goal_shards
 
 from .perception import goal_tops, must_precede
@@ -45,7 +45,7 @@ class HeightPretraining:
     batch_size: int = 64  # (goal frame, colour) cases per step
     lr: float = 2e-3
     max_goals: int | None = None  # training goal frames used (all when None)
-    held_out_from: int = 900
+    held_out_from: int = HELD_OUT_FROM
     seed: int = 0
 
     def fingerprint(self) -> str:

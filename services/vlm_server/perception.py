@@ -31,7 +31,7 @@ from torch import nn
 from services.common.actions import COLORS
 from services.sim_worker.assembly.expert import PIECE_STATUSES
 from services.sim_worker.assembly.generator import generate_board
-from services.sim_worker.assembly.tasksets import is_held_out
+from services.sim_worker.assembly.tasksets import HELD_OUT_FROM, is_held_out
 
 FACTS = ("at_goal", "held", "upright")
 HEIGHT_SCALE = 4.0  # voxels: goal tops are regressed in these units (about their spread)
@@ -280,7 +280,7 @@ def _training_and_held_out_states(data: Sequence[str], held_out: str, held_out_f
     return states, scored
 
 
-def probe_perception(policy, train_data: str | Path, held_out_data: str | Path, held_out_from: int = 900,
+def probe_perception(policy, train_data: str | Path, held_out_data: str | Path, held_out_from: int = HELD_OUT_FROM,
                      train_states: int = 3000, held_out_states: int = 2000, seed: int = 0) -> dict:
     """Linear probes on the frozen tower of ``policy`` (a VLMPolicy with the colour-slot
     tower): per colour, the current frame's slot -> each fact; per ordered pair of
@@ -351,7 +351,7 @@ class TowerPretraining:
     batch_size: int = 32  # states (two frames each: goal and current)
     lr: float = 2e-3
     max_states: int = 20000  # training states drawn from ``data`` (their frames are kept in memory)
-    held_out_from: int = 900
+    held_out_from: int = HELD_OUT_FROM
     held_out_states: int = 1000
     seed: int = 0
 
@@ -442,8 +442,15 @@ def pretrain_checkpoint(settings: TowerPretraining, out: str | Path, init: str |
 
     from services.common.provenance import provenance
 
-    from .model import (TinyLlavaSpec, VLMPolicy, build_processor, build_tiny_model, build_tokenizer,
-                        grow_vision_tower, replace_vision_tower)
+    from .model import (
+        TinyLlavaSpec,
+        VLMPolicy,
+        build_processor,
+        build_tiny_model,
+        build_tokenizer,
+        grow_vision_tower,
+        replace_vision_tower,
+    )
 
     torch.manual_seed(settings.seed)
     spec = dict(spec or {})
@@ -580,7 +587,7 @@ class ConceptPretraining:
     held_out: str
     states: int = 4000  # training states sampled from ``data`` (one current frame each)
     held_out_states: int = 1000
-    held_out_from: int = 900
+    held_out_from: int = HELD_OUT_FROM
     seed: int = 0
 
 

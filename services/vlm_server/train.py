@@ -23,14 +23,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch import nn
 from PIL import Image
+from torch import nn
 from tqdm import tqdm
 
 from services.common.actions import parse_action
 from services.common.provenance import provenance
-from services.sim_worker.assembly.tasksets import is_held_out
 from services.common.resume import optimizer_tensors, read_resume_point, restore_optimizer, write_resume_point
+from services.sim_worker.assembly.tasksets import HELD_OUT_FROM, is_held_out
 
 from .model import (
     ScoreRequest,
@@ -58,7 +58,7 @@ class TrainConfig:
     lr: float = 1e-3
     weight_decay: float = 0.0
     warmup: float = 0.03
-    held_out_from: int = 900  # task seeds >= this (in the training range) are held out
+    held_out_from: int = HELD_OUT_FROM  # task seeds >= this (in the training range) are held out
     eval_examples: int = 2000
     seed: int = 0
     threads: int = 2
@@ -221,7 +221,9 @@ def _tokens_per_image(processor) -> int:
 def _processor_is_plain_rescale(processor) -> bool:
     """Pixels are k/255 (no mean/std normalisation): uint8 storage is exact."""
     ip = processor.image_processor
-    return not getattr(ip, "do_normalize", True) or (list(ip.image_mean) == [0.0] * 3 and list(ip.image_std) == [1.0] * 3)
+    return not getattr(ip, "do_normalize", True) or (
+        list(ip.image_mean) == [0.0] * 3 and list(ip.image_std) == [1.0] * 3
+    )
 
 
 def collate(processor, batch: list[Example], frames: FrameCache | None = None) -> dict:
@@ -265,8 +267,8 @@ def loss_sharing_prefix(model, inputs: dict, hidden: bool = False):
     ids, mask = inputs["input_ids"], inputs["attention_mask"]
     image_id = model.config.image_token_id
     shared, first = 0, ids[0]
-    while (shared < ids.shape[1] - 1 and int(first[shared]) != image_id and bool((ids[:, shared] == first[shared]).all())
-           and bool(mask[:, shared].all())):
+    while (shared < ids.shape[1] - 1 and int(first[shared]) != image_id
+           and bool((ids[:, shared] == first[shared]).all()) and bool(mask[:, shared].all())):
         shared += 1
     if shared < SHARED_PREFIX_MIN_TOKENS:
         out = model(**inputs, output_hidden_states=hidden)

@@ -25,6 +25,7 @@ import torch
 from torch import nn
 
 from services.common.actions import COLORS
+from services.sim_worker.assembly.tasksets import HELD_OUT_FROM
 
 from .heights import predict_cases, reader_fingerprint, train_reader_epochs
 from .perception import _frames, _training_and_held_out_states
@@ -42,7 +43,7 @@ class UprightPretraining:
     lr: float = 2e-3
     channels: int = 24  # the reader's width (a tower without a reader gets one)
     crop: int = 48  # pixels at the input's resolution
-    held_out_from: int = 900
+    held_out_from: int = HELD_OUT_FROM
     seed: int = 0
 
     def fingerprint(self) -> str:

@@ -42,7 +42,14 @@ from transformers.modeling_outputs import BaseModelOutputWithPooling
 from services.common.actions import COLORS
 from services.sim_worker.assembly.generator import FOOTPRINT_RANGE, VOXEL_SIZE
 from services.sim_worker.assembly.scene import (
-    BOARD_CENTER, CAMERA_FOVY, CAMERA_POS, FIXTURE_RGB, RGB, TABLE_RGB, camera_xyaxes)
+    BOARD_CENTER,
+    CAMERA_FOVY,
+    CAMERA_POS,
+    FIXTURE_RGB,
+    RGB,
+    TABLE_RGB,
+    camera_xyaxes,
+)
 
 MODEL_TYPE = "reflectvlm_color_slots"
 GRIPPER_RGB = (0.30, 0.30, 0.33)  # the gripper's visual geoms (scene.py): 0.25-0.35 grey
@@ -89,7 +96,8 @@ class ColorSlotVisionConfig(PretrainedConfig):
             raise ValueError(f"image_size must be a multiple of {TOKEN_GRID * 4}, got {image_size}")
         if NUM_CLASSES + global_tokens != TOKEN_GRID * TOKEN_GRID:
             raise ValueError(f"global_tokens must be {TOKEN_GRID * TOKEN_GRID - NUM_CLASSES} "
-                             f"({TOKEN_GRID}x{TOKEN_GRID} tokens minus {NUM_CLASSES} colour slots), got {global_tokens}")
+                             f"({TOKEN_GRID}x{TOKEN_GRID} tokens minus {NUM_CLASSES} colour slots), "
+                             f"got {global_tokens}")
         self.image_size = image_size
         self.hidden_size = hidden_size
         self.num_hidden_layers = num_hidden_layers

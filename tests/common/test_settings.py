@@ -100,11 +100,16 @@ def test_env_var_names() -> None:
     }
 
 
-def test_readme_documents_every_env_var() -> None:
-    from orchestrator.planners.zero_shot import ZeroShotSettings
-    from services.common.settings import OrchestratorSettings, VLMServerSettings, WorkerSettings
+def test_every_env_var_is_documented() -> None:
+    """Every variable of the six settings classes is in docs/configuration.md (the README
+    links there; tests/test_docs.py checks the file is what the settings classes give)."""
+    from orchestrator.settings import OrchestratorSettings, WorkerSettings, ZeroShotSettings
+    from services.common.settings import DynamicsServerSettings, VLMServerSettings
 
-    documented = set(re.findall(r"`(REFLECTVLM_[A-Z0-9_]+)`", README.read_text()))
-    for cls in (SimWorkerSettings, VLMServerSettings, OrchestratorSettings, ZeroShotSettings, WorkerSettings):
+    configuration = README.parent / "docs" / "configuration.md"
+    documented = set(re.findall(r"`(REFLECTVLM_[A-Z0-9_]+)`", configuration.read_text()))
+    for cls in (SimWorkerSettings, VLMServerSettings, DynamicsServerSettings, OrchestratorSettings,
+                WorkerSettings, ZeroShotSettings):
         missing = set(env_vars(cls)) - documented
-        assert not missing, f"README.md's Configuration table lacks {sorted(missing)}"
+        assert not missing, (f"docs/configuration.md lacks {sorted(missing)} of {cls.__name__}: "
+                             "run `python scripts/configuration_doc.py`")

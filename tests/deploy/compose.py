@@ -15,15 +15,14 @@ from urllib.parse import urlsplit
 import yaml
 from pydantic_settings import BaseSettings
 
-from orchestrator.cli import SERVICE_APPS
-from orchestrator.planners.zero_shot import ZeroShotSettings
-from services.common import settings as settings_module
-from services.common.settings import WorkerSettings, env_prefix, env_var
+from orchestrator.cli.serve import SERVICE_APPS, service_settings
+from orchestrator.settings import WorkerSettings, ZeroShotSettings
+from services.common.settings import env_prefix, env_var
 
 REPO = Path(__file__).resolve().parents[2]
 COMPOSE_FILE = REPO / "docker-compose.yml"
 GPU_FILE = REPO / "docker-compose.gpu.yml"
-README = REPO / "README.md"
+DEPLOYMENT_DOC = REPO / "docs" / "deployment.md"
 
 # ${VAR}, ${VAR:-default}, ${VAR-default}, ${VAR:?error}, ${VAR?error}; $$ is a literal $
 _INTERPOLATION = re.compile(r"\$\$|\$\{(?P<name>[A-Za-z_][A-Za-z0-9_]*)(?:(?P<op>:?[-?])(?P<arg>[^}]*))?\}"
@@ -176,7 +175,7 @@ class ComposeService:
         if self.cli_service is not None:
             if self.cli_service not in SERVICE_APPS:
                 return None  # not a service `reflectvlm serve` knows (test_compose says so)
-            return getattr(settings_module, SERVICE_APPS[self.cli_service][0])
+            return service_settings(self.cli_service)
         if self.is_worker:
             return WorkerSettings
         return None

@@ -15,13 +15,14 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest  # noqa: E402
 
-from orchestrator.cli import SERVICE_APPS, build_parser  # noqa: E402
+from orchestrator.cli import build_parser  # noqa: E402
+from orchestrator.cli.serve import SERVICE_APPS  # noqa: E402
 from services.common.http import create_app  # noqa: E402
 from services.common.settings import env_var, env_vars  # noqa: E402
 from tests.deploy.compose import (  # noqa: E402
     COMPOSE_FILE,
+    DEPLOYMENT_DOC,
     GPU_FILE,
-    README,
     REPO,
     interpolate,
     load_raw,
@@ -202,7 +203,7 @@ def test_every_setting_of_the_service_is_passed(name) -> None:
     missing = {var: cls.model_fields[field].default for field in cls.model_fields
                if (var := env_var(cls, field)) not in svc.environment}
     assert not missing, (f"{name}: add these settings of {cls.__name__} to its environment as "
-                         f"VAR: ${{VAR:-default}} (and to README.md): {missing}")
+                         f"VAR: ${{VAR:-default}} (and to docs/deployment.md): {missing}")
 
 
 @pytest.mark.parametrize("name", APP_SERVICES)
@@ -279,16 +280,14 @@ def test_compose_only_variables_are_documented() -> None:
     for svc in SERVICES.values():
         for cls in svc.settings_classes:
             setting_vars |= set(env_vars(cls))
-    readme = README.read_text()
-    section = readme.split("## Deployment", 1)[1].split("\n## ", 1)[0] if "## Deployment" in readme else ""
-    assert section, "README.md has no '## Deployment' section"
+    section = DEPLOYMENT_DOC.read_text()
     refs = references(load_raw(COMPOSE_FILE)) + references(load_raw(GPU_FILE))
     for ref in refs:
         if ref.name in setting_vars:
             continue
         assert ref.name.startswith("REFLECTVLM_DEPLOY_"), (f"{ref.where}: ${{{ref.name}}} is neither a setting "
                                                           "nor a REFLECTVLM_DEPLOY_* compose variable")
-        assert f"`{ref.name}`" in section, f"README.md's Deployment section does not document {ref.name}"
+        assert f"`{ref.name}`" in section, f"docs/deployment.md does not document {ref.name}"
         assert ref.op == ":-" and ref.default, f"{ref.where}: give {ref.name} a default (${{{ref.name}:-...}})"
 
 

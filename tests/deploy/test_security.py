@@ -31,12 +31,12 @@ import torch  # noqa: E402
 from prometheus_client.parser import text_string_to_metric_families  # noqa: E402
 
 from orchestrator.api import create_orchestrator_app  # noqa: E402
+from orchestrator.settings import OrchestratorSettings  # noqa: E402
 from orchestrator.store import EpisodeStore  # noqa: E402
 from orchestrator.up import redis_answers  # noqa: E402
 from services.common.http import PUBLIC_PATHS, REQUEST_ID_HEADER, get_request_id  # noqa: E402
 from services.common.settings import (  # noqa: E402
     DynamicsServerSettings,
-    OrchestratorSettings,
     ServiceSettings,
     SimWorkerSettings,
     VLMServerSettings,

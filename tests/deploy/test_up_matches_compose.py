@@ -14,12 +14,16 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import httpx  # noqa: E402
 import pytest  # noqa: E402
 
-from orchestrator.cli import SERVICE_APPS, build_parser  # noqa: E402
-from orchestrator.planners.zero_shot import ZeroShotSettings  # noqa: E402
+from orchestrator.cli import build_parser  # noqa: E402
+from orchestrator.cli.serve import service_settings  # noqa: E402
+from orchestrator.settings import (  # noqa: E402
+    OrchestratorSettings,
+    WorkerSettings,
+    ZeroShotSettings,  # noqa: E402
+)
 from orchestrator.store import EpisodeStore  # noqa: E402
 from orchestrator.up import Stack, redis_answers  # noqa: E402
 from services.common import settings as settings_module  # noqa: E402
-from services.common.settings import WorkerSettings  # noqa: E402
 from tests.deploy.compose import services, settings_from_env, url_target  # noqa: E402
 
 REDIS_URL = os.environ.get("REFLECTVLM_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
@@ -90,7 +94,7 @@ def test_stack_children_get_the_compose_settings(clean_env, tmp_path) -> None:
             # not an address: equal to what the compose file gives the same service
             for name, (_args, environ) in started.items():
                 svc = BY_CLI[name]
-                cls = getattr(settings_module, SERVICE_APPS[name][0])
+                cls = service_settings(name)
                 ignore = ADDRESS_FIELDS | {k.removeprefix(settings_module.env_prefix(cls)).lower() for k in isolation}
                 assert not _diff(cls, svc.environment, environ, ignore), \
                     f"{name}: `reflectvlm up` and docker-compose.yml differ (compose, up): " \
@@ -101,13 +105,13 @@ def test_stack_children_get_the_compose_settings(clean_env, tmp_path) -> None:
                 assert not _diff(cls, orch_compose, orch_env, ADDRESS_FIELDS | {"base_url"}), cls.__name__
 
             # addresses: the orchestrator calls exactly the children this stack started
-            orch = settings_from_env(settings_module.OrchestratorSettings, orch_env)
+            orch = settings_from_env(OrchestratorSettings, orch_env)
             sim_args = started["sim-worker"][0]
             assert orch.sim_urls == stack.urls["sim_workers"] == [f"http://127.0.0.1:{sim_args.port}"]
             assert orch.redis_url == stack.urls["redis"] == REDIS_URL
             assert orch.redis_prefix == prefix
             # ... as in compose, where it calls the services by name on the same ports
-            compose_orch = settings_from_env(settings_module.OrchestratorSettings, orch_compose)
+            compose_orch = settings_from_env(OrchestratorSettings, orch_compose)
             assert [url_target(u) for u in compose_orch.sim_urls] == [("sim_worker", 8001)]
             assert url_target(compose_orch.redis_url) == ("redis", 6379)
 

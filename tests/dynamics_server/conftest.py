@@ -13,20 +13,17 @@ import torch
 
 from services.common.images import image_to_png_bytes
 from services.dynamics_server.data import INDEX_FILE, Transition, split_name
-from services.dynamics_server.model import DynamicsModel, TinyDynamicsSpec
+from tests.fixtures import TINY_DYNAMICS, tiny_dynamics
 
 torch.set_num_threads(1)
 
-TINY = TinyDynamicsSpec(image_size=32, vae_channels=(8, 16), unet_channels=(16, 32), norm_groups=8, text_hidden=32,
-                        attention_head_dim=8, text_layers=1)
+TINY = TINY_DYNAMICS
 TINY_DICT = {"image_size": 32, "vae_channels": [8, 16], "unet_channels": [16, 32], "norm_groups": 8,
              "text_hidden": 32, "attention_head_dim": 8, "text_layers": 1}
 SIDE = 48  # frames on disk (the model resizes to 32 and back)
 
 
-def tiny_model(seed: int = 0, steps: int = 2) -> DynamicsModel:
-    return DynamicsModel.build(TINY, seed=seed, num_inference_steps=steps, guidance_scale=2.0,
-                               image_guidance_scale=1.5)
+tiny_model = tiny_dynamics
 
 
 @pytest.fixture(scope="session")

@@ -28,7 +28,7 @@ from tests.helpers import serve_app, wait_for_http, wait_not_ready
 
 from .conftest import scene
 
-README = Path(__file__).resolve().parents[2] / "README.md"
+CONFIGURATION = Path(__file__).resolve().parents[2] / "docs" / "configuration.md"
 STEPS = 2
 
 
@@ -316,13 +316,14 @@ def test_settings_defaults_env_and_readme(monkeypatch) -> None:
     monkeypatch.setenv("REFLECTVLM_DYN_DEFAULT_INFERENCE_STEPS", "9")
     with pytest.raises(ValueError, match="must be <= max_inference_steps"):
         load_settings(DynamicsServerSettings)
-    documented = set(re.findall(r"`(REFLECTVLM_[A-Z0-9_]+)`", README.read_text()))
+    documented = set(re.findall(r"`(REFLECTVLM_[A-Z0-9_]+)`", CONFIGURATION.read_text()))
     assert not set(env_vars(DynamicsServerSettings)) - documented, set(env_vars(DynamicsServerSettings)) - documented
 
 
 def test_cli_knows_the_service() -> None:
-    from orchestrator.cli import SERVICE_APPS, build_parser
+    from orchestrator.cli import build_parser
+    from orchestrator.cli.serve import service_settings
 
     args = build_parser().parse_args(["serve", "dynamics-server", "--port", "9003"])
     assert (args.service, args.port) == ("dynamics-server", 9003)
-    assert SERVICE_APPS["dynamics-server"][0] == "DynamicsServerSettings"
+    assert service_settings("dynamics-server") is DynamicsServerSettings

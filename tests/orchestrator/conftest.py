@@ -1,4 +1,4 @@
-"""Fixtures of the DAgger tests (test_dagger.py, test_worker.py)."""
+"""Fixtures of the orchestrator tests: a tiny VLM checkpoint and dynamics pipeline, a Redis namespace."""
 
 from __future__ import annotations
 
@@ -25,8 +25,8 @@ def tok():
 @pytest.fixture(scope="module")
 def dynamics_checkpoint(tmp_path_factory):
     """A tiny untrained dynamics pipeline (2 denoising steps): enough to imagine."""
-    from tests.dynamics_server.conftest import tiny_model
+    from tests.fixtures import tiny_dynamics
 
     path = tmp_path_factory.mktemp("dyn") / "tiny"
-    tiny_model(0, steps=2).save(path)
+    tiny_dynamics(0, steps=2).save(path)
     return path

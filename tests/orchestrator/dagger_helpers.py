@@ -16,7 +16,8 @@ from pathlib import Path
 import pytest
 import redis
 
-from services.common.settings import WorkerSettings
+from orchestrator import up
+from orchestrator.settings import WorkerSettings
 
 _BASE = os.environ.get("REFLECTVLM_TEST_REDIS_URL", "redis://127.0.0.1:6379/0").rsplit("/", 1)[0]
 REDIS_DB_URL = f"{_BASE}/11"  # the DAgger tests' db; every key they make carries a per-test token
@@ -24,25 +25,16 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def redis_answers(url: str = REDIS_DB_URL) -> bool:
-    client = redis.Redis.from_url(url, socket_timeout=1, socket_connect_timeout=1)
-    try:
-        return bool(client.ping())
-    except redis.RedisError:
-        return False
-    finally:
-        client.close()
+    return up.redis_answers(url)
 
 
 needs_redis = pytest.mark.skipif(not redis_answers(), reason=f"no Redis answers at {REDIS_DB_URL}")
 
 
 def tiny_checkpoint(path: Path) -> Path:
-    from services.vlm_server.model import TinyLlavaSpec, VLMPolicy, build_processor, build_tiny_model, build_tokenizer
+    from tests.fixtures import save_tiny_vlm
 
-    spec = TinyLlavaSpec(image_size=32, vision_hidden=32, vision_layers=1, text_hidden=32, text_layers=1)
-    tok = build_tokenizer()
-    VLMPolicy(build_tiny_model(spec, tok), build_processor(tok, spec), "tiny").save(path)
-    return path
+    return save_tiny_vlm(path)
 
 
 def token() -> str:
@@ -130,13 +122,7 @@ class RedisServer:
         wait_until(self._answers, 10, "private redis-server to answer")
 
     def _answers(self) -> bool:
-        client = redis.Redis(port=self.port, socket_timeout=0.5, socket_connect_timeout=0.5)
-        try:
-            return bool(client.ping())
-        except redis.RedisError:
-            return False
-        finally:
-            client.close()
+        return up.redis_answers(f"redis://127.0.0.1:{self.port}/0", timeout=0.5)
 
     def kill(self) -> None:
         if self.proc is not None and self.proc.poll() is None:

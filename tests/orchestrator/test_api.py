@@ -13,9 +13,9 @@ import httpx  # noqa: E402
 import pytest  # noqa: E402
 
 from orchestrator.api import create_orchestrator_app  # noqa: E402
+from orchestrator.settings import OrchestratorSettings  # noqa: E402
 from orchestrator.store import EpisodeStore  # noqa: E402
 from orchestrator.up import redis_answers  # noqa: E402
-from services.common.settings import OrchestratorSettings  # noqa: E402
 from services.sim_worker.simulator import Simulator  # noqa: E402
 from tests.helpers import free_port  # noqa: E402
 from tests.orchestrator.scripted import ScriptedPolicy  # noqa: E402

@@ -74,12 +74,9 @@ def test_a_vlm_server_that_dies_mid_evaluation_fails_the_rest_with_a_reason_and_
     evaluation finishes; a rerun against a new server completes only those."""
     from orchestrator.clients import HttpPolicyClient
     from orchestrator.processes import start_service
-    from services.vlm_server.model import TinyLlavaSpec, VLMPolicy, build_processor, build_tiny_model, build_tokenizer
+    from tests.fixtures import save_tiny_vlm
 
-    spec = TinyLlavaSpec(image_size=32, vision_hidden=32, vision_layers=1, text_hidden=32, text_layers=1)
-    tok = build_tokenizer()
-    checkpoint = tmp_path / "tiny"
-    VLMPolicy(build_tiny_model(spec, tok), build_processor(tok, spec), "tiny").save(checkpoint)
+    checkpoint = save_tiny_vlm(tmp_path / "tiny")
     env = {"REFLECTVLM_VLM_CHECKPOINT": str(checkpoint), "REFLECTVLM_VLM_TORCH_THREADS": "1"}
     sim = Simulator(cache_size=4)
     tasks = [3, 5, 6, 7]

@@ -156,9 +156,9 @@ def test_cli_up_prints_the_table_and_stops_all_on_sigterm(tmp_path) -> None:
 
 @pytest.mark.skipif(not redis_answers(REDIS_URL), reason=f"no Redis answers at {REDIS_URL}")
 def test_stack_dagger_workers_pull_jobs_from_its_redis_and_step_on_its_sim_workers(tmp_path) -> None:
-    from orchestrator.jobs import JobQueue, RolloutJob
-    from orchestrator.rollouts import is_complete, job_path
-    from services.common.settings import WorkerSettings
+    from orchestrator.dagger.jobs import JobQueue, RolloutJob
+    from orchestrator.dagger.rollouts import is_complete, job_path
+    from orchestrator.settings import WorkerSettings
     from tests.orchestrator.dagger_helpers import REDIS_DB_URL, cleanup_redis, tiny_checkpoint
 
     tok = f"t{uuid.uuid4().hex[:8]}"

@@ -39,7 +39,7 @@ def arrange(env: AssemblyEnv, at_goal: set[int], lying: set[int] = frozenset()) 
             env.set_piece_pose(i, *env.goal_pose(i))
         else:
             env._place_on_table(i, env.state.homes[i], i in lying, 1.0)
-    env._run(100)
+    env.step_physics(100)
 
 
 def act(env: AssemblyEnv, text: str):

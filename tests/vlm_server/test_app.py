@@ -41,7 +41,7 @@ from tests.helpers import serve_app, wait_for_http, wait_not_ready
 torch.set_num_threads(1)
 
 COLORS3 = ["red", "blue", "green"]
-README = Path(__file__).resolve().parents[2] / "README.md"
+CONFIGURATION = Path(__file__).resolve().parents[2] / "docs" / "configuration.md"
 
 
 # --------------------------------------------------------------------------- fixtures
@@ -474,7 +474,7 @@ def test_settings_defaults_env_and_paths(monkeypatch) -> None:
     assert s.checkpoint_path("/abs/dir") == Path("/abs/dir")
     monkeypatch.setenv("REFLECTVLM_VLM_MAX_BATCH_SIZE", "4")
     assert load_settings(VLMServerSettings).max_batch_size == 4
-    documented = set(re.findall(r"`(REFLECTVLM_[A-Z0-9_]+)`", README.read_text()))
+    documented = set(re.findall(r"`(REFLECTVLM_[A-Z0-9_]+)`", CONFIGURATION.read_text()))
     assert not set(env_vars(VLMServerSettings)) - documented
 
 

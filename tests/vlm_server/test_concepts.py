@@ -19,8 +19,14 @@ from services.vlm_server.model import (
     build_tokenizer,
     grow_vision_tower,
 )
-from services.vlm_server.vision import (CLASS_NAMES, CONCEPTS, NUM_CLASSES, ORACLE_READINGS, RELATIONS,
-                                        ColorSlotVisionModel)
+from services.vlm_server.vision import (
+    CLASS_NAMES,
+    CONCEPTS,
+    NUM_CLASSES,
+    ORACLE_READINGS,
+    RELATIONS,
+    ColorSlotVisionModel,
+)
 
 HEIGHTS = TinyLlavaSpec(vision="board-heights", image_size=112, vision_hidden=32, vision_layers=1, text_hidden=32,
                         text_layers=1, text_heads=2)
@@ -103,8 +109,12 @@ def test_concept_settings_are_checked():
 
 def test_true_concepts_the_concept_head_and_teacher_forced_training(tmp_path):
     from orchestrator.cli import main
-    from services.vlm_server.perception import (ConceptPretraining, frame_concepts, frame_label,
-                                                pretrain_concepts_checkpoint)
+    from services.vlm_server.perception import (
+        ConceptPretraining,
+        frame_concepts,
+        frame_label,
+        pretrain_concepts_checkpoint,
+    )
     from services.vlm_server.train import TrainConfig, train
 
     data = tmp_path / "data"

@@ -9,11 +9,16 @@ import torch
 
 from services.common.actions import COLORS
 from services.sim_worker.goal_renders import load_goal_shards, render_goal_shards
+from services.vlm_server.heights import goal_cases
 from services.vlm_server.model import TinyLlavaSpec, VLMPolicy, build_processor, build_tiny_model, build_tokenizer
 from services.vlm_server.perception import must_precede
-from services.vlm_server.relations import (RelationPretraining, pair_cases, pretrain_relations_checkpoint,
-                                           relation_scores, train_pair_reader)
-from services.vlm_server.heights import goal_cases
+from services.vlm_server.relations import (
+    RelationPretraining,
+    pair_cases,
+    pretrain_relations_checkpoint,
+    relation_scores,
+    train_pair_reader,
+)
 from services.vlm_server.vision import CONCEPT_FACTS, CONCEPTS, RELATIONS
 
 SPEC = TinyLlavaSpec(vision="board-concepts", image_size=112, vision_hidden=32, vision_layers=1, text_hidden=32,

@@ -21,8 +21,8 @@ from services.vlm_server import prompts
 from services.vlm_server.app import create_vlm_app
 from services.vlm_server.model import ScoreRequest, VLMPolicy, candidates_for
 from services.vlm_server.train import (
-    TrainConfig,
     Example,
+    TrainConfig,
     collate,
     count_revision,
     evaluate_accuracy,

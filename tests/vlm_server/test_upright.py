@@ -11,7 +11,7 @@ import torch
 
 from services.common.actions import COLORS
 from services.vlm_server.model import TinyLlavaSpec, VLMPolicy, build_processor, build_tiny_model, build_tokenizer
-from services.vlm_server.upright import UprightPretraining, pretrain_upright_checkpoint, train_upright_reader
+from services.vlm_server.upright import UprightPretraining, train_upright_reader
 from services.vlm_server.vision import CONCEPT_FACTS, CONCEPTS, NUM_CLASSES
 
 SPEC = TinyLlavaSpec(vision="board-concepts", image_size=112, vision_hidden=32, vision_layers=1, text_hidden=32,

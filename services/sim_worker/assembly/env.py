@@ -17,9 +17,10 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402  (the GL backend must be chosen before the import)
 
-from services.common.actions import DONE, Action  # noqa: E402
+from services.common.actions import Action  # noqa: E402
 
 from . import expert as expert_mod  # noqa: E402
+from . import primitives  # noqa: E402
 from .generator import Board, generate_board  # noqa: E402
 from .geometry import (  # noqa: E402
     obb_overlap,
@@ -30,10 +31,13 @@ from .geometry import (  # noqa: E402
     quat_mul,
     quat_to_mat,
 )
+from .primitives import Outcome  # noqa: E402  (what apply returns)
 from .scene import (  # noqa: E402
     BOARD_CENTER,
     FIXTURE_HALF,
     FIXTURE_POS,
+    GRIPPER_HOME,
+    GRIPPER_OPEN,
     MAX_RENDER_SIZE,
     TABLE_HALF,
     PieceGeometry,
@@ -43,8 +47,6 @@ from .scene import (  # noqa: E402
 from .state import EnvState, StateTokenError, decode_state, encode_state  # noqa: E402
 
 STATE_KIND = mujoco.mjtState.mjSTATE_INTEGRATION
-GRIPPER_HOME = np.array([-0.36, 0.30, 0.25])  # parked behind the table's left corner
-GRIPPER_OPEN = 0.08
 
 # Goal tolerance (REFERENCE: within 5 mm and aligned); the z band is tight because a
 # piece resting on something it should not is off by a whole voxel.
@@ -78,13 +80,6 @@ class PieceFacts:
     upright: bool
     held: bool
     misplaced: bool  # in the board area but not at its goal (only after failures)
-
-
-@dataclass
-class Outcome:
-    executed: bool
-    reason: str | None
-    physics_steps: int = 0
 
 
 class AssemblyEnv:
@@ -155,7 +150,7 @@ class AssemblyEnv:
         homes = self._sample_homes(rng, board_xy, board_yaw)
         self.state = EnvState(self.task.fingerprint, np.zeros(0), np.zeros((self.n, 7)), homes, init_seed=init_seed)
         self.state.gripper_open = GRIPPER_OPEN
-        self._set_gripper(GRIPPER_HOME, np.array([1.0, 0, 0, 0]))
+        self.set_gripper(GRIPPER_HOME, np.array([1.0, 0, 0, 0]))
         for i in range(self.n):
             self._place_at_goal(i)
         self.refresh()
@@ -164,7 +159,7 @@ class AssemblyEnv:
         for i in sorted(int(j) for j in removed):
             self._place_on_table(i, homes[i], lying[i], lying_sign[i])
         d.qvel[:] = 0
-        self._run(100)  # settle
+        self.step_physics(100)  # settle
         self.rng = np.random.default_rng(np.random.SeedSequence([self.task.seed, init_seed, 2]))
         self.refresh()
         return goal_image, self.render(image_size)
@@ -176,7 +171,7 @@ class AssemblyEnv:
         in that goal state (no episode: load a token before stepping)."""
         rng = np.random.default_rng(np.random.SeedSequence([self.task.seed, init_seed, 1]))
         self._pose_board(rng)
-        self._set_gripper(GRIPPER_HOME, np.array([1.0, 0, 0, 0]), GRIPPER_OPEN)
+        self.set_gripper(GRIPPER_HOME, np.array([1.0, 0, 0, 0]), GRIPPER_OPEN)
         for i in range(self.n):
             self._place_at_goal(i)
         return self.render(image_size)
@@ -319,6 +314,10 @@ class AssemblyEnv:
         return expert_mod.steps_to_goal(self.colors, self.facts(), self._predecessors, self._successors,
                                         self.held_index, limit)
 
+    def successors(self, i: int) -> frozenset[int]:
+        """The pieces that rest on piece i in the assembled board."""
+        return self._successors[i]
+
     @property
     def held_index(self) -> int | None:
         return None if self.state.held < 0 else self.state.held
@@ -328,21 +327,18 @@ class AssemblyEnv:
 
     # ------------------------------------------------------------------ stepping
     def apply(self, action: Action) -> Outcome:
-        """Execute one action from the loaded state (the step is spent either way)."""
-        from . import primitives  # local: primitives depend on this module
+        """Execute one action from the loaded state (the step is spent either way);
+        see :func:`primitives.apply`."""
+        return primitives.apply(self, action)
 
-        self.state.step += 1
-        if action.verb == DONE:
-            return Outcome(True, None)
-        if action.color not in self.colors:
-            return Outcome(False, f"there is no {action.color} piece on this board (pieces: {', '.join(self.colors)})")
-        return primitives.run_primitive(self, action.verb, self.colors.index(action.color))
-
-    def _run(self, steps: int) -> None:
+    def step_physics(self, steps: int) -> None:
+        """Integrate the world ``steps`` physics steps."""
         for _ in range(steps):
             mujoco.mj_step(self.model, self.data)
 
-    def _set_gripper(self, pos: np.ndarray, quat: np.ndarray, opening: float | None = None) -> None:
+    def set_gripper(self, pos: np.ndarray, quat: np.ndarray, opening: float | None = None) -> None:
+        """Command the gripper (and its fingers) to (pos, quat); ``opening`` changes the
+        jaw width, None keeps it."""
         d = self.data
         d.mocap_pos[self._gripper_mocap] = pos
         d.mocap_quat[self._gripper_mocap] = quat

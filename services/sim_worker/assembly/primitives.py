@@ -4,15 +4,22 @@ The gripper is a mocap body moved along eased straight-line segments; a grasp we
 the piece to it at its current relative pose. Insertion descends straight down and
 gives up when the piece lags behind the commanded height (stopped by contact), so
 the order of insertion is enforced by the geometry, not by rules.
+
+:func:`apply` dispatches one action to its primitive. The controllers drive an
+``AssemblyEnv`` through its public methods; this module never imports ``env.py``
+(which imports this one), so the environment is named for type checking only.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .env import GRIPPER_HOME, GRIPPER_OPEN, AssemblyEnv, Outcome
+from services.common.actions import DONE, Action
+
 from .geometry import (
     quat_from_axis_angle,
     quat_from_yaw,
@@ -22,7 +29,10 @@ from .geometry import (
     rotation_between,
     wrap_angle,
 )
-from .scene import FIXTURE_HALF, FIXTURE_POS
+from .scene import FIXTURE_HALF, FIXTURE_POS, GRIPPER_HOME, GRIPPER_OPEN
+
+if TYPE_CHECKING:
+    from .env import AssemblyEnv
 
 TRAVEL_HEIGHT = 0.16  # lowest gripper height for moves across the table
 TRAVEL_SPEED = 0.5  # m/s, mean speed of eased moves in free space with a piece
@@ -40,6 +50,23 @@ INSERT_FAILURE_OFFSET = 0.006  # a random insert failure misses the slot by this
 DROP_HEIGHT = 0.04  # a random put-down failure drops the piece from here
 
 Watch = Callable[[], bool]
+
+
+@dataclass
+class Outcome:
+    executed: bool
+    reason: str | None
+    physics_steps: int = 0
+
+
+def apply(env: AssemblyEnv, action: Action) -> Outcome:
+    """Execute one action from the env's loaded state (the step is spent either way)."""
+    env.state.step += 1
+    if action.verb == DONE:
+        return Outcome(True, None)
+    if action.color not in env.colors:
+        return Outcome(False, f"there is no {action.color} piece on this board (pieces: {', '.join(env.colors)})")
+    return run_primitive(env, action.verb, env.colors.index(action.color))
 
 
 def run_primitive(env: AssemblyEnv, verb: str, piece: int) -> Outcome:
@@ -77,7 +104,7 @@ class _Controller:
         if physics is None:
             physics = env.held_index is not None
         if not physics:
-            env._set_gripper(np.asarray(pos, dtype=float), quat, end_open)
+            env.set_gripper(np.asarray(pos, dtype=float), quat, end_open)
             if env.held_index is not None:
                 env.set_piece_pose(env.held_index, *self.expected_piece_pose(env.held_index))
             return True
@@ -88,16 +115,16 @@ class _Controller:
         for k in range(1, n + 1):
             t = k / n
             s = 0.5 - 0.5 * np.cos(np.pi * t) if eased else t
-            env._set_gripper(start_pos + s * np.subtract(pos, start_pos), quat_slerp(start_quat, quat, s),
-                             start_open + s * (end_open - start_open))
-            env._run(1)
+            env.set_gripper(start_pos + s * np.subtract(pos, start_pos), quat_slerp(start_quat, quat, s),
+                            start_open + s * (end_open - start_open))
+            env.step_physics(1)
             self.steps += 1
             if watch is not None and watch():
                 return False
         return True
 
     def settle(self, steps: int = SETTLE_STEPS) -> None:
-        self.env._run(steps)
+        self.env.step_physics(steps)
         self.steps += steps
 
     def travel_height(self, quats=()) -> float:
@@ -230,7 +257,7 @@ class _Controller:
         color = env.colors[i]
         if env.held_index is not None:
             return Outcome(False, f"cannot pick up {color}: the gripper already holds {env.colors[env.held_index]}")
-        on_top = [env.colors[j] for j in env._successors[i] if env.is_at_goal(j)]
+        on_top = [env.colors[j] for j in env.successors(i) if env.is_at_goal(j)]
         if env.is_at_goal(i) and on_top:
             return Outcome(False, f"cannot pick up {color}: {', '.join(on_top)} rests on it in the board")
         fail = self.random_failure()

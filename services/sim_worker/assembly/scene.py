@@ -39,6 +39,8 @@ BOARD_CENTER = np.array([0.0, 0.09])
 TABLE_HALF = np.array([0.34, 0.27])
 FIXTURE_POS = np.array([0.25, -0.19])
 FIXTURE_HALF = np.array([0.065, 0.065, 0.015])
+GRIPPER_HOME = np.array([-0.36, 0.30, 0.25])  # parked behind the table's left corner
+GRIPPER_OPEN = 0.08
 
 CAMERA_POS = (0.0, -0.50, 0.62)
 CAMERA_TARGET = (0.0, -0.01, 0.0)

@@ -1,218 +1,13 @@
-"""``reflectvlm``: serve a service, or run a batch evaluation. Thin: parse, then call."""
+"""The training commands: the VLM (``train-vlm``, ``eval-vlm``, the readers' ``pretrain-*``,
+``graft-perception``, ``probe-vlm``) and the dynamics model (``train-dynamics``, ``eval-dynamics``)."""
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
-# service name -> (settings class in services.common.settings, app module, its app factory)
-SERVICE_APPS = {
-    "sim-worker": ("SimWorkerSettings", "services.sim_worker.app", "create_sim_app"),
-    "vlm-server": ("VLMServerSettings", "services.vlm_server.app", "create_vlm_app"),
-    "dynamics-server": ("DynamicsServerSettings", "services.dynamics_server.app", "create_dynamics_app"),
-    "orchestrator": ("OrchestratorSettings", "orchestrator.api", "create_orchestrator_app"),
-}
-SERVICES = tuple(SERVICE_APPS)
-
-
-def _serve(args: argparse.Namespace) -> int:
-    import importlib
-
-    from services.common import settings as settings_module
-    from services.common.http import configure_logging, run_server
-
-    settings_name, module, factory = SERVICE_APPS[args.service]
-    overrides = {k: v for k, v in (("host", args.host), ("port", args.port), ("workers", args.workers)) if v}
-    settings = settings_module.load_settings(getattr(settings_module, settings_name), **overrides)
-    configure_logging(settings.log_level)
-    if settings.workers > 1:  # each worker process builds its app from the environment
-        run_server(f"{module}:app_from_env", settings, factory=True)
-    else:
-        run_server(getattr(importlib.import_module(module), factory)(settings), settings)
-    return 0
-
-
-def _up(args: argparse.Namespace) -> int:
-    from orchestrator.up import DEFAULT_LOG_DIR, Stack, run_up
-
-    try:
-        stack = Stack(sim_workers=args.sim_workers, host=args.host, port_base=args.port_base,
-                      redis_url=args.redis_url, vlm=not args.no_vlm, dynamics=args.dynamics,
-                      orchestrator_workers=args.workers, dagger_workers=args.dagger_workers,
-                      vlm_checkpoint=args.checkpoint,
-                      log_dir=Path(args.log_dir) if args.log_dir else DEFAULT_LOG_DIR, ready_timeout=args.timeout)
-    except ValueError as exc:
-        raise SystemExit(str(exc)) from exc
-    return run_up(stack)
-
-
-def _modes(values: list[str]) -> list[str]:
-    from orchestrator.planners import PLANNERS
-
-    modes = [m.strip() for v in values for m in v.split(",") if m.strip()]
-    unknown = [m for m in modes if m not in PLANNERS]
-    if unknown:
-        raise SystemExit(f"unknown mode(s) {', '.join(unknown)}; registered modes: {', '.join(sorted(PLANNERS))}")
-    return modes
-
-
-def _service_call_options() -> dict:
-    """Timeouts, retries and the bearer token of ``reflectvlm eval``'s calls to the
-    services: the orchestrator's (``REFLECTVLM_ORCH_SERVICE_*``), which it stands in for."""
-    from services.common.settings import OrchestratorSettings, SettingsError, load_settings
-
-    try:
-        return load_settings(OrchestratorSettings).client_options()
-    except SettingsError as exc:
-        raise SystemExit(str(exc)) from exc
-
-
-def _eval(args: argparse.Namespace) -> int:
-    from orchestrator.clients import HttpPolicyClient, HttpSimClient
-    from orchestrator.evaluate import evaluate, markdown_table
-    from orchestrator.planners import PLANNERS, create_planner
-    from orchestrator.planners.vlm import MAX_REFLECT_ROUNDS
-    from orchestrator.processes import start_service
-    from services.sim_worker.assembly.tasksets import EVAL_INIT_SEEDS, task_set
-
-    modes = _modes(args.mode)
-    try:
-        seeds = task_set(args.tasks)
-    except ValueError as exc:
-        raise SystemExit(str(exc)) from exc
-    if args.limit:
-        seeds = seeds[: args.limit]
-    if not 1 <= args.seeds <= len(EVAL_INIT_SEEDS):
-        raise SystemExit(f"--seeds must be 1..{len(EVAL_INIT_SEEDS)}, got {args.seeds}")
-    init_seeds = list(EVAL_INIT_SEEDS[: args.seeds])
-    if not 1 <= args.reflect_rounds <= MAX_REFLECT_ROUNDS:
-        raise SystemExit(f"--reflect-rounds must be 1..{MAX_REFLECT_ROUNDS}, got {args.reflect_rounds}")
-    needs = set().union(*(PLANNERS[m].needs for m in modes))
-    calls = _service_call_options()
-    out = Path(args.out)
-    started, closers = [], []
-    try:
-        # every episode runs in the simulator, whatever plans it
-        if args.in_process:
-            from services.sim_worker.simulator import Simulator
-
-            shared = Simulator()
-            closers.append(shared.close)
-            make_sim = lambda: shared  # noqa: E731
-        else:
-            urls = list(args.sim_url or [])
-            if not urls:
-                count = args.sim_workers or args.concurrency
-                print(f"starting {count} local sim worker(s) ...", file=sys.stderr)
-                started += [start_service("sim-worker", log_dir=out / "logs") for _ in range(count)]
-                urls = [p.url for p in started]
-            make_sim = lambda: HttpSimClient(urls, **calls)  # noqa: E731
-        make_policy = lambda: None  # noqa: E731
-        vlm_urls = list(args.vlm_url or [])
-        if "policy" in needs or ("zero_shot" in needs and not args.zero_shot_url):
-            if args.in_process and "policy" in needs:
-                import torch
-
-                from services.vlm_server.service import LocalPolicy
-
-                torch.set_num_threads(args.torch_threads)
-                local_policy = LocalPolicy.load(args.checkpoint or _default_checkpoint())
-                make_policy = lambda: local_policy  # noqa: E731
-            if not vlm_urls and (not args.in_process or "zero_shot" in needs):
-                env = {"REFLECTVLM_VLM_TORCH_THREADS": str(args.torch_threads)}
-                if args.checkpoint:
-                    env["REFLECTVLM_VLM_CHECKPOINT"] = args.checkpoint
-                print("starting a local VLM server ...", file=sys.stderr)
-                vlm = start_service("vlm-server", log_dir=out / "logs", extra_env=env, timeout=300)
-                started.append(vlm)
-                vlm_urls = [vlm.url]
-            if vlm_urls and not (args.in_process and "policy" in needs):
-                make_policy = lambda: HttpPolicyClient(vlm_urls, **calls)  # noqa: E731
-        make_dynamics = lambda: None  # noqa: E731
-        if "dynamics" in needs:
-            if args.in_process:
-                from services.common.settings import DynamicsServerSettings, load_settings
-                from services.dynamics_server.service import LocalDynamics
-
-                local_dynamics = LocalDynamics.from_settings(load_settings(DynamicsServerSettings),
-                                                             args.dynamics_checkpoint)
-                make_dynamics = lambda: local_dynamics  # noqa: E731
-            else:
-                from orchestrator.clients import HttpDynamicsClient
-
-                dyn_urls = list(args.dynamics_url or [])
-                if not dyn_urls:
-                    env = {"REFLECTVLM_DYN_TORCH_THREADS": str(args.torch_threads)}
-                    if args.dynamics_checkpoint:
-                        env["REFLECTVLM_DYN_CHECKPOINT"] = args.dynamics_checkpoint
-                    print("starting a local dynamics server ...", file=sys.stderr)
-                    dyn = start_service("dynamics-server", log_dir=out / "logs", extra_env=env, timeout=300)
-                    started.append(dyn)
-                    dyn_urls = [dyn.url]
-                make_dynamics = lambda: HttpDynamicsClient(dyn_urls, **calls)  # noqa: E731
-        zero_shot = None
-        if "zero_shot" in needs:
-            from orchestrator.planners.zero_shot import ZeroShotSettings
-            from services.common.settings import load_settings
-
-            base_url = args.zero_shot_url or f"{vlm_urls[0]}/v1"
-            zero_shot = load_settings(ZeroShotSettings, base_url=base_url)
-
-        def make_planner(mode: str):
-            return create_planner(mode, sim=make_sim(), policy=make_policy(), dynamics=make_dynamics(),
-                                  horizon=args.horizon, reflect_rounds=args.reflect_rounds,
-                                  iterations=args.mcts_iterations, zero_shot=zero_shot, seed=0)
-
-        summary = evaluate(modes, seeds, init_seeds, make_planner, make_sim, out, concurrency=args.concurrency,
-                           max_steps=args.max_steps, progress=not args.quiet, filmstrips=args.filmstrips)
-    finally:
-        for proc in reversed(started):
-            proc.stop()
-        for close in closers:
-            close()
-    print(markdown_table(summary))
-    for mode, m in summary["modes"].items():
-        print(f"\n{mode}: steps per episode {json.dumps(m['steps_histogram'])}; "
-              f"pieces per board {json.dumps(m['pieces_histogram'])}")
-        for case in m["unsolved"][:10]:
-            print(f"  unsolved: task {case['task']} init_seed {case['init_seed']} after {case['steps']} steps")
-        if len(m["unsolved"]) > 10:
-            print(f"  ... and {len(m['unsolved']) - 10} more unsolved (summary.json lists them)")
-        for case in m["failures"]:
-            print(f"  failed: task {case['task']} init_seed {case['init_seed']}: {case['reason']}")
-    print(f"\nwrote {out / 'results.jsonl'}, {out / 'summary.json'}, {out / 'results.md'}")
-    return 0
-
-
-def _default_checkpoint() -> str:
-    from services.common.settings import VLMServerSettings, load_settings
-
-    return str(load_settings(VLMServerSettings).checkpoint_path())
-
-
-def _collect(args: argparse.Namespace) -> int:
-    from orchestrator.collect import LLAVA_FILE, MANIFEST_FILE, CollectRequest, collect
-
-    try:
-        request = CollectRequest(out_dir=Path(args.out), tasks=args.tasks, inits=args.inits, limit=args.limit,
-                                 workers=args.workers, horizon=args.horizon, image_size=args.image_size,
-                                 max_steps=args.max_steps, policy=args.policy, sim_urls=tuple(args.sim_url or ()),
-                                 noise=args.noise, sim_options=_service_call_options() if args.sim_url else {})
-        manifest = collect(request, progress=not args.quiet)
-    except ValueError as exc:
-        raise SystemExit(str(exc)) from exc
-    run = manifest["run"]
-    print(f"collected {run['episodes_new']} new episode(s), {run['steps_new']} steps in {run['wall_s']:.1f} s "
-          f"({run['steps_per_s']:.2f} steps/s); skipped {manifest['episodes_skipped']} already complete")
-    print(f"dataset: {manifest['episodes']} episodes, {manifest['steps']} steps, "
-          f"{manifest['examples']['propose']} propose + {manifest['examples']['reflect']} reflect examples")
-    for case in run["failures"]:
-        print(f"  failed: task {case['task']} init_seed {case['init_seed']}: {case['reason']}")
-    out = Path(args.out)
-    print(f"wrote {out / LLAVA_FILE}, {out / MANIFEST_FILE}")
-    return 1 if run["failures"] else 0
+from services.sim_worker.assembly.tasksets import HELD_OUT_FROM
 
 
 def _spec(values: list[str]) -> dict:
@@ -257,8 +52,8 @@ def _train_vlm(args: argparse.Namespace) -> int:
 def _eval_vlm(args: argparse.Namespace) -> int:
     import torch
 
-    from services.vlm_server.model import VLMPolicy
     from services.sim_worker.assembly.tasksets import is_held_out
+    from services.vlm_server.model import VLMPolicy
     from services.vlm_server.train import evaluate_accuracy, load_examples
 
     torch.set_num_threads(args.threads)
@@ -288,19 +83,6 @@ def _pretrain_vision(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise SystemExit(str(exc)) from exc
     print(json.dumps({k: v for k, v in record.items() if k not in ("settings", "libraries", "machine")}, indent=2))
-    return 0
-
-
-def _render_goals(args: argparse.Namespace) -> int:
-    from services.sim_worker.goal_renders import render_goal_shards
-
-    try:
-        first, last = (int(x) for x in args.seeds.split("-"))
-        report = render_goal_shards(first, last, args.out, inits=args.inits, shard_size=args.shard_size,
-                                    workers=args.workers, progress=not args.quiet)
-    except ValueError as exc:
-        raise SystemExit(f"render-goals: {exc} (--seeds is FIRST-LAST, e.g. 3000-12999)") from exc
-    print(json.dumps(report, indent=2))
     return 0
 
 
@@ -373,7 +155,7 @@ def _goal_reader_arguments(parser: argparse.ArgumentParser, init_help: str, epoc
     parser.add_argument("--batch-size", type=int, default=64, help=batch_help)
     parser.add_argument("--lr", type=float, default=2e-3)
     parser.add_argument("--max-goals", type=int, help="training goal frames used (default: all)")
-    parser.add_argument("--held-out-from", type=int, default=900)
+    parser.add_argument("--held-out-from", type=int, default=HELD_OUT_FROM)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--quiet", action="store_true")
@@ -389,7 +171,7 @@ def _collected_reader_arguments(parser: argparse.ArgumentParser, init_help: str,
     parser.add_argument("--out", required=True)
     parser.add_argument("--states", type=int, default=states, help=states_help)
     parser.add_argument("--held-out-states", type=int, default=1000)
-    parser.add_argument("--held-out-from", type=int, default=900)
+    parser.add_argument("--held-out-from", type=int, default=HELD_OUT_FROM)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2)
 
@@ -448,32 +230,6 @@ def _probe_vlm(args: argparse.Namespace) -> int:
         raise SystemExit(str(exc)) from exc
     print(json.dumps(report, indent=2))
     return 0
-
-
-def _collect_transitions(args: argparse.Namespace) -> int:
-    from orchestrator.transitions import MANIFEST_FILE, TransitionRequest, collect_transitions, parse_p
-    from services.dynamics_server.data import INDEX_FILE
-
-    try:
-        request = TransitionRequest(out_dir=Path(args.out), tasks=args.tasks, inits=args.inits, p=parse_p(args.p),
-                                    workers=args.workers, image_size=args.image_size, max_steps=args.max_steps,
-                                    limit=args.limit, held_out_from=args.held_out_from,
-                                    sim_urls=tuple(args.sim_url or ()),
-                                    sim_options=_service_call_options() if args.sim_url else {})
-        manifest = collect_transitions(request, progress=not args.quiet)
-    except ValueError as exc:
-        raise SystemExit(str(exc)) from exc
-    run = manifest["run"]
-    print(f"collected {manifest['episodes_new']} new episode(s), {run['steps_new']} steps in {run['wall_s']:.1f} s "
-          f"({run['steps_per_s']:.2f} steps/s); skipped {manifest['episodes_skipped']} already complete")
-    print(f"dataset: {manifest['transitions']} transitions ({manifest['by_split']['train']} train, "
-          f"{manifest['by_split']['held_out']} held out) from {manifest['episodes']} episodes on "
-          f"{manifest['boards']} boards; by p {json.dumps(manifest['by_p'])}")
-    for case in run["failures"]:
-        print(f"  failed: task {case['task']} init_seed {case['init_seed']} p {case['p']}: {case['reason']}")
-    out = Path(args.out)
-    print(f"wrote {out / INDEX_FILE}, {out / MANIFEST_FILE}")
-    return 1 if run["failures"] else 0
 
 
 def _dyn_spec(values: list[str]) -> dict:
@@ -551,82 +307,7 @@ def _eval_dynamics(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="reflectvlm", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
-
-    serve = sub.add_parser("serve", help="run one service")
-    serve.add_argument("service", choices=SERVICES)
-    serve.add_argument("--host", help="address to bind (default from settings: 127.0.0.1)")
-    serve.add_argument("--port", type=int, help="port (default from settings)")
-    serve.add_argument("--workers", type=int, help="uvicorn worker processes")
-    serve.set_defaults(func=_serve)
-
-    up = sub.add_parser("up", help="start Redis (if none answers), sim workers, the VLM server and the API")
-    up.add_argument("--sim-workers", type=int, default=1, help="sim worker processes")
-    up.add_argument("--workers", type=int, default=1, help="uvicorn worker processes of the orchestrator API")
-    up.add_argument("--host", default="127.0.0.1", help="address every service binds")
-    up.add_argument("--port-base", type=int, help="orchestrator B, sim B+1, VLM B+2, dynamics B+3, more sims B+4.. "
-                                                  "(default: the services' settings, 8000-8003)")
-    up.add_argument("--redis-url",
-                    help="Redis to use, started here if none answers (default: REFLECTVLM_ORCH_REDIS_URL)")
-    up.add_argument("--checkpoint", help="VLM checkpoint directory (default: REFLECTVLM_VLM_CHECKPOINT)")
-    up.add_argument("--no-vlm", action="store_true", help="no VLM server (expert and random modes only)")
-    up.add_argument("--dynamics", action="store_true", help="also start the dynamics server (reflect-diffusion)")
-    up.add_argument("--dagger-workers", type=int, default=0,
-                    help="also start this many DAgger rollout workers (reflectvlm worker) on the stack's Redis")
-    up.add_argument("--log-dir", help="where each child's log goes (default: runs/up/logs in the repository)")
-    up.add_argument("--timeout", type=float, default=180.0, help="seconds to wait for every /readyz")
-    up.set_defaults(func=_up)
-
-    ev = sub.add_parser("eval", help="batch evaluation of one or more modes")
-    ev.add_argument("--mode", action="append", required=True, help="planner mode(s); repeat or comma-separate")
-    ev.add_argument("--tasks", default="eval100", help="task set: eval100, eval<N>, train, seeds:<a>-<b>")
-    ev.add_argument("--limit", type=int, default=0, help="only the first N tasks of the set")
-    ev.add_argument("--seeds", type=int, default=1, help="seed runs (init_seed 0..N-1), at most 5")
-    ev.add_argument("--concurrency", type=int, default=2, help="episodes in parallel")
-    ev.add_argument("--out", required=True, help="output directory (a rerun skips finished episodes)")
-    ev.add_argument("--sim-url", action="append", help="sim worker URL(s); default: start local workers")
-    ev.add_argument("--sim-workers", type=int, default=0, help="local sim workers to start (default: concurrency)")
-    ev.add_argument("--in-process", action="store_true",
-                    help="run the simulator and the VLM in this process, no HTTP")
-    ev.add_argument("--vlm-url", action="append", help="VLM server URL(s); default: start a local one when needed")
-    ev.add_argument("--checkpoint", help="VLM checkpoint directory (default: the VLM server settings' checkpoint)")
-    ev.add_argument("--dynamics-url", action="append",
-                    help="dynamics server URL(s) for reflect-diffusion; default: start a local one when needed")
-    ev.add_argument("--dynamics-checkpoint", help="dynamics checkpoint directory (default: the server settings')")
-    ev.add_argument("--zero-shot-url", help="OpenAI-compatible base URL for mode zero-shot (default: our VLM server)")
-    ev.add_argument("--horizon", type=int, default=5, help="reflection horizon H")
-    ev.add_argument("--reflect-rounds", type=int, default=1,
-                    help="reflect-* modes: reflect again on a revised plan, up to R rounds per step (the paper: 1)")
-    ev.add_argument("--mcts-iterations", type=int, default=50)
-    ev.add_argument("--torch-threads", type=int, default=1, help="torch threads of the VLM (in process or started)")
-    ev.add_argument("--filmstrips", type=int, default=3, help="keep frames and draw filmstrips for the first N tasks")
-    ev.add_argument("--max-steps", type=int, default=50)
-    ev.add_argument("--quiet", action="store_true", help="no progress bar")
-    ev.set_defaults(func=_eval)
-
-    co = sub.add_parser("collect", help="roll out the expert and build the LLaVA training set")
-    co.add_argument("--tasks", default="train", help="task set: train, eval<N>, seeds:<a>-<b>")
-    co.add_argument("--inits", type=int, default=5, help="init seeds 0..N-1 per task")
-    co.add_argument("--workers", type=int, default=2, help="worker processes, one simulator each")
-    co.add_argument("--out", required=True, help="output directory (a rerun skips finished episodes)")
-    co.add_argument("--horizon", type=int, default=5, help="reflection horizon H (plan length, future frame t+H)")
-    co.add_argument("--image-size", type=int, default=224, help="square frame side in pixels")
-    co.add_argument("--sim-url", action="append", help="sim worker URL(s); default: a simulator in each worker")
-    co.add_argument("--limit", type=int, default=0, help="only the first N tasks of the set")
-    from orchestrator.collect import POLICIES
-
-    co.add_argument("--policy", default="expert", choices=sorted(POLICIES),
-                    help="policy that acts (every state is labelled by the expert either way)")
-    co.add_argument("--noise", type=float, default=0.25,
-                    help="noisy-expert: probability of a random action (not done) at each step; "
-                         "hasty-expert: of picking up and inserting a piece whose predecessor is missing "
-                         "where the expert picks up")
-    co.add_argument("--max-steps", type=int, default=50)
-    co.add_argument("--quiet", action="store_true", help="no progress bar")
-    co.set_defaults(func=_collect)
-
+def add_commands(sub) -> None:
     tr = sub.add_parser("train-vlm", help="behaviour cloning of the VLM on collected LLaVA-format data")
     tr.add_argument("--data", action="append", required=True, help="collect output dir(s) holding llava.json")
     tr.add_argument("--out", required=True, help="checkpoint directory to write (save_pretrained)")
@@ -636,7 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--epochs", type=float, default=1.0)
     tr.add_argument("--batch-size", type=int, default=16)
     tr.add_argument("--lr", type=float, default=1e-3)
-    tr.add_argument("--held-out-from", type=int, default=900, help="task seeds >= this are held out")
+    tr.add_argument("--held-out-from", type=int, default=HELD_OUT_FROM, help="task seeds >= this are held out")
     tr.add_argument("--eval-states", type=int, default=2000, help="held-out propose states scored at the end")
     tr.add_argument("--max-examples", type=int, default=0, help="subsample the training set (0: all)")
     tr.add_argument("--spec", action="append", help="embedded model size, key=value (TinyLlavaSpec fields)")
@@ -659,7 +340,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.set_defaults(func=_train_vlm)
 
     pt = sub.add_parser("pretrain-vision", help="pre-train a colour-slot vision tower on the perception labels "
-                        "of collected frames (piece facts, must-precede pairs); writes a checkpoint for train-vlm --init")
+                        "of collected frames (piece facts, must-precede pairs); writes a checkpoint for "
+                        "train-vlm --init")
     pt.add_argument("--data", action="append", required=True, help="collect output dir(s) with piece_facts")
     pt.add_argument("--held-out-data", required=True, help="collect output dir of held-out boards, scored at the end")
     pt.add_argument("--out", required=True)
@@ -671,22 +353,12 @@ def build_parser() -> argparse.ArgumentParser:
     pt.add_argument("--batch-size", type=int, default=32, help="states per step (goal and current frame each)")
     pt.add_argument("--lr", type=float, default=2e-3)
     pt.add_argument("--max-states", type=int, default=20000, help="training states drawn (their frames stay in memory)")
-    pt.add_argument("--held-out-from", type=int, default=900)
+    pt.add_argument("--held-out-from", type=int, default=HELD_OUT_FROM)
     pt.add_argument("--states", type=int, default=1000, help="held-out states scored")
     pt.add_argument("--seed", type=int, default=0)
     pt.add_argument("--threads", type=int, default=2)
     pt.add_argument("--quiet", action="store_true")
     pt.set_defaults(func=_pretrain_vision)
-
-    rg = sub.add_parser("render-goals", help="render the goal frames of many boards (no rollouts) into resumable "
-                        "shards, for pretrain-heights")
-    rg.add_argument("--seeds", required=True, help="board seeds FIRST-LAST, inclusive (training boards: not 900-999)")
-    rg.add_argument("--out", required=True)
-    rg.add_argument("--inits", type=int, default=1, help="board poses per board (init seeds 0..N-1)")
-    rg.add_argument("--shard-size", type=int, default=250, help="boards per shard (the unit of resuming)")
-    rg.add_argument("--workers", type=int, default=1)
-    rg.add_argument("--quiet", action="store_true")
-    rg.set_defaults(func=_render_goals)
 
     ph = sub.add_parser("pretrain-heights", help="train a colour-slot tower's height reader (each colour's top in "
                         "the goal, which orders the goal) on rendered goals; grows the tower into board-heights")
@@ -734,7 +406,7 @@ def build_parser() -> argparse.ArgumentParser:
     pv.add_argument("--train-data", action="append", required=True,
                     help="collect output dir(s) the history-only baseline is fitted on (the probes: the first)")
     pv.add_argument("--data", required=True, help="collect output dir of held-out boards the probes are scored on")
-    pv.add_argument("--held-out-from", type=int, default=900)
+    pv.add_argument("--held-out-from", type=int, default=HELD_OUT_FROM)
     pv.add_argument("--train-states", type=int, default=3000)
     pv.add_argument("--states", type=int, default=2000)
     pv.add_argument("--threads", type=int, default=2)
@@ -745,7 +417,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev_vlm.add_argument("--data", action="append", required=True)
     ev_vlm.add_argument("--states", type=int, default=2000)
     ev_vlm.add_argument("--kind", choices=("propose", "reflect"), default="propose")
-    ev_vlm.add_argument("--held-out-from", type=int, default=900)
+    ev_vlm.add_argument("--held-out-from", type=int, default=HELD_OUT_FROM)
     ev_vlm.add_argument("--threads", type=int, default=2)
     ev_vlm.add_argument("--true-concepts", action="store_true",
                         help="board-concepts tower: score it on each frame's true concepts (perfect perception)")
@@ -754,22 +426,6 @@ def build_parser() -> argparse.ArgumentParser:
                              "(any of present, at_goal, held, upright, misplaced, top, relations)")
     ev_vlm.add_argument("--quiet", action="store_true")
     ev_vlm.set_defaults(func=_eval_vlm)
-
-    ct = sub.add_parser("collect-transitions",
-                        help="roll out sub-optimal (noised expert) policies: (I_t, a_t, I_t+1) for the dynamics model")
-    ct.add_argument("--tasks", default="seeds:0-99", help="task set: train, eval<N>, seeds:<a>-<b>")
-    ct.add_argument("--inits", type=int, default=1, help="init seeds 0..N-1 per task and p")
-    ct.add_argument("--p", default="0.2,0.5,0.7,0.9,1.0",
-                    help="probabilities of replacing the expert's action by a random one (one episode each)")
-    ct.add_argument("--workers", type=int, default=2, help="worker processes, one simulator each")
-    ct.add_argument("--out", required=True, help="output directory (a rerun skips finished episodes)")
-    ct.add_argument("--image-size", type=int, default=224, help="square frame side in pixels")
-    ct.add_argument("--max-steps", type=int, default=50)
-    ct.add_argument("--limit", type=int, default=0, help="only the first N tasks of the set")
-    ct.add_argument("--held-out-from", type=int, default=900, help="task seeds >= this are marked held out")
-    ct.add_argument("--sim-url", action="append", help="sim worker URL(s); default: a simulator in each worker")
-    ct.add_argument("--quiet", action="store_true", help="no progress bar")
-    ct.set_defaults(func=_collect_transitions)
 
     td = sub.add_parser("train-dynamics", help="train the diffusion dynamics model on collected transitions")
     td.add_argument("--data", action="append", required=True, help="collect-transitions output dir(s)")
@@ -790,7 +446,7 @@ def build_parser() -> argparse.ArgumentParser:
     td.add_argument("--decoder-loss", choices=("l1", "mse"), default="l1")
     td.add_argument("--uncond-prob", type=float, default=0.05,
                     help="condition dropout for classifier-free guidance (action, both, image: this each)")
-    td.add_argument("--held-out-from", type=int, default=900, help="task seeds >= this are held out")
+    td.add_argument("--held-out-from", type=int, default=HELD_OUT_FROM, help="task seeds >= this are held out")
     td.add_argument("--eval-states", type=int, default=32, help="held-out transitions imagined at the end")
     td.add_argument("--max-transitions", type=int, default=0, help="subsample the training set (0: all)")
     td.add_argument("--spec", action="append", help="embedded model size, key=value (TinyDynamicsSpec fields)")
@@ -811,7 +467,7 @@ def build_parser() -> argparse.ArgumentParser:
     ed.add_argument("--chain", type=int, default=0, help="also imagine runs of this many consecutive steps (e.g. 5)")
     ed.add_argument("--num-inference-steps", type=int, help="denoising steps (default: the model's)")
     ed.add_argument("--threshold", type=float, default=16, help="a pixel changes when a channel moves by more")
-    ed.add_argument("--held-out-from", type=int, default=900)
+    ed.add_argument("--held-out-from", type=int, default=HELD_OUT_FROM)
     ed.add_argument("--seed", type=int, default=0)
     ed.add_argument("--picture", help="write a PNG of examples (current | action | imagined | true) here")
     ed.add_argument("--pictures", type=int, default=8, help="rows in the picture")
@@ -819,17 +475,3 @@ def build_parser() -> argparse.ArgumentParser:
     ed.add_argument("--threads", type=int, default=2)
     ed.add_argument("--quiet", action="store_true")
     ed.set_defaults(func=_eval_dynamics)
-
-    from orchestrator.dagger_cli import add_dagger_commands  # worker, dagger, dagger-table
-
-    add_dagger_commands(sub)
-    return parser
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return args.func(args)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -22,31 +22,18 @@ all episodes, and ``OUT/manifest.json`` written.
 from __future__ import annotations
 
 import json
-import multiprocessing
-import random
 import shlex
-import time
-from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tqdm import tqdm
-
-from services.common.actions import DONE, legal_actions
 from services.common.files import write_atomic
-from services.common.schemas import MAX_IMAGE_SIDE, MIN_IMAGE_SIDE, ExpertResponse
 from services.dynamics_server.data import HELD_OUT_FROM, INDEX_FILE, Transition, split_name
 
-from . import collect
-from .collect import (
-    MAX_STEPS,
-    EpisodeKey,
-    EpisodeOutcome,
-    NoisyExpertPolicy,
-    frame_name,
-    load_episodes,
-)
+from ..episode import MAX_STEPS
+from .episodes import EpisodeJob, EpisodeKey, check_run, frame_name, run_in_workers
+from .files import write_json
+from .relabel import load_episodes
 
 MANIFEST_FILE = "manifest.json"
 DEFAULT_P = (0.2, 0.5, 0.7, 0.9, 1.0)
@@ -94,18 +81,9 @@ class TransitionRequest:
     sim_options: dict[str, Any] = field(default_factory=dict, repr=False)  # HttpSimClient's timeout, retries, token
 
     def __post_init__(self) -> None:
-        checks = [
-            (self.inits >= 1, f"inits must be >= 1, got {self.inits}"),
-            (self.limit >= 0, f"limit must be >= 0 (0: no limit), got {self.limit}"),
-            (self.workers >= 1, f"workers must be >= 1, got {self.workers}"),
-            (1 <= self.max_steps <= MAX_STEPS, f"max_steps must be 1..{MAX_STEPS}, got {self.max_steps}"),
-            (MIN_IMAGE_SIDE <= self.image_size <= MAX_IMAGE_SIDE,
-             f"image_size must be {MIN_IMAGE_SIDE}..{MAX_IMAGE_SIDE}, got {self.image_size}"),
+        check_run(self.inits, self.limit, self.workers, self.max_steps, self.image_size, [
             (bool(self.p) and all(0 <= v <= 1 for v in self.p), f"p must be probabilities in [0, 1], got {self.p}"),
-        ]
-        for ok, message in checks:
-            if not ok:
-                raise ValueError(message)
+        ])
 
     def jobs(self) -> list[tuple[EpisodeKey, float]]:
         """Every (task, init, p) of the request, task-major (ValueError for an unknown task set)."""
@@ -130,67 +108,10 @@ class TransitionRequest:
 # --------------------------------------------------------------------------- workers
 
 
-def _run_job(key: EpisodeKey, p: float, out_dir: Path, image_size: int, max_steps: int) -> tuple[float, EpisodeOutcome]:
-    """In a worker (set up by ``collect._init_worker``): one episode into ``OUT/p<p>``."""
-    started = time.perf_counter()
-    try:
-        policy = NoisyExpertPolicy(p, policy_seed(key, p))
-        return p, collect.collect_episode(collect._worker["sim"], policy, key, out_dir / p_dir(p), image_size,
-                                          max_steps)
-    except Exception as exc:  # no JSON, so a rerun retries it
-        return p, EpisodeOutcome(key, wall_s=time.perf_counter() - started, error=f"{type(exc).__name__}: {exc}")
-
-
-def pending(jobs: list[tuple[EpisodeKey, float]], out_dir: Path) -> list[tuple[EpisodeKey, float]]:
-    return [(key, p) for key, p in jobs if not key.json_path(out_dir / p_dir(p)).exists()]
-
-
-@dataclass
-class TransitionStats:
-    episodes_new: int = 0
-    steps_new: int = 0
-    wall_s: float = 0.0
-    failures: list[dict] = field(default_factory=list)
-
-    @property
-    def steps_per_s(self) -> float:
-        return self.steps_new / self.wall_s if self.wall_s > 0 else 0.0
-
-
-def run_episodes(request: TransitionRequest, todo: list[tuple[EpisodeKey, float]], progress: bool = True
-                 ) -> TransitionStats:
-    """``todo`` in ``request.workers`` spawned processes, one simulator each (collect's workers)."""
-    stats = TransitionStats()
-    if not todo:
-        return stats
-    out_dir = Path(request.out_dir)
-    started = time.perf_counter()
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(min(request.workers, len(todo)), mp_context=context, initializer=collect._init_worker,
-                             initargs=(tuple(request.sim_urls), request.image_size, "expert", 0.0,
-                                       request.sim_options)) as pool:
-        futures: dict[Future, tuple[EpisodeKey, float]] = {
-            pool.submit(_run_job, key, p, out_dir, request.image_size, request.max_steps): (key, p)
-            for key, p in todo
-        }
-        with tqdm(total=len(futures), desc="episodes", unit="ep", disable=not progress) as bar:
-            for future in as_completed(futures):
-                key, p = futures[future]
-                try:
-                    _, outcome = future.result()
-                except Exception as exc:  # a worker process died
-                    outcome = EpisodeOutcome(key, error=f"{type(exc).__name__}: {exc}")
-                if outcome.error is not None:
-                    stats.failures.append({"task": key.task_seed, "init_seed": key.init_seed, "p": p,
-                                           "reason": outcome.error})
-                else:
-                    stats.episodes_new += 1
-                    stats.steps_new += outcome.steps
-                elapsed = time.perf_counter() - started
-                bar.set_postfix_str(f"{stats.steps_new / elapsed:.1f} steps/s, {len(stats.failures)} failed")
-                bar.update(1)
-    stats.wall_s = time.perf_counter() - started
-    return stats
+def episode_jobs(jobs: list[tuple[EpisodeKey, float]], out_dir: Path) -> list[EpisodeJob]:
+    """The episodes of ``jobs`` not yet complete, each a noisy expert into ``OUT/p<p>``."""
+    return [EpisodeJob(key, out_dir / p_dir(p), "noisy-expert", p, policy_seed(key, p), (("p", p),))
+            for key, p in jobs if not key.json_path(out_dir / p_dir(p)).exists()]
 
 
 # --------------------------------------------------------------------------- index
@@ -242,9 +163,10 @@ def collect_transitions(request: TransitionRequest, progress: bool = True) -> di
     """Roll out what is missing, rebuild the index from all episodes, write the manifest; returns it."""
     out_dir = Path(request.out_dir)
     jobs = request.jobs()
-    todo = pending(jobs, out_dir)
+    todo = episode_jobs(jobs, out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    stats = run_episodes(request, todo, progress)
+    stats = run_in_workers(todo, request.workers, request.image_size, request.max_steps, request.sim_urls,
+                           request.sim_options, progress=progress)
     transitions = build_index(out_dir, request.held_out_from)
     write_index(out_dir, transitions)
     by_split = {s: sum(1 for t in transitions if t.split == s) for s in ("train", "held_out")}
@@ -268,13 +190,12 @@ def collect_transitions(request: TransitionRequest, progress: bool = True) -> di
         "image_size": request.image_size,
         "command": request.command(),
     }
-    write_atomic(out_dir / MANIFEST_FILE, (json.dumps(manifest, indent=2) + "\n").encode())
+    write_json(out_dir / MANIFEST_FILE, manifest)
     return manifest
 
 
 __all__ = [
     "DEFAULT_P",
-    "NoisyExpertPolicy",
     "TransitionRequest",
     "build_index",
     "collect_transitions",

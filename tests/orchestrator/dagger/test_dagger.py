@@ -12,20 +12,11 @@ import time
 
 import pytest
 
-from orchestrator.dagger import (
-    PHASES,
-    DaggerConfig,
-    DaggerError,
-    DaggerHooks,
-    DaggerInterrupted,
-    DaggerState,
-    refused_percent,
-    run_dagger,
-    sample_jobs,
-    variant_name,
-    variant_table,
-)
-from orchestrator.jobs import JobQueue
+from orchestrator.dagger.config import DaggerConfig
+from orchestrator.dagger.jobs import JobQueue
+from orchestrator.dagger.loop import DaggerHooks, DaggerInterrupted, run_dagger, sample_jobs
+from orchestrator.dagger.report import refused_percent, variant_name, variant_table
+from orchestrator.dagger.state import PHASES, DaggerError, DaggerState
 from tests.helpers import free_port
 from tests.orchestrator.dagger_helpers import (
     REDIS_DB_URL,
@@ -156,10 +147,9 @@ def test_cli_dagger_with_redis_down_says_so_and_exits_2(tmp_path, checkpoint):
 def test_reload_vlm_serves_the_new_checkpoint_and_a_worker_refuses_another_version(tmp_path, checkpoint):
     import shutil
 
-    from orchestrator.clients import HttpPolicyClient
-    from orchestrator.dagger import reload_vlm, served_version
-    from orchestrator.jobs import RolloutJob
-    from orchestrator.rollouts import PolicyVersionMismatch, execute_rollout
+    from orchestrator.clients import HttpPolicyClient, ServiceError, reload_vlm, served_version
+    from orchestrator.dagger.jobs import RolloutJob
+    from orchestrator.dagger.rollouts import PolicyVersionMismatch, execute_rollout
     from services.common.settings import VLMServerSettings
     from services.sim_worker.simulator import Simulator
     from services.vlm_server.app import create_vlm_app
@@ -182,19 +172,20 @@ def test_reload_vlm_serves_the_new_checkpoint_and_a_worker_refuses_another_versi
                          model_version=old_version)
         with pytest.raises(PolicyVersionMismatch, match="reload the vlm_server"):
             execute_rollout(job, sim, HttpPolicyClient(url))
-        with pytest.raises(DaggerError, match="refused to load"):
+        with pytest.raises(ServiceError, match="refused to load"):
             reload_vlm(url, tmp_path / "no-such-checkpoint")
     sim.close()
     assert not list((tmp_path / "rollouts").iterdir())  # the failed attempt left nothing
-    with pytest.raises(DaggerError, match="does not answer"):
+    with pytest.raises(ServiceError, match="does not answer"):
         reload_vlm(f"http://127.0.0.1:{free_port()}", newer)
 
 
 def test_reload_vlm_sends_the_workers_token_to_a_protected_vlm_server(tmp_path, checkpoint, monkeypatch):
     import shutil
 
-    from orchestrator.dagger import reload_vlm, served_version
-    from services.common.settings import VLMServerSettings, WorkerSettings, load_settings
+    from orchestrator.clients import ServiceError, reload_vlm, served_version
+    from orchestrator.settings import WorkerSettings
+    from services.common.settings import VLMServerSettings, load_settings
     from services.vlm_server.app import create_vlm_app
     from services.vlm_server.model import checkpoint_version
     from tests.helpers import serve_app, wait_for_http
@@ -208,9 +199,9 @@ def test_reload_vlm_sends_the_workers_token_to_a_protected_vlm_server(tmp_path, 
     settings = VLMServerSettings(port=0, checkpoint=str(checkpoint), auth_token="s3cret", torch_threads=1)
     with serve_app(create_vlm_app(settings)) as url:
         wait_for_http(f"{url}/healthz", timeout=60)
-        with pytest.raises(DaggerError, match="refused the bearer token.*REFLECTVLM_WORKER_SERVICE_AUTH_TOKEN"):
+        with pytest.raises(ServiceError, match="refused the bearer token.*REFLECTVLM_WORKER_SERVICE_AUTH_TOKEN"):
             reload_vlm(url, newer)
-        with pytest.raises(DaggerError, match="401"):
+        with pytest.raises(ServiceError, match="401"):
             reload_vlm(url, newer, token="wrong")
         answer = reload_vlm(url, newer, checkpoint_version(newer), token=worker.service_token())
         assert answer["reloaded"] and served_version(url, token="s3cret") == checkpoint_version(newer)
@@ -221,7 +212,7 @@ def test_api_starts_a_dagger_run_as_a_process_and_reports_it(tmp_path, checkpoin
     import httpx
 
     from orchestrator.api import create_orchestrator_app
-    from services.common.settings import OrchestratorSettings
+    from orchestrator.settings import OrchestratorSettings
 
     for key, value in settings_for(tok, heartbeat_ttl_s=5).to_env().items():  # what the run's processes read
         monkeypatch.setenv(key, value)
@@ -280,8 +271,8 @@ def test_two_lora_iterations_without_reflect_data(tmp_path, checkpoint, tok):
 
 def make_expert_data(tmp_path, checkpoint):
     """A one-episode expert dataset in collect's layout (a job directory is one)."""
-    from orchestrator.jobs import RolloutJob
-    from orchestrator.rollouts import execute_rollout, job_path
+    from orchestrator.dagger.jobs import RolloutJob
+    from orchestrator.dagger.rollouts import execute_rollout, job_path
     from services.sim_worker.simulator import Simulator
 
     job = RolloutJob(run="expert", iteration=1, task_seed=4, init_seed=0, checkpoint=str(checkpoint),
@@ -353,14 +344,15 @@ def test_dagger_eval_adds_modes_and_iteration_0_to_a_finished_run_without_rerunn
     assert table[0] == "| variant | iter 0 | iter 1 |"
     assert table[2].startswith("| w/o reflect@test | ") and table[3].startswith("| reflect w/ sim | - | ")
     assert json.loads((run / "summary.json").read_text())["table"] == "\n".join(table)
-    from orchestrator.dagger import load_run
+    from orchestrator.dagger.report import load_run
 
     assert [s["iteration"] for s in load_run(run)] == [0, 1]
 
 
 def test_dagger_eval_refuses_an_unfinished_iteration_a_running_run_and_a_directory_that_is_no_run(tmp_path,
                                                                                                 checkpoint):
-    from orchestrator.dagger import EvalSpec, add_evaluation
+    from orchestrator.dagger.config import EvalSpec
+    from orchestrator.dagger.evaluation import add_evaluation
 
     run = tmp_path / "run"
     finished_run(run, checkpoint)
@@ -490,21 +482,22 @@ def test_exporting_again_adds_the_new_iterations_and_keeps_what_was_evaluated_in
 
 
 def test_two_evaluations_of_one_run_at_once_keep_both_records(tmp_path, checkpoint, monkeypatch):
-    import orchestrator.dagger as dagger
-    from orchestrator.dagger import EvalSpec, add_evaluation
+    import orchestrator.dagger.evaluation as evaluation
+    from orchestrator.dagger.config import EvalSpec
+    from orchestrator.dagger.evaluation import add_evaluation
 
     run = tmp_path / "run"
     finished_run(run, checkpoint)
     spec = EvalSpec(modes=("propose",), tasks=1, max_steps=1)
     settings = settings_for("no-redis-needed")
-    evaluate_policy = dagger.evaluate_policy
+    evaluate_policy = evaluation.evaluate_policy
 
     def with_another_evaluation_meanwhile(checkpoint_, version, spec_, out_dir, *args):
         if out_dir.parent.name == "iter_1":  # iteration 0's evaluation starts and ends while 1's runs
             add_evaluation(run, [0], spec, settings, progress=False)
         return evaluate_policy(checkpoint_, version, spec_, out_dir, *args)
 
-    monkeypatch.setattr(dagger, "evaluate_policy", with_another_evaluation_meanwhile)
+    monkeypatch.setattr(evaluation, "evaluate_policy", with_another_evaluation_meanwhile)
     summary = add_evaluation(run, [1], spec, settings, progress=False)
     state = json.loads((run / "state.json").read_text())
     assert "evaluate" in state["iterations"]["0"]["phases"] and "modes" in state["iterations"]["1"]["phases"][
@@ -532,7 +525,7 @@ def test_api_adds_an_evaluation_to_a_stopped_run_as_a_process(tmp_path, checkpoi
     import httpx
 
     from orchestrator.api import create_orchestrator_app
-    from services.common.settings import OrchestratorSettings
+    from orchestrator.settings import OrchestratorSettings
 
     monkeypatch.setenv("MUJOCO_GL", "egl")
     finished_run(tmp_path / "runs" / "dagger" / "done", checkpoint)

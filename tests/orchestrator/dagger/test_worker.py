@@ -12,8 +12,8 @@ import zlib
 import pytest
 import redis
 
-from orchestrator.jobs import JobQueue, QueueUnavailable, RolloutJob
-from orchestrator.rollouts import (
+from orchestrator.dagger.jobs import JobQueue, QueueUnavailable, RolloutJob
+from orchestrator.dagger.rollouts import (
     STAGING_PREFIX,
     aggregate,
     complete_jobs,
@@ -62,7 +62,7 @@ def test_enqueue_is_idempotent_json_on_the_wire_and_status_is_queryable(tmp_path
     assert state.status == "queued" and state.retries_left == 3
     raw = redis.Redis.from_url(REDIS_DB_URL).hget(f"rq:job:{jobs[0].job_id}", "data")
     payload = json.loads(zlib.decompress(raw))  # RQ compresses it; inside: JSON, not pickle
-    assert payload[0] == "orchestrator.worker.perform_rollout" and payload[2][0]["task_seed"] == 3
+    assert payload[0] == "orchestrator.dagger.worker.perform_rollout" and payload[2][0]["task_seed"] == 3
     assert queue.status("dagger-nothing-here").status == "missing"
 
 
@@ -202,9 +202,10 @@ def test_a_worker_survives_redis_going_away_and_coming_back(tmp_path, checkpoint
 
 def test_a_worker_sends_its_service_token_to_the_sim_workers(monkeypatch):
     from orchestrator.clients import ServiceError
-    from orchestrator.worker import RolloutContext
+    from orchestrator.dagger.worker import RolloutContext
+    from orchestrator.settings import WorkerSettings
     from services.common.schemas import TaskSpec
-    from services.common.settings import SimWorkerSettings, WorkerSettings, load_settings
+    from services.common.settings import SimWorkerSettings, load_settings
     from services.sim_worker.app import create_sim_app
     from tests.helpers import serve_app, wait_for_http
 
@@ -226,7 +227,7 @@ def test_a_worker_sends_its_service_token_to_the_sim_workers(monkeypatch):
 def test_queue_collector_reports_jobs_by_state_and_whether_redis_answers(tmp_path, checkpoint, tok):
     from prometheus_client import CollectorRegistry
 
-    from orchestrator.jobs import QueueCollector
+    from orchestrator.dagger.jobs import QueueCollector
 
     registry = CollectorRegistry()
     registry.register(QueueCollector(settings_for(tok)))

@@ -1,10 +1,10 @@
 """``reflectvlm worker``: a process that pulls DAgger rollout jobs from Redis and runs
-them (DESIGN.md sections 2 and 9; the queue itself is :mod:`orchestrator.jobs`).
+them (DESIGN.md sections 2 and 9; the queue itself is :mod:`orchestrator.dagger.jobs`).
 
 Each worker process keeps one simulator and one policy between jobs: the simulator
 over HTTP (``REFLECTVLM_WORKER_SIM_URLS``) or in process (MuJoCo in this process),
 the learner over HTTP (``REFLECTVLM_WORKER_VLM_URL``) or the job's checkpoint loaded
-in process. A job is one episode (:func:`orchestrator.rollouts.execute_rollout`).
+in process. A job is one episode (:func:`orchestrator.dagger.rollouts.execute_rollout`).
 
 The RQ worker class is :class:`RolloutWorker`, RQ's ``SimpleWorker`` (the job runs in
 the worker process itself, so the simulator, its EGL context and the model are built
@@ -13,7 +13,7 @@ once, not in a fork per job) with what at-least-once delivery needs on top:
 * a maintenance thread that, while a job runs, sends its heartbeat every
   ``heartbeat_ttl_s / 3`` with a TTL of ``heartbeat_ttl_s`` (``SimpleWorker`` would
   send none, and register the job for its whole time limit plus a minute), and every
-  ``maintenance_interval_s`` runs :meth:`orchestrator.jobs.JobQueue.maintain`
+  ``maintenance_interval_s`` runs :meth:`orchestrator.dagger.jobs.JobQueue.maintain`
   (abandoned jobs are retried; due retries go back to the queue). A worker killed
   mid-job stops beating, and another worker's thread (or the loop) hands its job out
   again ``heartbeat_ttl_s`` later;
@@ -44,10 +44,12 @@ from rq.job import Job
 from rq.serializers import JSONSerializer
 from rq.worker import SimpleWorker, WorkerStatus
 
-from services.common.settings import WorkerSettings, load_settings
+from services.common.settings import load_settings
 
+from ..roles import Roles, RoleSources
+from ..settings import WorkerSettings
+from ..store import redacted_url
 from .jobs import JobQueue, QueueUnavailable, RolloutJob, redis_connection
-from .store import redacted_url
 
 logger = logging.getLogger("reflectvlm.worker")
 EXIT_OK, EXIT_GAVE_UP = 0, 3
@@ -57,58 +59,30 @@ EXIT_OK, EXIT_GAVE_UP = 0, 3
 
 
 class RolloutContext:
-    """What one worker process keeps between jobs: the simulator and the policy."""
+    """What one worker process keeps between jobs: the simulator and the policy (the
+    VLM server when configured, else each job's checkpoint in process, loaded again
+    only when the checkpoint or its version changes)."""
 
     def __init__(self, settings: WorkerSettings):
         self.settings = settings
-        self._sim: Any = None
-        self._policy: Any = None
-        self._policy_key: tuple[str, str | None] | None = None
+        self._roles = self._new_roles()
+
+    def _new_roles(self) -> Roles:
+        s = self.settings
+        return Roles(RoleSources(sim_urls=tuple(s.sim_urls), vlm_urls=(s.vlm_url,) if s.vlm_url else (),
+                                 in_process=frozenset({"sim", "policy"}), torch_threads=s.torch_threads,
+                                 sim_cache_size=s.sim_cache_size, call_options=s.client_options()))
 
     def sim(self) -> Any:
-        if self._sim is None:
-            s = self.settings
-            if s.sim_urls:
-                from .clients import HttpSimClient
-
-                self._sim = HttpSimClient(s.sim_urls, **s.client_options())
-            else:
-                from services.sim_worker.simulator import Simulator
-
-                self._sim = Simulator(cache_size=s.sim_cache_size)
-        return self._sim
+        return self._roles.sim()
 
     def policy(self, job: RolloutJob) -> Any:
-        """The learner: the VLM server when configured, else the job's checkpoint in process."""
-        s = self.settings
-        if s.vlm_url:
-            if self._policy is None:
-                from .clients import HttpPolicyClient
-
-                self._policy = HttpPolicyClient(s.vlm_url, **s.client_options())
-            return self._policy
-        key = (job.checkpoint, job.model_version)
-        if self._policy_key != key:
-            import torch
-
-            from services.vlm_server.service import LocalPolicy
-
-            torch.set_num_threads(s.torch_threads)
-            self._policy = None  # let the previous checkpoint go before loading the next
-            logger.info("loading the learner from %s", job.checkpoint)
-            self._policy = LocalPolicy.load(job.checkpoint)
-            self._policy_key = key
-        return self._policy
+        """The learner of ``job``."""
+        return self._roles.policy(job.checkpoint, job.model_version)
 
     def close(self) -> None:
-        for client in (self._sim, self._policy):
-            close = getattr(client, "close", None)
-            if close is not None:
-                try:
-                    close()
-                except Exception:  # closing is best effort at exit
-                    logger.debug("closing %r failed", client, exc_info=True)
-        self._sim = self._policy = None
+        self._roles.close()
+        self._roles = self._new_roles()  # a context asked again after closing builds anew
 
 
 _context: RolloutContext | None = None
@@ -122,7 +96,7 @@ def _current_context() -> RolloutContext:
 
 
 def perform_rollout(payload: dict) -> dict:
-    """The job function RQ calls (``orchestrator.jobs.JOB_FUNCTION``): one rollout
+    """The job function RQ calls (``orchestrator.dagger.jobs.JOB_FUNCTION``): one rollout
     job, by its JSON payload; returns its outcome (JSON)."""
     from .rollouts import execute_rollout
 

@@ -10,13 +10,8 @@ from pathlib import Path
 import pytest
 
 from orchestrator.cli import main
-from orchestrator.collect import (
-    LLAVA_FILE,
-    MANIFEST_FILE,
-    CollectRequest,
-    EpisodeFormatError,
-    build_llava_dataset,
-)
+from orchestrator.data.collect import MANIFEST_FILE, CollectRequest
+from orchestrator.data.relabel import LLAVA_FILE, EpisodeFormatError, build_llava_dataset
 from services.common.images import PNG_SIGNATURE
 from services.common.schemas import TaskSpec
 from services.sim_worker.simulator import Simulator

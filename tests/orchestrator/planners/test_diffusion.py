@@ -15,8 +15,7 @@ from services.common.actions import legal_actions
 from services.common.schemas import ActionCandidate, PolicyResponse, ProposeRequest, ReflectRequest, TaskSpec
 from services.dynamics_server.service import LocalDynamics
 from services.sim_worker.simulator import Simulator
-
-from .conftest import tiny_model
+from tests.fixtures import tiny_dynamics as tiny_model
 
 TASK = TaskSpec(seed=3)
 

@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 from orchestrator.cli import main
-from orchestrator.collect import EpisodeKey
-from orchestrator.transitions import MANIFEST_FILE, NoisyExpertPolicy, TransitionRequest, parse_p, policy_seed
+from orchestrator.data.episodes import EpisodeKey, NoisyExpertPolicy
+from orchestrator.data.transitions import MANIFEST_FILE, TransitionRequest, parse_p, policy_seed
 from services.common.actions import DONE, legal_actions
 from services.common.schemas import ExpertResponse
 from services.dynamics_server.data import INDEX_FILE, chains, load_transitions, read_frame

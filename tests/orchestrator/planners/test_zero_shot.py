@@ -21,11 +21,11 @@ from orchestrator.planners.zero_shot import (
     ZERO_SHOT_SUFFIX,
     ZeroShotError,
     ZeroShotPlanner,
-    ZeroShotSettings,
     chat_content,
     parse_answer,
     zero_shot_prompt,
 )
+from orchestrator.settings import ZeroShotSettings
 from services.common.actions import ActionError, legal_actions
 from services.common.images import encode_image
 from services.common.schemas import TaskSpec

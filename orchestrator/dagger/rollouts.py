@@ -5,9 +5,9 @@ idempotently: what one rollout job does, and how an iteration's samples are read
 its acceptable set) labels the state; the learner (the VLM's proposal on the goal and
 current images) is asked too, and a seeded coin decides which is executed: the
 learner's with probability ``p``, else the expert's. The record has the format of
-:mod:`orchestrator.collect` (``action`` is what was executed, ``expert_action`` the
+:mod:`orchestrator.data.collect` (``action`` is what was executed, ``expert_action`` the
 label), plus who executed each step and what the learner proposed, so
-:func:`orchestrator.collect.build_llava_dataset` relabels it: for every step a propose
+:func:`orchestrator.data.collect.build_llava_dataset` relabels it: for every step a propose
 example ((I_g, I_t), a*_t) and a reflect example ((I_g, I_t, I_{t+H}, a_{t:t+H-1}),
 a*_t), the plan and the future frame taken from the executed trajectory.
 
@@ -37,24 +37,14 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from services.common.actions import DONE, parse_action
-from services.common.files import write_atomic
-from services.common.schemas import PolicyResponse, ProposeRequest, TaskSpec
+from services.common.actions import parse_action
+from services.common.schemas import PolicyResponse, ProposeRequest
 from services.vlm_server.prompts import HISTORY_LENGTH
 
-from .clients import PolicyClient, SimClient
-from .collect import (
-    EPISODE_FORMAT_VERSION,
-    EPISODES_DIR,
-    FRAMES_DIR,
-    GOAL_FRAME,
-    KINDS,
-    LLAVA_FILE,
-    EpisodeKey,
-    build_llava_dataset,
-    frame_name,
-    png_bytes,
-)
+from ..clients import PolicyClient, SimClient
+from ..data.episodes import EPISODES_DIR, Choice, EpisodeKey, StepView, run_labelled_episode
+from ..data.files import write_json
+from ..data.relabel import KINDS, LLAVA_FILE, build_llava_dataset
 from .jobs import RolloutJob
 
 JOB_FILE = "job.json"
@@ -65,10 +55,6 @@ LEARNER, EXPERT = "learner", "expert"
 class PolicyVersionMismatch(RuntimeError):
     """The VLM answered with another model version than the job's (a server not yet
     reloaded, or a fleet mid-reload): the attempt fails and the job is retried."""
-
-
-def _write_json(path: Path, data) -> None:
-    write_atomic(path, (json.dumps(data, indent=1) + "\n").encode())
 
 
 # ---------------------------------------------------------------------- the episode
@@ -84,95 +70,55 @@ def learner_action(policy: PolicyClient, request: ProposeRequest, job: RolloutJo
     return answer
 
 
+class LearnerMix:
+    """DAgger's chooser (paper Algorithm 1): at each state the learner proposes, and its
+    action is executed with probability ``p``, the expert's otherwise (seeded by the job);
+    every state is labelled by the expert."""
+
+    def __init__(self, policy: PolicyClient | None, job: RolloutJob):
+        if policy is None and job.p > 0:
+            raise ValueError(f"p = {job.p} needs a policy (the learner), got none")
+        self.policy, self.job = policy, job
+        self.name = f"dagger(p={job.p})"
+        self._rng = random.Random(job.rng_seed)
+        self._versions: set[str] = set()
+        self._vlm_s = 0.0
+
+    def choose(self, expert, view: StepView) -> Choice:
+        proposal = None
+        if self.job.p > 0:
+            request = ProposeRequest(goal_image=view.goal_image, image=view.image,
+                                     history=view.history[-HISTORY_LENGTH:], colors=view.colors)
+            tick = time.perf_counter()
+            try:
+                answer = learner_action(self.policy, request, self.job)
+            finally:
+                self._vlm_s += time.perf_counter() - tick
+            proposal = answer.action
+            self._versions.add(answer.model_version)
+        by = LEARNER if proposal is not None and self._rng.random() < self.job.p else EXPERT
+        return Choice(proposal if by == LEARNER else expert.action, {"learner_action": proposal, "executed_by": by})
+
+    def summary(self, steps: list[dict]) -> dict:
+        agree = [s["learner_action"] in s["acceptable"] for s in steps if s["learner_action"] is not None]
+        versions = self._versions
+        return {
+            "learner_steps": sum(s["executed_by"] == LEARNER for s in steps),
+            "learner_accuracy": (sum(agree) / len(agree)) if agree else None,
+            "model_versions": {} if not versions else {"vlm": min(versions) if len(versions) == 1
+                                                       else sorted(versions)},
+        }
+
+    def timings(self) -> dict[str, float]:
+        return {"vlm_s": self._vlm_s}
+
+
 def dagger_episode(sim: SimClient, policy: PolicyClient | None, job: RolloutJob, out_dir: Path,
                    step_delay_s: float = 0.0) -> dict:
     """Roll out one episode of ``job`` into ``out_dir`` (frames, then the episode
     JSON); returns the record. ``policy`` may be ``None`` only when ``p == 0``."""
-    if policy is None and job.p > 0:
-        raise ValueError(f"p = {job.p} needs a policy (the learner), got none")
-    started = time.perf_counter()
-    key = EpisodeKey(job.task_seed, job.init_seed)
-    frames = key.frames_path(out_dir)
-    frames.mkdir(parents=True)
-    task = TaskSpec(seed=job.task_seed)
-    size = (job.image_size, job.image_size)
-    rng = random.Random(job.rng_seed)
-    timings = {"sim_s": 0.0, "expert_s": 0.0, "vlm_s": 0.0}
-
-    def timed(component: str, fn, *args):
-        tick = time.perf_counter()
-        try:
-            return fn(*args)
-        finally:
-            timings[component] += time.perf_counter() - tick
-
-    reset = timed("sim_s", sim.reset, task, job.init_seed, size)
-    (frames / GOAL_FRAME).write_bytes(png_bytes(reset.goal_image))
-    (frames / frame_name(0)).write_bytes(png_bytes(reset.image))
-    state, image, success = reset.state, reset.image, False
-    executed: list[str] = []
-    steps: list[dict] = []
-    versions: set[str] = set()
-    for t in range(job.max_steps):
-        expert = timed("expert_s", sim.expert, task, state)  # a*_t, the label of this state
-        proposal = None
-        if job.p > 0:
-            request = ProposeRequest(goal_image=reset.goal_image, image=image, history=executed[-HISTORY_LENGTH:],
-                                     colors=reset.colors)
-            answer = timed("vlm_s", learner_action, policy, request, job)
-            proposal = answer.action
-            versions.add(answer.model_version)
-        by = LEARNER if proposal is not None and rng.random() < job.p else EXPERT
-        action = proposal if by == LEARNER else expert.action
-        result = timed("sim_s", sim.step, task, state, action, size)
-        (frames / frame_name(t + 1)).write_bytes(png_bytes(result.image))
-        steps.append({
-            "t": t,
-            "action": action,
-            "expert_action": expert.action,
-            "acceptable": list(expert.acceptable),
-            "learner_action": proposal,
-            "executed_by": by,
-            "executed": result.executed,
-            "reason": result.reason,
-            "task_status": expert.task_status,
-            "piece_status": dict(expert.piece_status),
-            # the perception labels, as collect records them: the states the learner
-            # reached train and score the readers too (pretrain-*, eval-vlm --true-readings)
-            "piece_facts": {color: facts.model_dump() for color, facts in expert.piece_facts.items()},
-        })
-        executed.append(action)
-        state, image, success = result.state, result.image, result.success
-        if step_delay_s:
-            time.sleep(step_delay_s)
-        if success or action == DONE:
-            break
-    timings["wall_s"] = time.perf_counter() - started
-    learner_steps = sum(s["executed_by"] == LEARNER for s in steps)
-    agree = [s["learner_action"] in s["acceptable"] for s in steps if s["learner_action"] is not None]
-    record = {
-        "version": EPISODE_FORMAT_VERSION,
-        "name": key.name,
-        "task": task.model_dump(),
-        "init_seed": job.init_seed,
-        "colors": list(reset.colors),
-        "policy": f"dagger(p={job.p})",
-        "image_size": list(size),
-        "max_steps": job.max_steps,
-        "frames_dir": f"{FRAMES_DIR}/{key.name}",
-        "steps": steps,
-        "success": success,
-        "num_steps": len(steps),
-        "learner_steps": learner_steps,
-        "learner_accuracy": (sum(agree) / len(agree)) if agree else None,
-        "model_versions": {} if not versions else {"vlm": min(versions) if len(versions) == 1 else sorted(versions)},
-        "checkpoint": job.checkpoint,
-        "timings": {k: round(v, 4) for k, v in timings.items()},
-    }
-    path = key.json_path(out_dir)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    _write_json(path, record)
-    return record
+    return run_labelled_episode(sim, LearnerMix(policy, job), EpisodeKey(job.task_seed, job.init_seed), out_dir,
+                                job.image_size, job.max_steps, step_delay_s, extra={"checkpoint": job.checkpoint})
 
 
 # -------------------------------------------------------------------- one job's dir
@@ -251,11 +197,11 @@ def execute_rollout(job: RolloutJob, sim: SimClient, policy: PolicyClient | None
     try:
         record = dagger_episode(sim, policy, job, staging, step_delay_s)
         examples = build_llava_dataset(staging, job.horizon)  # paper Fig. 2, from the executed trajectory
-        _write_json(staging / LLAVA_FILE, examples)
+        write_json(staging / LLAVA_FILE, examples, indent=1)
         outcome = {"steps": record["num_steps"], "success": record["success"], "samples": len(examples),
                    "learner_steps": record["learner_steps"], "model_versions": record["model_versions"],
                    "wall_s": round(time.perf_counter() - started, 3), "pid": os.getpid()}
-        _write_json(staging / JOB_FILE, {"job_id": job.job_id, "job": job.to_json(), "outcome": outcome})
+        write_json(staging / JOB_FILE, {"job_id": job.job_id, "job": job.to_json(), "outcome": outcome}, indent=1)
         if before_publish is not None:
             before_publish(staging)
         won = publish(staging, final)
@@ -325,8 +271,8 @@ def aggregate(out_dir: Path, names: Sequence[str], dataset_dir: Path, kinds: Seq
         "kinds": list(kinds),
         "llava": LLAVA_FILE,
     }
-    _write_json(dataset_dir / LLAVA_FILE, examples)
-    _write_json(dataset_dir / "manifest.json", manifest)
+    write_json(dataset_dir / LLAVA_FILE, examples, indent=1)
+    write_json(dataset_dir / "manifest.json", manifest, indent=1)
     return manifest
 
 
@@ -365,9 +311,9 @@ def filter_dataset(source: Path, dataset_dir: Path, kinds: Sequence[str]) -> dic
     kept = [dict(e, image=[str(root / p) for p in e["image"]]) for e in json.loads(file.read_text())
             if e.get("kind", "propose") in kinds]
     dataset_dir.mkdir(parents=True, exist_ok=True)
-    _write_json(dataset_dir / LLAVA_FILE, kept)
+    write_json(dataset_dir / LLAVA_FILE, kept, indent=1)
     manifest = {"source": str(file), "kinds": list(kinds), "examples": len(kept)}
-    _write_json(dataset_dir / "manifest.json", manifest)
+    write_json(dataset_dir / "manifest.json", manifest, indent=1)
     return manifest
 
 

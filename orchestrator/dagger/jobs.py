@@ -20,7 +20,7 @@ configured here:
   job (it goes back to the queue while it has retries left) or moves it to the
   failed registry with ``AbandonedJobError``. RQ's own default would wait for the
   job's whole time limit plus a minute and only clean up every 10 minutes, which is
-  why :mod:`orchestrator.worker` shortens both;
+  why :mod:`orchestrator.dagger.worker` shortens both;
 * **failed jobs kept with their error**: ``failure_ttl_s`` (the traceback string is
   the job's latest result);
 * **queryable status**: :meth:`JobQueue.status`;
@@ -30,7 +30,7 @@ configured here:
 Jobs are keyed idempotently by (run, iteration, task, init_seed): the RQ job id is
 derived from them and enqueued with ``unique=True`` (an atomic check in Redis), so
 enqueueing the same job twice leaves one. Delivery being at least once, the job
-itself is idempotent too (:func:`orchestrator.rollouts.execute_rollout`).
+itself is idempotent too (:func:`orchestrator.dagger.rollouts.execute_rollout`).
 
 Redis that cannot be reached is a :class:`QueueUnavailable` naming the URL and what
 to do, never a bare ``redis`` traceback.
@@ -52,11 +52,10 @@ from rq.job import Job, JobStatus
 from rq.registry import StartedJobRegistry
 from rq.serializers import JSONSerializer
 
-from services.common.settings import WorkerSettings
+from ..settings import WorkerSettings
+from ..store import redacted_url
 
-from .store import redacted_url
-
-JOB_FUNCTION = "orchestrator.worker.perform_rollout"
+JOB_FUNCTION = "orchestrator.dagger.worker.perform_rollout"
 JOB_FORMAT_VERSION = 1
 _UNSAFE = re.compile(r"[^A-Za-z0-9_\-]")
 

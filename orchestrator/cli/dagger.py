@@ -1,0 +1,153 @@
+"""The DAgger subcommands of ``reflectvlm`` (``worker``, ``dagger``, ``dagger-eval``, ``dagger-export``,
+``dagger-table``), added to the parser by :func:`add_dagger_commands`; the options of ``dagger`` and
+``dagger-eval`` come from their tables (:mod:`orchestrator.dagger.config`). Thin: parse, then call."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from orchestrator.dagger.config import DaggerConfig, EvalSpec
+from orchestrator.dagger.report import TABLE_METRICS
+
+from .common import DefaultsHelpFormatter
+
+
+def _worker(args: argparse.Namespace) -> int:
+    from orchestrator.dagger.worker import run_worker
+    from orchestrator.settings import WorkerSettings
+    from services.common.settings import SettingsError, load_settings
+
+    overrides = {k: v for k, v in (("queue", args.queue), ("redis_url", args.redis_url)) if v}
+    try:
+        settings = load_settings(WorkerSettings, **overrides)
+    except SettingsError as exc:
+        raise SystemExit(str(exc)) from exc
+    return run_worker(settings, burst=args.burst, name=args.name)
+
+
+def _dagger(args: argparse.Namespace) -> int:
+    from orchestrator.dagger.jobs import QueueUnavailable
+    from orchestrator.dagger.loop import run_dagger
+    from orchestrator.dagger.state import DaggerError
+    from orchestrator.settings import WorkerSettings
+    from services.common.http import configure_logging
+    from services.common.settings import SettingsError, load_settings
+
+    overrides = {k: v for k, v in (("queue", args.queue), ("redis_url", args.redis_url)) if v}
+    try:
+        settings = load_settings(WorkerSettings, **overrides)
+        config = DaggerConfig.from_args(args)
+    except (SettingsError, ValueError) as exc:
+        raise SystemExit(str(exc)) from exc
+    configure_logging(settings.log_level, json_lines=False)
+    try:
+        summary = run_dagger(config, settings, progress=not args.quiet)
+    except (QueueUnavailable, DaggerError) as exc:
+        print(f"reflectvlm dagger: {exc}", file=sys.stderr)
+        print(f"(rerun the same command to resume where it stopped; state in {config.out_dir}/state.json)",
+              file=sys.stderr)
+        return 2
+    print(summary["table"])
+    print(f"\nwrote {config.out_dir}/summary.json, {config.out_dir}/table.md")
+    return 0
+
+
+def _dagger_eval(args: argparse.Namespace) -> int:
+    from orchestrator.dagger.evaluation import add_evaluation
+    from orchestrator.dagger.state import DaggerError
+    from orchestrator.settings import WorkerSettings
+    from services.common.http import configure_logging
+    from services.common.settings import SettingsError, load_settings
+
+    try:
+        settings = load_settings(WorkerSettings)
+        spec = EvalSpec.from_args(args)
+    except (SettingsError, ValueError) as exc:
+        raise SystemExit(str(exc)) from exc
+    configure_logging(settings.log_level, json_lines=False)
+    try:  # the run's own H and, without --iteration, its last iteration
+        summary = add_evaluation(Path(args.run), args.iteration, spec, settings, progress=not args.quiet)
+    except DaggerError as exc:
+        print(f"reflectvlm dagger-eval: {exc}", file=sys.stderr)
+        return 2
+    print(summary["table"])
+    print(f"\nwrote {args.run}/summary.json, {args.run}/table.md")
+    return 0
+
+
+def _dagger_export(args: argparse.Namespace) -> int:
+    from orchestrator.dagger.export import export_run
+    from orchestrator.dagger.state import DaggerError
+
+    try:
+        done = export_run(Path(args.run), Path(args.out))
+    except DaggerError as exc:
+        print(f"reflectvlm dagger-export: {exc}", file=sys.stderr)
+        return 2
+    print(f"exported iterations {', '.join(map(str, done['iterations'])) or 'none'} of {done['from']} to "
+          f"{done['out']}: {done['files']} files, {done['bytes'] / 1e6:.1f} MB")
+    if done["kept"]:
+        print(f"kept iterations {', '.join(map(str, done['kept']))} as the export holds them, with the evaluations "
+              "added there")
+    return 0
+
+
+def _dagger_table(args: argparse.Namespace) -> int:
+    from orchestrator.dagger.report import load_run, variant_table
+
+    try:
+        iterations = [s for run in args.runs for s in load_run(Path(run))]
+    except FileNotFoundError as exc:
+        raise SystemExit(str(exc)) from exc
+    table = variant_table(iterations, args.metric)
+    if args.out:
+        Path(args.out).write_text(table + "\n")
+    print(table)
+    return 0
+
+
+def add_dagger_commands(sub) -> None:
+    """Add ``worker``, ``dagger``, ``dagger-eval``, ``dagger-export`` and ``dagger-table`` to ``reflectvlm``'s
+    subparsers."""
+    wk = sub.add_parser("worker", help="pull DAgger rollout jobs from the Redis queue and run them",
+                        formatter_class=DefaultsHelpFormatter)
+    wk.add_argument("--queue", help="queue name (default: REFLECTVLM_WORKER_QUEUE, reflectvlm-dagger)")
+    wk.add_argument("--redis-url", help="Redis (default: REFLECTVLM_WORKER_REDIS_URL)")
+    wk.add_argument("--burst", action="store_true", help="quit once the queue is empty")
+    wk.add_argument("--name", help="worker name prefix (default: host.pid)")
+    wk.set_defaults(func=_worker)
+
+    dg = sub.add_parser("dagger", help="DAgger post-training with reflection (rollout jobs, fine-tune, evaluate)",
+                        formatter_class=DefaultsHelpFormatter)
+    DaggerConfig.add_arguments(dg)
+    dg.add_argument("--queue", help="queue name (default: REFLECTVLM_WORKER_QUEUE)")
+    dg.add_argument("--redis-url", help="Redis of the queue (default: REFLECTVLM_WORKER_REDIS_URL)")
+    dg.add_argument("--quiet", action="store_true", help="no progress bars")
+    dg.set_defaults(func=_dagger)
+
+    de = sub.add_parser("dagger-eval", help="evaluate finished iterations of a DAgger run again (more modes, tasks "
+                                            "or seeds), adding to its table", formatter_class=DefaultsHelpFormatter)
+    de.add_argument("run", help="the run directory")
+    de.add_argument("--iteration", type=int, action="append",
+                    help="iteration to evaluate (repeatable; 0: the run's --init policy; default: the last)")
+    EvalSpec.add_arguments(de)
+    de.add_argument("--quiet", action="store_true", help="no progress bars")
+    de.set_defaults(func=_dagger_eval)
+
+    dx = sub.add_parser("dagger-export", help="copy a run's checkpoints and evaluations (not its rollouts or "
+                        "datasets) into a directory small enough for git, which dagger-eval and dagger-table take",
+                        formatter_class=DefaultsHelpFormatter)
+    dx.add_argument("run", help="the run directory")
+    dx.add_argument("--out", required=True, help="the export directory, e.g. results/dagger/NAME")
+    dx.set_defaults(func=_dagger_export)
+
+    dt = sub.add_parser("dagger-table", help="the paper's Table 1 from one or more DAgger run directories",
+                        formatter_class=DefaultsHelpFormatter)
+    dt.add_argument("runs", nargs="+", help="run directories (e.g. one trained with, one without reflect data)")
+    dt.add_argument("--metric", choices=list(TABLE_METRICS), default="success",
+                    help="what a cell shows: success %% on the evaluation, or the %% of steps whose action the "
+                         "simulator refused")
+    dt.add_argument("--out", help="also write the markdown table here")
+    dt.set_defaults(func=_dagger_table)

@@ -1,0 +1,134 @@
+"""``reflectvlm eval``: a batch evaluation of one or more planner modes."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from ..episode import MAX_STEPS
+from ..planners.vlm import DEFAULT_HORIZON
+from .common import service_call_options
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from services.sim_worker.assembly.tasksets import EVAL_INIT_SEEDS, task_set
+
+    from ..evaluate import evaluate, markdown_table
+    from ..planners import PLANNERS, create_planner, parse_modes
+    from ..planners.vlm import MAX_REFLECT_ROUNDS
+    from ..processes import start_service
+    from ..roles import ROLES, Roles, RoleSources
+
+    try:
+        modes = parse_modes(args.mode)
+        seeds = task_set(args.tasks)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
+    if args.limit:
+        seeds = seeds[: args.limit]
+    if not 1 <= args.seeds <= len(EVAL_INIT_SEEDS):
+        raise SystemExit(f"--seeds must be 1..{len(EVAL_INIT_SEEDS)}, got {args.seeds}")
+    init_seeds = list(EVAL_INIT_SEEDS[: args.seeds])
+    if not 1 <= args.reflect_rounds <= MAX_REFLECT_ROUNDS:
+        raise SystemExit(f"--reflect-rounds must be 1..{MAX_REFLECT_ROUNDS}, got {args.reflect_rounds}")
+    needs = set().union(*(PLANNERS[m].needs for m in modes))
+    out = Path(args.out)
+    started = []  # the local services this command starts where no URL is given and --in-process is not
+    roles = None
+    try:
+        sim_urls = list(args.sim_url or [])
+        if not sim_urls and not args.in_process:
+            count = args.sim_workers or args.concurrency
+            print(f"starting {count} local sim worker(s) ...", file=sys.stderr)
+            started += [start_service("sim-worker", log_dir=out / "logs") for _ in range(count)]
+            sim_urls = [p.url for p in started]
+        vlm_urls = list(args.vlm_url or [])
+        policy_served = "policy" in needs and not args.in_process
+        if not vlm_urls and (policy_served or ("zero_shot" in needs and not args.zero_shot_url)):
+            started.append(_start_model_server("vlm-server", "VLM", args.checkpoint, args.torch_threads, out))
+            vlm_urls = [started[-1].url]
+        dyn_urls = list(args.dynamics_url or [])
+        if "dynamics" in needs and not dyn_urls and not args.in_process:
+            started.append(_start_model_server("dynamics-server", "DYN", args.dynamics_checkpoint, args.torch_threads,
+                                               out))
+            dyn_urls = [started[-1].url]
+        roles = Roles(RoleSources(
+            sim_urls=tuple(sim_urls), vlm_urls=() if args.in_process else tuple(vlm_urls),
+            dynamics_urls=tuple(dyn_urls), in_process=frozenset(ROLES) if args.in_process else frozenset(),
+            checkpoint=args.checkpoint, dynamics_checkpoint=args.dynamics_checkpoint,
+            torch_threads=args.torch_threads, call_options=service_call_options()))
+        roles.planner_roles(needs & set(ROLES))  # load the models now: a bad checkpoint fails here, not each episode
+        zero_shot = None
+        if "zero_shot" in needs:
+            from services.common.settings import load_settings
+
+            from ..settings import ZeroShotSettings
+
+            zero_shot = load_settings(ZeroShotSettings, base_url=args.zero_shot_url or f"{vlm_urls[0]}/v1")
+
+        def make_planner(mode: str):
+            return create_planner(mode, **roles.planner_roles(PLANNERS[mode].needs | {"sim"}), horizon=args.horizon,
+                                  reflect_rounds=args.reflect_rounds, iterations=args.mcts_iterations,
+                                  zero_shot=zero_shot, seed=0)
+
+        summary = evaluate(modes, seeds, init_seeds, make_planner, roles.sim, out, concurrency=args.concurrency,
+                           max_steps=args.max_steps, progress=not args.quiet, filmstrips=args.filmstrips)
+    finally:
+        if roles is not None:
+            roles.close()
+        for proc in reversed(started):
+            proc.stop()
+    print(markdown_table(summary))
+    for mode, m in summary["modes"].items():
+        print(f"\n{mode}: steps per episode {json.dumps(m['steps_histogram'])}; "
+              f"pieces per board {json.dumps(m['pieces_histogram'])}")
+        for case in m["unsolved"][:10]:
+            print(f"  unsolved: task {case['task']} init_seed {case['init_seed']} after {case['steps']} steps")
+        if len(m["unsolved"]) > 10:
+            print(f"  ... and {len(m['unsolved']) - 10} more unsolved (summary.json lists them)")
+        for case in m["failures"]:
+            print(f"  failed: task {case['task']} init_seed {case['init_seed']}: {case['reason']}")
+    print(f"\nwrote {out / 'results.jsonl'}, {out / 'summary.json'}, {out / 'results.md'}")
+    return 0
+
+
+def _start_model_server(service: str, prefix: str, checkpoint: str | None, threads: int, out: Path):
+    """A local model server (``REFLECTVLM_<prefix>_*``) for a mode that needs one and was given no URL."""
+    from ..processes import start_service
+
+    env = {f"REFLECTVLM_{prefix}_TORCH_THREADS": str(threads)}
+    if checkpoint:
+        env[f"REFLECTVLM_{prefix}_CHECKPOINT"] = checkpoint
+    print(f"starting a local {service} ...", file=sys.stderr)
+    return start_service(service, log_dir=out / "logs", extra_env=env, timeout=300)
+
+
+def add_commands(sub) -> None:
+    ev = sub.add_parser("eval", help="batch evaluation of one or more modes")
+    ev.add_argument("--mode", action="append", required=True, help="planner mode(s); repeat or comma-separate")
+    ev.add_argument("--tasks", default="eval100", help="task set: eval100, eval<N>, train, seeds:<a>-<b>")
+    ev.add_argument("--limit", type=int, default=0, help="only the first N tasks of the set")
+    ev.add_argument("--seeds", type=int, default=1, help="seed runs (init_seed 0..N-1), at most 5")
+    ev.add_argument("--concurrency", type=int, default=2, help="episodes in parallel")
+    ev.add_argument("--out", required=True, help="output directory (a rerun skips finished episodes)")
+    ev.add_argument("--sim-url", action="append", help="sim worker URL(s); default: start local workers")
+    ev.add_argument("--sim-workers", type=int, default=0, help="local sim workers to start (default: concurrency)")
+    ev.add_argument("--in-process", action="store_true",
+                    help="run the simulator and the VLM in this process, no HTTP")
+    ev.add_argument("--vlm-url", action="append", help="VLM server URL(s); default: start a local one when needed")
+    ev.add_argument("--checkpoint", help="VLM checkpoint directory (default: the VLM server settings' checkpoint)")
+    ev.add_argument("--dynamics-url", action="append",
+                    help="dynamics server URL(s) for reflect-diffusion; default: start a local one when needed")
+    ev.add_argument("--dynamics-checkpoint", help="dynamics checkpoint directory (default: the server settings')")
+    ev.add_argument("--zero-shot-url", help="OpenAI-compatible base URL for mode zero-shot (default: our VLM server)")
+    ev.add_argument("--horizon", type=int, default=DEFAULT_HORIZON, help="reflection horizon H")
+    ev.add_argument("--reflect-rounds", type=int, default=1,
+                    help="reflect-* modes: reflect again on a revised plan, up to R rounds per step (the paper: 1)")
+    ev.add_argument("--mcts-iterations", type=int, default=50)
+    ev.add_argument("--torch-threads", type=int, default=1, help="torch threads of the VLM (in process or started)")
+    ev.add_argument("--filmstrips", type=int, default=3, help="keep frames and draw filmstrips for the first N tasks")
+    ev.add_argument("--max-steps", type=int, default=MAX_STEPS)
+    ev.add_argument("--quiet", action="store_true", help="no progress bar")
+    ev.set_defaults(func=_eval)

@@ -1,0 +1,181 @@
+"""What a DAgger run reports: each iteration's ``summary.json`` (what it rolled out,
+trained and scored, and its rows of the paper's Table 1), the run's ``summary.json``
+and ``table.md``, and :func:`variant_table`, the table of one or more runs
+(``reflectvlm dagger-table``)."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+
+from ..data.files import write_json
+from ..evaluate import load_results
+from .state import PHASES, DaggerState
+
+SUMMARY_FILE = "summary.json"
+TABLE_FILE = "table.md"
+
+# paper Table 1: (name, trained with reflect data, test mode)
+VARIANTS = (
+    ("w/o reflect", False, "propose"),
+    ("w/o reflect@test", True, "propose"),
+    ("reflect w/ diffusion", True, "reflect-diffusion"),
+    ("reflect w/ sim", True, "reflect-sim"),
+)
+
+
+# ---------------------------------------------------------------------- the summaries
+
+
+def iteration_summary(state: DaggerState, k: int) -> dict:
+    """Iteration k's record: what it rolled out, trained and scored, and its Table 1
+    rows. Iteration 0 (an evaluation of ``--init`` added by ``dagger-eval``) has only
+    the evaluation."""
+    config = state.data["config"]
+    reflect_data = bool(config["reflect_data"])
+    phases = state.phases(k)
+    evaluation = phases.get("evaluate", {})
+    variants = {}
+    for mode, m in evaluation.get("modes", {}).items():
+        variants[variant_name(reflect_data, mode)] = {
+            "mode": mode, "trained_with_reflect_data": reflect_data,
+            "success_rate": m["success_rate"], "success_std": m["success_std"],
+            "seeds": len(m["success_by_seed"]), "episodes": m["completed"]}
+    summary = {"run": state.data["run"], "iteration": k, "trained_with_reflect_data": reflect_data}
+    if k == 0:
+        init = Path(config["init"])
+        from services.vlm_server.model import checkpoint_version
+
+        return {**summary, "policy": str(init), "policy_version": checkpoint_version(init) if init.is_dir() else None,
+                "evaluation": evaluation, "variants": variants}
+    enqueue, rollouts, aggregate_ = phases["enqueue"], phases["rollouts"], phases["aggregate"]
+    return {
+        **summary,
+        "policy": enqueue["policy"],
+        "policy_version": enqueue["policy_version"],
+        "rollouts": {"jobs": len(enqueue["jobs"]), "complete": rollouts["complete"],
+                     "failed": len(rollouts["failed"]), "wall_s": rollouts["wall_s"],
+                     "rollouts_per_min": rollouts["rollouts_per_min"], "p": config["p"],
+                     "horizon": config["horizon"]},
+        "dataset": aggregate_["dataset"],
+        "train_data": aggregate_["train_data"],
+        "training": phases["train"],
+        "reload": phases["reload"],
+        "evaluation": evaluation,
+        "variants": variants,
+    }
+
+
+def write_iteration_summary(state: DaggerState, k: int) -> dict:
+    summary = iteration_summary(state, k)
+    write_json(state.path.parent / f"iter_{k}" / SUMMARY_FILE, summary)
+    return summary
+
+
+def write_run_summary(state: DaggerState) -> dict:
+    """``summary.json`` and ``table.md`` of the run: every finished iteration, and
+    iteration 0 when it was evaluated."""
+    config = state.data["config"]
+    finished = [k for k in range(1, config["iterations"] + 1) if state.done(k, PHASES[-1])]
+    if state.done(0, "evaluate"):
+        finished.insert(0, 0)
+    iterations = [iteration_summary(state, k) for k in finished]
+    table = variant_table(iterations)
+    summary = {"run": state.data["run"], "config": config, "command": state.data.get("command"),
+               "iterations": iterations, "table": table}
+    write_json(state.path.parent / SUMMARY_FILE, summary)
+    (state.path.parent / TABLE_FILE).write_text(table + "\n")
+    return summary
+
+
+# -------------------------------------------------------------------------- the table
+
+
+def variant_name(reflect_data: bool, mode: str) -> str:
+    """The paper's Table 1 name of (trained with reflect data?, test mode)."""
+    for name, with_reflect, test_mode in VARIANTS:
+        if (with_reflect, test_mode) == (reflect_data, mode):
+            return name
+    return f"{'trained w/' if reflect_data else 'trained w/o'} reflect data, tested {mode}"
+
+
+def load_run(run_dir: Path) -> list[dict]:
+    """The iteration summaries of a run directory (``iter_*/summary.json``)."""
+    run_dir = Path(run_dir)
+    files = sorted(run_dir.glob("iter_*/summary.json"), key=lambda p: int(p.parent.name.split("_")[1]))
+    if not files:
+        raise FileNotFoundError(f"{run_dir} holds no iteration summary (iter_*/summary.json): not a DAgger run, "
+                                "or its first iteration has not finished")
+    return [json.loads(f.read_text()) for f in files]
+
+
+def refused_percent(episodes: Iterable[dict]) -> float | None:
+    """% of steps whose action the simulator refused (picking up with a full gripper,
+    inserting with an empty one, lifting a piece another rests on): the states a
+    policy trained on expert states alone never saw, which DAgger labels. None
+    when there was no step."""
+    steps = [s for episode in episodes for s in episode.get("steps", [])]
+    return 100.0 * sum(not s.get("executed", True) for s in steps) / len(steps) if steps else None
+
+
+def _success_cell(summary: dict, variant: dict) -> str:
+    cell = f"{variant['success_rate']:.1f}"
+    if variant.get("seeds", 1) > 1:
+        cell += f" ± {variant['success_std']:.1f}"
+    return cell
+
+
+def _refused_cell(summary: dict, variant: dict) -> str:
+    eval_dir = summary.get("evaluation", {}).get("eval_dir")
+    rows = load_results(Path(eval_dir)).values() if eval_dir else ()
+    value = refused_percent(r for r in rows if r["mode"] == variant["mode"])
+    return "-" if value is None else f"{value:.1f}"
+
+
+# what a Table 1 cell shows (dagger-table --metric NAME)
+TABLE_METRICS: dict[str, Callable[[dict, dict], str]] = {"success": _success_cell, "refused": _refused_cell}
+
+
+def variant_table(iterations: Sequence[dict], metric: str = "success") -> str:
+    """Markdown: one row per variant (paper Table 1 order first), one column per
+    iteration; a cell is the variant's ``metric`` (``TABLE_METRICS``): success % (±
+    std over seeds when there are several), or ``refused_percent``; a cell whose episode
+    count differs from the table's most common one shows it (``n=20``). ``iterations``
+    may come from several runs (e.g. one with and one without ``--no-reflect-data``);
+    a variant two runs both have is shown once per run."""
+    if metric not in TABLE_METRICS:
+        raise ValueError(f"unknown table metric {metric!r}; expected one of {', '.join(TABLE_METRICS)}")
+    cell_of = TABLE_METRICS[metric]
+    rows: dict[str, dict[int, str]] = {}
+    owners: dict[str, set[str]] = {}
+    for summary in iterations:
+        for name in summary.get("variants", {}):
+            owners.setdefault(name, set()).add(summary.get("run", "?"))
+    columns = sorted({int(s["iteration"]) for s in iterations})
+    counts = [v.get("episodes") for s in iterations for v in s.get("variants", {}).values() if v.get("episodes")]
+    usual = max(set(counts), key=lambda n: (counts.count(n), n)) if counts else None  # a tie: the larger
+    for summary in iterations:
+        for name, v in summary.get("variants", {}).items():
+            label = name if len(owners[name]) == 1 else f"{name} ({summary.get('run', '?')})"
+            cell = cell_of(summary, v)
+            if v.get("episodes") and v["episodes"] != usual:  # a cell measured on fewer (or more) episodes says so
+                cell += f" (n={v['episodes']})"
+            rows.setdefault(label, {})[int(summary["iteration"])] = cell
+    order = [name for name, _, _ in VARIANTS]
+
+    def rank(label: str) -> tuple[int, str]:
+        base = label.split(" (")[0]
+        return (order.index(base) if base in order else len(order), label)
+
+    header = ["variant"] + [f"iter {k}" for k in columns]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for label in sorted(rows, key=rank):
+        lines.append("| " + " | ".join([label] + [rows[label].get(k, "-") for k in columns]) + " |")
+    if not rows:
+        lines.append("| (no evaluated iteration yet) |" + " - |" * len(columns))
+    return "\n".join(lines)
+
+
+__all__ = ["SUMMARY_FILE", "TABLE_FILE", "TABLE_METRICS", "VARIANTS", "iteration_summary", "load_run",
+           "refused_percent", "variant_name", "variant_table", "write_iteration_summary", "write_run_summary"]
