@@ -9,7 +9,17 @@
   episode: records live only in Redis.
 * ``GET /v1/episodes/{id}/filmstrip.png``: the episode drawn from its frames in Redis.
 * ``POST /v1/evaluations`` ``{modes, tasks, limit, seeds, max_steps, concurrency}`` ->
-  ``{evaluation_id}``; ``GET /v1/evaluations/{id}`` -> status and summary.
+  ``{evaluation_id}``; ``GET /v1/evaluations/{id}`` -> status and summary;
+  ``POST /v1/evaluations/{id}/resume`` runs the episodes an ``interrupted`` (or
+  ``failed``) evaluation has not finished, into the same run directory.
+
+Every record ends: ``completed``, ``failed`` with the reason, or ``interrupted``. The
+final write is retried through a Redis outage (``final_write_retry_s``, then on every
+heartbeat while the replica lives). Each replica holds a lease in Redis that its
+heartbeat renews (``replica_lease_s``); any replica, at start and on every heartbeat,
+marks ``interrupted`` the running records of a replica whose lease is gone (killed,
+lost). A stopping replica (SIGTERM) starts nothing new, cuts what runs at its next
+service call and records evaluations ``interrupted`` with a summary of what finished.
 
 Routes only translate: :class:`Services` builds planners from the configured
 clients, :class:`EpisodeRunner` and :class:`EvaluationRunner` run the work and
@@ -24,8 +34,10 @@ import contextvars
 import inspect
 import logging
 import os
+import secrets
 import socket
 import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -34,7 +46,7 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import Counter, Gauge
-from pydantic import Field
+from pydantic import Field, ValidationError
 
 from services.common import VERSION
 from services.common.http import ClientError, NotReady, create_app, get_request_id
@@ -52,7 +64,13 @@ from .settings import OrchestratorSettings, WorkerSettings
 from .store import EpisodeStore, StoreUnavailable, new_id, now
 
 logger = logging.getLogger("reflectvlm.orchestrator")
-REPLICA = f"{socket.gethostname()}:{os.getpid()}"
+REPLICA = f"{socket.gethostname()}:{os.getpid()}"  # this process; each app adds a token of its own (replica_id)
+
+
+def replica_id() -> str:
+    """A replica's id in its records and its lease: host, pid and a random token (a
+    restarted container keeps its host name and often its pid)."""
+    return f"{REPLICA}:{secrets.token_hex(4)}"
 
 
 # --- wire models --------------------------------------------------------------
@@ -99,10 +117,130 @@ class Busy(Exception):
 
 
 class Cancelled(RuntimeError):
-    """The replica is shutting down: the work in progress stops and is recorded failed."""
+    """The replica is shutting down: the work in progress stops (episodes are recorded
+    failed, evaluations interrupted)."""
 
 
 # --- helpers (no HTTP) --------------------------------------------------------
+
+
+class FinalWrites:
+    """Writes the final state of records so that a Redis outage does not leave them
+    ``running``: a write retries with a bounded backoff for up to ``retry_s``; one that
+    still fails is kept here and :meth:`flush` (every heartbeat) writes it once Redis
+    answers. After :meth:`stopping`, all writes together get ``retry_s`` more at most
+    (a stopping replica does not wait 30 s per queued episode)."""
+
+    def __init__(self, store: EpisodeStore, retry_s: float) -> None:
+        self.store = store
+        self.retry_s = retry_s
+        self._kept: dict[tuple[str, str], dict] = {}
+        self._lock = threading.Lock()
+        self._deadline: float | None = None
+
+    def write(self, kind: str, ident: str, doc: dict) -> bool:
+        """Store ``doc``; ``False`` when it could not be yet (kept for :meth:`flush`)."""
+        retry_s = self.retry_s
+        if self._deadline is not None:
+            retry_s = max(0.0, min(retry_s, self._deadline - time.monotonic()))
+        try:
+            self.store.save(kind, ident, doc, retry_s=retry_s)
+        except StoreUnavailable as exc:
+            with self._lock:
+                self._kept[(kind, ident)] = doc
+            logger.error("%s %s ended %s but could not be stored within %.0f s (%s); kept, written again on every "
+                         "heartbeat", kind, ident, doc.get("status"), retry_s, exc)
+            return False
+        with self._lock:
+            self._kept.pop((kind, ident), None)
+        return True
+
+    def flush(self) -> int:
+        """One try at every kept write; returns how many are still kept."""
+        with self._lock:
+            kept = list(self._kept.items())
+        for (kind, ident), doc in kept:
+            try:
+                self.store.save(kind, ident, doc)
+            except StoreUnavailable:
+                break  # Redis is still away: the others would fail too
+            with self._lock:
+                if self._kept.get((kind, ident)) is doc:
+                    del self._kept[(kind, ident)]
+            logger.info("%s %s: its final state (%s) is stored now", kind, ident, doc.get("status"))
+        with self._lock:
+            return len(self._kept)
+
+    def stopping(self) -> None:
+        if self._deadline is None:
+            self._deadline = time.monotonic() + self.retry_s
+
+
+class Heartbeat:
+    """This replica's lease in Redis (``{prefix}:replica:{id}``, TTL ``lease_s``),
+    renewed by a thread every third of ``lease_s``. Every beat also writes the final
+    states :class:`FinalWrites` kept, and marks ``interrupted`` the running records of
+    replicas whose lease is gone (the first beat runs at start: a restarted replica
+    ends the records of the one it replaces once that one's lease has expired)."""
+
+    def __init__(self, store: EpisodeStore, replica: str, lease_s: float, finals: FinalWrites,
+                 live: Any = lambda: []) -> None:
+        self.store = store
+        self.replica = replica
+        self.lease_s = lease_s
+        self.finals = finals
+        self.live = live  # () -> [(kind, id, doc)]: the records this replica runs that no step rewrites
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._beats = 0
+        self._failing = False
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._loop, name="heartbeat", daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            self.beat()
+            self._stop.wait(self.lease_s / 3)
+
+    def beat(self) -> None:
+        try:
+            held = self.store.renew_lease(self.replica, self.lease_s)
+            if not held and self._beats:  # lapsed: Redis was away longer than the lease
+                logger.warning("the lease of replica %s had lapsed; listing its running records again", self.replica)
+                for kind, ident, doc in self.live():  # undo a peer's "interrupted", unless it resumed the record
+                    self.store.replace_if(kind, ident, {"replica": self.replica}, doc)
+            self._beats += 1
+            self.finals.flush()
+            for kind, ident, replica in self.store.orphans(exclude=self.replica):
+                reason = (f"Interrupted: the orchestrator replica {replica} stopped while this was running "
+                          "(its lease expired)")
+                if self.store.mark_interrupted(kind, ident, replica, reason) is not None:
+                    logger.warning("%s %s of replica %s marked interrupted: its lease expired", kind, ident, replica)
+            if self._failing:
+                logger.info("replica %s reaches Redis again", self.replica)
+            self._failing = False
+        except StoreUnavailable as exc:
+            if not self._failing:
+                logger.warning("replica %s: heartbeat failed (retried every %.1f s): %s", self.replica,
+                               self.lease_s / 3, exc)
+            self._failing = True
+        except Exception:  # never let the thread die: without beats the lease lapses and peers end our records
+            logger.exception("replica %s: heartbeat failed", self.replica)
+
+    def stop(self) -> None:
+        """Stop beating; write what is kept and give the lease back (peers then end at
+        once any record this replica could not store the end of)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(max(10.0, self.lease_s))
+        try:
+            self.finals.flush()
+            self.store.release_lease(self.replica)
+        except StoreUnavailable as exc:
+            logger.warning("replica %s could not give its lease back (%s); it expires within %.0f s", self.replica,
+                           exc, self.lease_s)
 
 
 class _StopGuard:
@@ -208,10 +346,12 @@ class EpisodeRunner:
     """Runs episodes in a bounded thread pool, storing the record after every step."""
 
     def __init__(self, store: EpisodeStore, services: Services, workers: int, max_pending: int,
-                 on_finish: Any | None = None) -> None:
+                 on_finish: Any | None = None, *, replica: str = REPLICA, finals: FinalWrites | None = None) -> None:
         self.store = store
         self.services = services
         self.max_pending = max_pending
+        self.replica = replica
+        self.finals = finals or FinalWrites(store, services.settings.final_write_retry_s)
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="episode")
         self._lock = threading.Lock()
         self.pending = 0
@@ -246,7 +386,7 @@ class EpisodeRunner:
                 "started_at": None,
                 "finished_at": None,
                 "updated_at": now(),
-                "replica": REPLICA,
+                "replica": self.replica,
                 "request_id": get_request_id(),
             }
             self.store.save_episode(episode_id, doc)  # Redis down: a 503 before anything is queued
@@ -294,9 +434,7 @@ class EpisodeRunner:
                     logger.warning("closing the %s planner failed", req.mode, exc_info=True)
         final.update(finished_at=now(), updated_at=now())
         try:
-            self.store.save_episode(episode_id, final)
-        except StoreUnavailable as exc:
-            logger.error("episode %s ended %s but could not be stored: %s", episode_id, final["status"], exc)
+            self.finals.write("episode", episode_id, final)  # retried through an outage, never dropped
         finally:
             with self._lock:
                 self.running -= 1
@@ -310,27 +448,39 @@ class EpisodeRunner:
 
 class EvaluationRunner:
     """Runs :func:`orchestrator.evaluate.evaluate` in the background into a run
-    directory under ``runs_dir``; status and summary go to the store."""
+    directory under ``runs_dir``; status and summary go to the store. A stop (the
+    replica shutting down) ends it ``interrupted`` with the summary of what finished;
+    :meth:`resume` runs the rest."""
 
-    def __init__(self, store: EpisodeStore, services: Services, workers: int, runs_dir: Path) -> None:
+    def __init__(self, store: EpisodeStore, services: Services, workers: int, runs_dir: Path, *,
+                 replica: str = REPLICA, finals: FinalWrites | None = None) -> None:
         self.store = store
         self.services = services
         self.runs_dir = runs_dir
+        self.replica = replica
+        self.finals = finals or FinalWrites(store, services.settings.final_write_retry_s)
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="evaluation")
+        self._live: dict[str, dict] = {}  # evaluation id -> its running record (queued or running here)
+        self._lock = threading.Lock()
 
     def submit(self, req: EvaluationRequest) -> dict:
-        from services.sim_worker.assembly.tasksets import EVAL_INIT_SEEDS, task_set
+        from services.sim_worker.assembly.tasksets import EVAL_INIT_SEEDS, task_set_size
 
         for mode in req.modes:
             self.services.check_mode(mode)
         try:
-            task_seeds = task_set(req.tasks)
+            size = task_set_size(req.tasks)
         except ValueError as exc:
             raise ClientError(422, str(exc), {"got": req.tasks}) from exc
-        if req.limit:
-            task_seeds = task_seeds[: req.limit]
         if req.seeds > len(EVAL_INIT_SEEDS):
             raise ClientError(422, f"seeds must be 1..{len(EVAL_INIT_SEEDS)}, got {req.seeds}")
+        tasks = min(size, req.limit) if req.limit else size
+        episodes, most = tasks * req.seeds * len(req.modes), self.services.settings.max_evaluation_episodes
+        if episodes > most:  # refused before the task set is built: its size alone can exhaust the replica
+            raise ClientError(422, f"an evaluation runs at most {most} episodes "
+                                   f"({env_var(OrchestratorSettings, 'max_evaluation_episodes')}); this one asks for "
+                                   f"{episodes} ({tasks} tasks x {req.seeds} seeds x {len(req.modes)} modes): "
+                                   "narrow the task set or give a limit", {"got": episodes, "most": most})
         limit = self.services.settings.max_steps_limit
         if req.max_steps > limit:
             raise ClientError(422, f"max_steps must be at most {limit}, got {req.max_steps}")
@@ -341,39 +491,90 @@ class EvaluationRunner:
             "evaluation_id": evaluation_id,
             "status": "running",
             "request": req.model_dump(),
-            "task_seeds": task_seeds,
+            "task_seeds": None,  # built by the evaluation's thread (an eval<N> set costs CPU), not by the request
             "init_seeds": init_seeds,
-            "episodes_total": len(task_seeds) * len(init_seeds) * len(req.modes),
+            "episodes_total": episodes,
             "run_dir": str(run_dir),
             "summary": None,
             "reason": None,
             "created_at": now(),
             "started_at": None,
             "finished_at": None,
-            "replica": REPLICA,
+            "replica": self.replica,
             "request_id": get_request_id(),
         }
         self.store.save_evaluation(evaluation_id, doc)
+        self._start(evaluation_id, req, doc, None, init_seeds, run_dir)
+        return doc
+
+    def resume(self, evaluation_id: str) -> dict | None:
+        """Run again, into its run directory, an evaluation that ended ``interrupted``
+        or ``failed`` (or is ``running`` on a replica whose lease is gone): its finished
+        episodes are skipped. ``None`` for an unknown id; 409 while it runs, once it
+        completed, or when another resume took it first."""
+        doc = self.store.get_evaluation(evaluation_id)
+        if doc is None:
+            return None
+        status, owner = doc.get("status"), doc.get("replica")
+        if status == "completed":
+            raise ClientError(409, f"evaluation {evaluation_id!r} is completed: nothing to resume",
+                              {"status": status})
+        if status == "running" and (owner == self.replica or not owner or self.store.lease_held(owner)):
+            raise ClientError(409, f"evaluation {evaluation_id!r} is running on replica {owner}; resume it once "
+                                   "it is interrupted or failed", {"status": status, "replica": owner})
+        try:
+            req = EvaluationRequest.model_validate(doc["request"])
+            task_seeds = None if doc.get("task_seeds") is None else list(doc["task_seeds"])
+            init_seeds, run_dir = list(doc["init_seeds"]), Path(doc["run_dir"])
+        except (KeyError, TypeError, ValidationError) as exc:
+            raise ClientError(409, f"evaluation {evaluation_id!r} cannot be resumed: its stored request is not one "
+                                   f"this orchestrator takes ({exc})") from exc
+        for mode in req.modes:
+            self.services.check_mode(mode)
+        resumed = {**doc, "status": "running", "summary": None, "reason": None, "finished_at": None,
+                   "replica": self.replica, "resumes": int(doc.get("resumes") or 0) + 1, "resumed_at": now(),
+                   "request_id": get_request_id()}
+        if not self.store.replace_if("evaluation", evaluation_id, {"status": status, "replica": owner}, resumed):
+            raise ClientError(409, f"evaluation {evaluation_id!r} changed while it was being resumed "
+                                   "(resumed elsewhere?); read it again")
+        logger.info("evaluation %s resumed (was %s on replica %s) into %s", evaluation_id, status, owner, run_dir)
+        self._start(evaluation_id, req, resumed, task_seeds, init_seeds, run_dir)
+        return resumed
+
+    def live(self) -> list[tuple[str, str, dict]]:
+        """``(kind, id, record)`` of the evaluations queued or running here (for :class:`Heartbeat`)."""
+        with self._lock:
+            return [("evaluation", ident, dict(doc)) for ident, doc in self._live.items()]
+
+    def _start(self, evaluation_id: str, req: EvaluationRequest, doc: dict, task_seeds: list[int] | None,
+               init_seeds: list[int], run_dir: Path) -> None:
+        with self._lock:
+            self._live[evaluation_id] = doc
         ctx = contextvars.copy_context()
         self._pool.submit(ctx.run, self._run, evaluation_id, req, doc, task_seeds, init_seeds, run_dir)
-        return doc
 
     def _make_sim(self) -> Any:
         """The simulator for an evaluation worker thread: the replica's shared client
         (thread-safe; HTTP round robin over the sim replicas), guarded for shutdown."""
         return _StopGuard(self.services.sim, self.services.stopping)
 
-    def _run(self, evaluation_id: str, req: EvaluationRequest, doc: dict, task_seeds: list[int],
+    def _run(self, evaluation_id: str, req: EvaluationRequest, doc: dict, task_seeds: list[int] | None,
              init_seeds: list[int], run_dir: Path) -> None:
+        from services.sim_worker.assembly.tasksets import task_set
+
         from .evaluate import evaluate
 
+        stopping = self.services.stopping
         try:
-            if self.services.stopping.is_set():
+            if stopping.is_set():
                 raise Cancelled("the orchestrator replica shut down before the evaluation started")
-            doc["started_at"] = now()
+            doc["started_at"] = doc.get("started_at") or now()
+            if task_seeds is None:  # the request was sized when it came; the set is built here
+                task_seeds = doc["task_seeds"] = task_set(req.tasks, req.limit)
             self.store.save_evaluation(evaluation_id, doc)
+            # a stop schedules no new episode and cuts the running ones (the clients' guard): none is a result
             options: dict[str, Any] = {"concurrency": req.concurrency, "max_steps": req.max_steps,
-                                       "progress": False}
+                                       "progress": False, "stop": stopping}
             if "filmstrips" in inspect.signature(evaluate).parameters:
                 options["filmstrips"] = req.filmstrips
             summary = evaluate(
@@ -382,21 +583,32 @@ class EvaluationRunner:
                                                    reflect_rounds=req.reflect_rounds),
                 self._make_sim, run_dir, **options,
             )
-            if self.services.stopping.is_set():
-                raise Cancelled("the orchestrator replica shut down during the evaluation "
-                                f"(finished episodes are in {run_dir})")
-            final = {**doc, "status": "completed", "summary": summary}
+            if summary.get("stopped"):
+                finished = sum(m["episodes"] for m in summary["modes"].values())
+                final = {**doc, "status": "interrupted", "summary": summary, "reason": _reason(Cancelled(
+                    f"the orchestrator replica {self.replica} shut down during the evaluation; {finished} of "
+                    f"{doc['episodes_total']} episodes are finished (in {run_dir}); "
+                    f"POST /v1/evaluations/{evaluation_id}/resume runs the rest"))}
+            else:
+                final = {**doc, "status": "completed", "summary": summary}
         except Exception as exc:
-            logger.warning("evaluation %s failed: %s", evaluation_id, _reason(exc),
-                           exc_info=not isinstance(exc, _EXPECTED_FAILURES))
-            final = {**doc, "status": "failed", "reason": _reason(exc)}
+            if stopping.is_set():  # cut before it started or while it ran: resumable, not a failure
+                final = {**doc, "status": "interrupted",
+                         "reason": f"{_reason(exc)}; POST /v1/evaluations/{evaluation_id}/resume runs it"}
+            else:
+                logger.warning("evaluation %s failed: %s", evaluation_id, _reason(exc),
+                               exc_info=not isinstance(exc, _EXPECTED_FAILURES))
+                final = {**doc, "status": "failed", "reason": _reason(exc)}
         final["finished_at"] = now()
         try:
-            self.store.save_evaluation(evaluation_id, final)
-        except StoreUnavailable as exc:
-            logger.error("evaluation %s ended %s but could not be stored: %s", evaluation_id, final["status"], exc)
+            self.finals.write("evaluation", evaluation_id, final)  # retried through an outage, never dropped
+        finally:
+            with self._lock:
+                self._live.pop(evaluation_id, None)
 
     def shutdown(self) -> None:
+        """Stop: queued evaluations are recorded interrupted, running ones stop scheduling
+        episodes, cut those running and record what finished (within seconds)."""
         self.services.stopping.set()
         self._pool.shutdown(wait=True)
 
@@ -418,9 +630,13 @@ def create_orchestrator_app(
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI):
+        heartbeat.start()  # its first beat ends the records of replicas that died
         yield
+        finals.stopping()  # the final writes of the shutdown share one bounded retry window
+        services.stopping.set()
         await asyncio.to_thread(episodes.shutdown)
         await asyncio.to_thread(evaluations.shutdown)
+        await asyncio.to_thread(heartbeat.stop)
         services.close()
         store.close()
 
@@ -442,9 +658,14 @@ def create_orchestrator_app(
     Gauge("reflectvlm_orch_episodes_queued", "episodes waiting for a worker on this replica",
           registry=registry).set_function(lambda: episodes.pending)
 
+    replica = replica_id()
+    finals = FinalWrites(store, settings.final_write_retry_s)
     episodes = EpisodeRunner(store, services, settings.episode_workers, settings.max_pending_episodes,
-                             on_finish=lambda mode, status: finished.labels(mode, status).inc())
-    evaluations = EvaluationRunner(store, services, settings.evaluation_workers, settings.runs_path())
+                             on_finish=lambda mode, status: finished.labels(mode, status).inc(),
+                             replica=replica, finals=finals)
+    evaluations = EvaluationRunner(store, services, settings.evaluation_workers, settings.runs_path(),
+                                   replica=replica, finals=finals)
+    heartbeat = Heartbeat(store, replica, settings.replica_lease_s, finals, live=evaluations.live)
 
     @app.exception_handler(StoreUnavailable)
     async def _store_unavailable(_request: Request, exc: StoreUnavailable) -> JSONResponse:
@@ -490,8 +711,23 @@ def create_orchestrator_app(
 
     @app.get("/v1/evaluations/{evaluation_id}", tags=["evaluations"])
     def get_evaluation(evaluation_id: str) -> JSONResponse:
-        """The evaluation's status and, when completed, its summary."""
+        """The evaluation's status and, when completed (or interrupted), its summary."""
         return JSONResponse(found(store.get_evaluation(evaluation_id), "evaluation", evaluation_id))
+
+    @app.post("/v1/evaluations/{evaluation_id}/resume", response_model=EvaluationCreated, status_code=202,
+              tags=["evaluations"], responses={
+                  404: {"description": "no such evaluation (unknown, or its record expired)"},
+                  409: {"description": "it is running (on a replica that holds its lease), completed, or its "
+                                       "stored request is no longer valid"}})
+    def resume_evaluation(evaluation_id: str) -> EvaluationCreated:
+        """Resume an evaluation that ended ``interrupted`` (its replica was stopped, or died
+        and a live replica marked it once the dead one's lease expired) or ``failed``: the
+        same request runs again on this replica, into the same run directory, where the
+        episodes already completed in ``results.jsonl`` are kept and skipped, so each
+        episode ends up there once. Poll ``GET /v1/evaluations/{id}`` (``resumes`` counts
+        the resumptions)."""
+        doc = found(evaluations.resume(evaluation_id), "evaluation", evaluation_id)
+        return EvaluationCreated(evaluation_id=evaluation_id, status=doc["status"], run_dir=doc["run_dir"])
 
     # a run's workers, reloads and evaluations call the services with this replica's token
     # unless the worker settings name their own
@@ -520,6 +756,8 @@ def create_orchestrator_app(
     app.state.services = services
     app.state.episodes = episodes
     app.state.evaluations = evaluations
+    app.state.heartbeat = heartbeat
+    app.state.replica = replica
     return app
 
 
@@ -533,7 +771,10 @@ __all__ = [
     "EpisodeRunner",
     "EvaluationRequest",
     "EvaluationRunner",
+    "FinalWrites",
+    "Heartbeat",
     "Services",
     "app_from_env",
+    "replica_id",
     "create_orchestrator_app",
 ]

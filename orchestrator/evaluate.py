@@ -1,5 +1,11 @@
 """Batch evaluation: many episodes in parallel, results on disk as they finish, a
-rerun into the same directory skips what is done, one comparison table."""
+rerun into the same directory skips what is done, one comparison table.
+
+A stop (an event the caller sets: Ctrl-C, SIGTERM, a replica shutting down) schedules
+no new episode; the running ones finish within ``stop_grace_s`` or are cut at their
+next step boundary. A cut or unrun episode is never written as a result: results.jsonl
+holds finished episodes only, summary.json covers them, and a rerun runs the rest.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +14,7 @@ import statistics
 import threading
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,6 +43,36 @@ class EpisodeKey:
         return cls(row["mode"], int(row["task"]["seed"]), int(row["init_seed"]))
 
 
+class EpisodeCut(Exception):
+    """An episode stopped at a step boundary because its evaluation is stopping (not a result)."""
+
+
+def drop_torn_line(out_dir: Path) -> None:
+    """Cut a torn last line (a crash mid-write) off results.jsonl, so the next row
+    appended starts a line of its own."""
+    path = out_dir / RESULTS
+    if not path.exists():
+        return
+    with open(path, "rb+") as f:
+        f.seek(0, 2)
+        size = f.tell()
+        if size == 0:
+            return
+        f.seek(size - 1)
+        if f.read(1) == b"\n":
+            return
+        end = size
+        while end > 0:  # back, a block at a time, to the last newline
+            start = max(0, end - 65536)
+            f.seek(start)
+            cut = f.read(end - start).rfind(b"\n")
+            if cut >= 0:
+                f.truncate(start + cut + 1)
+                return
+            end = start
+        f.truncate(0)
+
+
 def load_results(out_dir: Path) -> dict[EpisodeKey, dict]:
     """The latest line per episode; a torn last line (a crash mid-write) is ignored."""
     rows: dict[EpisodeKey, dict] = {}
@@ -63,13 +99,23 @@ def evaluate(
     max_steps: int = MAX_STEPS,
     progress: bool = True,
     filmstrips: int = 0,
+    stop: threading.Event | None = None,
+    stop_grace_s: float = 0.0,
 ) -> dict:
     """Run every (mode, task, init seed) not already completed in ``out_dir``; write
     each episode to results.jsonl as it ends, then summary.json and results.md.
     The episodes of the first ``filmstrips`` tasks keep their frames
     (``frames/<mode>/<task>_<init>/``) and get a filmstrip
-    (``filmstrips/<mode>/<task>_<init>.png``)."""
+    (``filmstrips/<mode>/<task>_<init>.png``).
+
+    Once ``stop`` is set no episode starts; the running ones may finish for
+    ``stop_grace_s``, then are cut at their next step boundary, and so are episodes that
+    fail while stopping (the caller's clients refuse calls): neither is written. A
+    KeyboardInterrupt here cuts at once, writes the summary and is raised again. The
+    summary says ``stopped`` and how many episodes are ``episodes_unrun`` (a rerun
+    into ``out_dir`` runs them)."""
     out_dir.mkdir(parents=True, exist_ok=True)
+    drop_torn_line(out_dir)
     done = {k for k, row in load_results(out_dir).items() if row.get("status") == "completed"}
     todo = [
         EpisodeKey(mode, seed, init)
@@ -78,7 +124,10 @@ def evaluate(
         for seed in task_seeds
         if EpisodeKey(mode, seed, init) not in done
     ]
+    stop = stop if stop is not None else threading.Event()
+    cut = threading.Event()  # set: running episodes end at their next step, unwritten
     write_lock = threading.Lock()
+    written = [0]
     local = threading.local()
     filmed = set(list(task_seeds)[: max(0, filmstrips)])
 
@@ -88,15 +137,26 @@ def evaluate(
             local.planners = {}
         return local
 
-    def run(key: EpisodeKey) -> dict:
+    def at_step(_record: EpisodeRecord) -> None:
+        if cut.is_set():
+            raise EpisodeCut("the evaluation is stopping")
+
+    def run(key: EpisodeKey) -> dict | None:
+        if stop.is_set():
+            return None
         task = TaskSpec(seed=key.task_seed)
         name = f"{key.task_seed}_{key.init_seed}"
         frames = DirectoryFrames(out_dir / FRAMES / key.mode / name) if key.task_seed in filmed else None
         try:
             clients = worker_clients()
             planner = clients.planners.get(key.mode) or clients.planners.setdefault(key.mode, make_planner(key.mode))
-            row = run_episode(clients.sim, planner, task, key.init_seed, max_steps=max_steps, frames=frames).to_json()
+            row = run_episode(clients.sim, planner, task, key.init_seed, max_steps=max_steps, frames=frames,
+                              on_step=at_step).to_json()
+        except EpisodeCut:
+            return None
         except Exception as exc:  # a dead service fails this episode, not the batch
+            if stop.is_set():  # cut by the stop (the caller's clients refuse calls once stopping): not a result
+                return None
             failed = EpisodeRecord(key.mode, task.model_dump(), key.init_seed, status="failed",
                                    reason=f"{type(exc).__name__}: {exc}")
             row = failed.to_json()
@@ -109,23 +169,58 @@ def evaluate(
         with write_lock, open(out_dir / RESULTS, "a") as f:
             f.write(json.dumps(row) + "\n")
             f.flush()
+            written[0] += 1
         return row
 
     started = time.perf_counter()
-    with ThreadPoolExecutor(max_workers=max(1, concurrency)) as pool:
-        futures = [pool.submit(run, key) for key in todo]
-        bar = tqdm(total=len(futures), desc="episodes", unit="ep", disable=not progress)
-        for future in as_completed(futures):
-            row = future.result()
-            bar.set_postfix_str(f"{row['mode']} {row['task']['seed']}/{row['init_seed']} "
-                                f"{'ok' if row['success'] else row['status']}")
-            bar.update(1)
+    workers = max(1, concurrency)
+    queue = iter(todo)
+    running: set[Future] = set()
+    stopped_at: float | None = None
+    bar = tqdm(total=len(todo), desc="episodes", unit="ep", disable=not progress)
+    pool = ThreadPoolExecutor(max_workers=workers)
+    try:
+        while True:
+            # at most one queued episode per worker: a stop leaves no backlog behind it to wait for
+            while len(running) < workers and not stop.is_set():
+                key = next(queue, None)
+                if key is None:
+                    break
+                running.add(pool.submit(run, key))
+            if not running:
+                break
+            finished, running = wait(running, timeout=0.2, return_when=FIRST_COMPLETED)
+            for future in finished:
+                row = future.result()
+                if row is not None:
+                    bar.set_postfix_str(f"{row['mode']} {row['task']['seed']}/{row['init_seed']} "
+                                        f"{'ok' if row['success'] else row['status']}")
+                    bar.update(1)
+            if stop.is_set():
+                stopped_at = time.monotonic() if stopped_at is None else stopped_at
+                if time.monotonic() - stopped_at >= stop_grace_s:
+                    cut.set()
+    except BaseException:  # KeyboardInterrupt (a second Ctrl-C): cut now, keep and summarize what finished
+        stop.set()
+        cut.set()
+        raise
+    finally:
+        pool.shutdown(wait=True)  # only the running episodes, each ending at its next step once cut
         bar.close()
+        summary = _write_summary(out_dir, modes, task_seeds, init_seeds, max_steps, started, written[0],
+                                 len(todo) - written[0])
+    return summary
+
+
+def _write_summary(out_dir: Path, modes: Sequence[str], task_seeds: Sequence[int], init_seeds: Sequence[int],
+                   max_steps: int, started: float, run_now: int, unrun: int) -> dict:
     wanted = {EpisodeKey(mode, seed, init) for mode in modes for seed in task_seeds for init in init_seeds}
     rows = [row for key, row in load_results(out_dir).items() if key in wanted]
     summary = summarize(rows, max_steps)
     summary["wall_s"] = round(time.perf_counter() - started, 2)
-    summary["episodes_run_now"] = len(todo)
+    summary["episodes_run_now"] = run_now
+    summary["episodes_unrun"] = unrun
+    summary["stopped"] = unrun > 0
     (out_dir / SUMMARY).write_text(json.dumps(summary, indent=2) + "\n")
     (out_dir / TABLE).write_text(markdown_table(summary) + "\n")
     return summary

@@ -103,21 +103,37 @@ def log_tail(path: Path | None, lines: int = 15) -> str:
     return "\n".join(text.splitlines()[-lines:])
 
 
+class ServiceStartError(RuntimeError):
+    """A started service exited, or says on /readyz that it will never be ready (its reason)."""
+
+
 def is_ready(proc: ServiceProcess) -> bool:
-    """``True`` when the service answers /readyz with 200; raises if it exited."""
+    """``True`` when the service answers /readyz with 200; raises :class:`ServiceStartError`
+    if it exited, or if its /readyz says it will never be ready (``"final": true``)."""
     if proc.process.poll() is not None:
         tail = log_tail(proc.log_path)
-        raise RuntimeError(f"{proc.name} exited with code {proc.process.returncode} before it was ready"
-                           + (f"; see {proc.log_path}" if proc.log_path else "")
-                           + (f"; its log ends:\n{tail}" if tail else ""))
+        last = tail.strip().splitlines()[-1] if tail.strip() else ""
+        raise ServiceStartError(f"{proc.name} exited with code {proc.process.returncode} before it was ready"
+                                + (f": {last}" if last else "")
+                                + (f" (its log: {proc.log_path})" if proc.log_path else ""))
     try:
-        return httpx.get(f"{proc.url}/readyz", timeout=1.0).status_code == 200
+        resp = httpx.get(f"{proc.url}/readyz", timeout=1.0)
     except httpx.HTTPError:
         return False
+    if resp.status_code == 200:
+        return True
+    try:
+        body = resp.json()
+    except ValueError:
+        return False
+    if isinstance(body, dict) and body.get("final"):
+        raise ServiceStartError(f"{proc.name} on {proc.url} will not become ready: {body.get('reason')}")
+    return False
 
 
 def wait_ready(procs: list[ServiceProcess], timeout: float = 60.0) -> None:
-    """Wait until every service answers /readyz; raises when one exits or the time is up."""
+    """Wait until every service answers /readyz; raises when one exits, says it never
+    will be ready, or the time is up."""
     deadline = time.monotonic() + timeout
     waiting = list(procs)
     while waiting:
@@ -136,8 +152,10 @@ def start_service(service: str, port: int | None = None, host: str = "127.0.0.1"
     proc = spawn_service(service, port, host, log_dir, extra_env)
     try:
         wait_ready([proc], timeout)
-    except TimeoutError:
+    except (TimeoutError, ServiceStartError) as exc:
         proc.process.kill()
         proc.process.wait()
+        if isinstance(exc, ServiceStartError):
+            raise
         raise TimeoutError(f"{service} on {proc.url} was not ready within {timeout:.0f}s") from None
     return proc

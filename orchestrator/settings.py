@@ -116,10 +116,24 @@ class OrchestratorSettings(ServiceCallSettings, ServiceSettings):
     )
     evaluation_workers: int = Field(1, ge=1, le=64, description="evaluations this replica runs at once")
     max_steps_limit: int = Field(500, ge=1, description="largest max_steps a request may ask for")
+    max_evaluation_episodes: int = Field(
+        5000, ge=1, description="episodes one POST /v1/evaluations may ask for at most (tasks x seeds x modes, "
+        "after its limit); a larger request is a 422 before any task is built"
+    )
     record_ttl_s: int = Field(
         7 * 24 * 3600, ge=1, description="how long episode and evaluation records stay in Redis (seconds)"
     )
     frame_ttl_s: int = Field(24 * 3600, ge=1, description="how long an episode's frames stay in Redis (seconds)")
+    replica_lease_s: float = Field(
+        30.0, ge=1, le=3600,
+        description="lease of a live replica in Redis, renewed every third of it; running records of a replica "
+        "whose lease expired (killed, lost) are marked interrupted by any live replica (seconds)",
+    )
+    final_write_retry_s: float = Field(
+        30.0, ge=0, le=600,
+        description="how long the final state of an episode or evaluation is retried while Redis is unavailable, "
+        "then again on every heartbeat (seconds)",
+    )
     runs_dir: str = Field(
         "runs/api",
         min_length=1,

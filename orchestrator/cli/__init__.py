@@ -4,6 +4,7 @@ Thin: each subcommand group's module parses, then calls."""
 from __future__ import annotations
 
 import argparse
+import sys
 
 from . import dagger, data, evaluate, serve, train
 from .common import DefaultsHelpFormatter
@@ -32,5 +33,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from services.common.settings import SettingsError
+
+    from ..processes import ServiceStartError
+
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    try:
+        return args.func(args)
+    except (SettingsError, ServiceStartError) as exc:  # said in one line: what was wrong and where
+        print(f"reflectvlm {args.command}: {exc}", file=sys.stderr)
+        return 2

@@ -4,7 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import shlex
+import signal
 import sys
+import threading
 from pathlib import Path
 
 from ..episode import MAX_STEPS
@@ -23,11 +27,9 @@ def _eval(args: argparse.Namespace) -> int:
 
     try:
         modes = parse_modes(args.mode)
-        seeds = task_set(args.tasks)
+        seeds = task_set(args.tasks, args.limit)
     except ValueError as exc:
         raise SystemExit(str(exc)) from exc
-    if args.limit:
-        seeds = seeds[: args.limit]
     if not 1 <= args.seeds <= len(EVAL_INIT_SEEDS):
         raise SystemExit(f"--seeds must be 1..{len(EVAL_INIT_SEEDS)}, got {args.seeds}")
     init_seeds = list(EVAL_INIT_SEEDS[: args.seeds])
@@ -73,8 +75,15 @@ def _eval(args: argparse.Namespace) -> int:
                                   reflect_rounds=args.reflect_rounds, iterations=args.mcts_iterations,
                                   zero_shot=zero_shot, seed=0)
 
-        summary = evaluate(modes, seeds, init_seeds, make_planner, roles.sim, out, concurrency=args.concurrency,
-                           max_steps=args.max_steps, progress=not args.quiet, filmstrips=args.filmstrips)
+        stop = threading.Event()
+        with _StopOnSignals(stop, args.stop_grace) as signals:
+            try:
+                summary = evaluate(modes, seeds, init_seeds, make_planner, roles.sim, out,
+                                   concurrency=args.concurrency, max_steps=args.max_steps, progress=not args.quiet,
+                                   filmstrips=args.filmstrips, stop=stop, stop_grace_s=args.stop_grace)
+            except KeyboardInterrupt:  # a second Ctrl-C: the running episodes were cut; summary.json is written
+                signals.signum = signals.signum or signal.SIGINT
+                summary = json.loads((out / "summary.json").read_text())
     finally:
         if roles is not None:
             roles.close()
@@ -91,7 +100,65 @@ def _eval(args: argparse.Namespace) -> int:
         for case in m["failures"]:
             print(f"  failed: task {case['task']} init_seed {case['init_seed']}: {case['reason']}")
     print(f"\nwrote {out / 'results.jsonl'}, {out / 'summary.json'}, {out / 'results.md'}")
-    return 0
+    if summary.get("stopped"):
+        print(f"\nstopped: {summary['episodes_run_now']} episodes finished now, {summary['episodes_unrun']} not run "
+              "(not written: results.jsonl and summary.json hold the finished ones only).\n"
+              f"to resume, run the same command again (the episodes finished in {out} are skipped):\n"
+              f"  {_same_command(out)}")
+    return 128 + signals.signum if signals.signum else 0
+
+
+class _StopOnSignals:
+    """While the evaluation runs, SIGINT (Ctrl-C) and SIGTERM stop it: the first sets
+    ``stop`` (no new episode starts; the running ones finish, cut at a step after
+    ``grace_s``), the second cuts the running ones now (a KeyboardInterrupt in
+    :func:`~orchestrator.evaluate.evaluate`). A SIGINT the process inherited ignored
+    (a background job of a script) stays ignored."""
+
+    def __init__(self, stop: threading.Event, grace_s: float) -> None:
+        self.stop, self.grace_s = stop, grace_s
+        self.signum: int | None = None
+        self._previous: dict[int, object] = {}
+
+    def __enter__(self) -> _StopOnSignals:
+        if threading.current_thread() is not threading.main_thread():
+            return self  # only the main thread may set handlers; the caller's own stay
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            if sig == signal.SIGINT and signal.getsignal(sig) == signal.SIG_IGN:
+                continue
+            self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+    def _handle(self, signum: int, _frame: object) -> None:
+        name = signal.Signals(signum).name
+        if self.signum is None:
+            self.signum = signum
+            self.stop.set()
+            _say(f"\n{name}: stopping. No new episode starts; the running ones finish (cut after "
+                 f"{self.grace_s:g} s). Ctrl-C again cuts them now.\n")
+            return
+        _say(f"\n{name} again: cutting the running episodes at their next step\n")
+        raise KeyboardInterrupt
+
+
+def _say(text: str) -> None:
+    """Write to stderr from a signal handler (no buffered stream that may be mid-write)."""
+    try:
+        os.write(sys.stderr.fileno(), text.encode())
+    except (OSError, ValueError):
+        pass
+
+
+def _same_command(out: Path) -> str:
+    """This command line, to run again (``reflectvlm eval ...``)."""
+    argv = sys.argv[1:]
+    if argv[:1] == ["eval"]:
+        return shlex.join(["reflectvlm", *argv])
+    return f"reflectvlm eval ... --out {shlex.quote(str(out))} (the same options)"
 
 
 def _start_model_server(service: str, prefix: str, checkpoint: str | None, threads: int, out: Path):
@@ -131,4 +198,7 @@ def add_commands(sub) -> None:
     ev.add_argument("--filmstrips", type=int, default=3, help="keep frames and draw filmstrips for the first N tasks")
     ev.add_argument("--max-steps", type=int, default=MAX_STEPS)
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
+    ev.add_argument("--stop-grace", type=float, default=30.0,
+                    help="on Ctrl-C or SIGTERM, seconds the running episodes may take to finish before they are cut "
+                         "at their next step (a second Ctrl-C cuts them at once); nothing unfinished is written")
     ev.set_defaults(func=_eval)

@@ -57,9 +57,7 @@ class CollectRequest:
         """Every (task, init) of the request, task-major (raises ValueError for an unknown task set)."""
         from services.sim_worker.assembly.tasksets import task_set
 
-        seeds = task_set(self.tasks)
-        if self.limit:
-            seeds = seeds[: self.limit]
+        seeds = task_set(self.tasks, self.limit)
         return [EpisodeKey(seed, init) for seed in seeds for init in range(self.inits)]
 
     def command(self) -> str:

@@ -89,9 +89,7 @@ class TransitionRequest:
         """Every (task, init, p) of the request, task-major (ValueError for an unknown task set)."""
         from services.sim_worker.assembly.tasksets import task_set
 
-        seeds = task_set(self.tasks)
-        if self.limit:
-            seeds = seeds[: self.limit]
+        seeds = task_set(self.tasks, self.limit)
         return [(EpisodeKey(seed, init), p) for seed in seeds for init in range(self.inits) for p in self.p]
 
     def command(self) -> str:

@@ -5,39 +5,55 @@ Routes stay thin: they translate the wire models and call pure logic. Errors lea
 every service in one shape:
 
 * validation error -> 422 ``{"error": "invalid request", "detail": [{"field", "message", "got"}]}``
+  (``got`` echoes what came, JSON-safe: NaN and Infinity as the strings ``"NaN"``, ``"Infinity"``)
 * :class:`ClientError` -> its status, ``{"error": message[, "detail": ...]}``
 * :class:`~services.common.actions.ActionError` / :class:`~services.common.images.ImageError`
   escaping a route -> 422 ``{"error": message, "detail": {"got", "valid"}}``
 * anything unexpected -> 500 ``{"error": "internal error", "request_id": ...}``, traceback logged,
   the process keeps serving.
+
+The probes never wait behind the routes' work: ``/healthz`` answers on the event
+loop, ``/readyz`` and ``/metrics`` run on a :class:`ThreadLane` of their own.
+
+Every app's OpenAPI document describes these bodies (:func:`document_errors`), not
+FastAPI's default ``HTTPValidationError``.
 """
 
 from __future__ import annotations
 
+import asyncio
 import contextvars
+import functools
 import hmac
 import json
 import logging
+import math
 import re
 import sys
 import time
 import traceback
 import uuid
+import weakref
 from collections.abc import Awaitable, Callable, Mapping
-from typing import Any, TextIO
+from typing import Any, Literal, TextIO, TypeVar
 
+import anyio
+import anyio.to_thread
 from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from pydantic import Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from .actions import ActionError
 from .images import ImageError
+from .schemas import ErrorResponse, FieldError, ResponseModel
 from .settings import ServiceSettings
 
 logger = logging.getLogger("reflectvlm.http")
+T = TypeVar("T")
 
 REQUEST_ID_HEADER = "X-Request-Id"
 _request_id: contextvars.ContextVar[str | None] = contextvars.ContextVar("reflectvlm_request_id", default=None)
@@ -67,7 +83,53 @@ class ClientError(ValueError):
 
 
 class NotReady(Exception):
-    """Raise from a ready check to answer /readyz with 503 and this reason."""
+    """Raise from a ready check to answer /readyz with 503 and this reason. ``final``:
+    the service will not become ready by itself (e.g. its checkpoint failed to load),
+    so whoever waits for it can stop waiting; /readyz says ``"final": true``."""
+
+    def __init__(self, reason: str = "", final: bool = False) -> None:
+        super().__init__(reason)
+        self.final = final
+
+
+# --- thread lanes -------------------------------------------------------------
+
+
+class ThreadLane:
+    """Blocking calls on worker threads, at most ``threads`` at a time, apart from
+    the pool that sync (``def``) routes share (anyio's default limiter, 40 threads).
+
+    A route that awaits :meth:`run` never waits for a thread behind other work, and
+    other work never waits behind it: the probes have a lane of their own, so a
+    worker whose simulation calls fill every thread still answers ``/healthz`` and
+    ``/readyz``; the sim worker's simulation calls have theirs. Calls beyond
+    ``threads`` wait as coroutines (no thread each), first come first served.
+    """
+
+    def __init__(self, name: str, threads: int) -> None:
+        if threads < 1:
+            raise ValueError(f"a thread lane needs at least 1 thread, got {threads}")
+        self.name = name
+        self.threads = threads
+        # one limiter per event loop (a limiter is bound to the loop it is used on)
+        self._limiters: weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, anyio.CapacityLimiter] = (
+            weakref.WeakKeyDictionary()
+        )
+
+    def _limiter(self) -> anyio.CapacityLimiter:
+        loop = asyncio.get_running_loop()
+        limiter = self._limiters.get(loop)
+        if limiter is None:
+            limiter = self._limiters[loop] = anyio.CapacityLimiter(self.threads)
+        return limiter
+
+    async def run(self, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
+        """``fn(*args, **kwargs)`` on a thread of this lane (the request's context,
+        e.g. its request id, goes with it)."""
+        return await anyio.to_thread.run_sync(functools.partial(fn, *args, **kwargs), limiter=self._limiter())
+
+
+PROBE_THREADS = 2  # /readyz checks and /metrics collection (either may do I/O, e.g. a Redis ping)
 
 
 # --- metrics ----------------------------------------------------------------
@@ -248,10 +310,24 @@ class RequestContextMiddleware:
 # --- error handlers ---------------------------------------------------------
 
 
+def json_safe(value: Any) -> Any:
+    """``value`` (already JSON-like) with every non-finite float as the string JSON
+    spells it nowhere but Python's parser accepts: ``"NaN"``, ``"Infinity"``,
+    ``"-Infinity"``. Strict JSON cannot carry them, so an error echoing them would
+    fail to serialise."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return "NaN" if math.isnan(value) else ("Infinity" if value > 0 else "-Infinity")
+    if isinstance(value, dict):
+        return {key: json_safe(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(item) for item in value]
+    return value
+
+
 def _brief(value: Any, limit: int = 200) -> Any:
     """A JSON-safe, size-bounded echo of what a client sent."""
     try:
-        value = jsonable_encoder(value)
+        value = json_safe(jsonable_encoder(value))
     except Exception:
         value = repr(value)
     if isinstance(value, (bool, int, float)) or value is None:
@@ -298,7 +374,7 @@ async def _on_validation_error(request: Request, exc: RequestValidationError) ->
 async def _on_client_error(request: Request, exc: ClientError) -> JSONResponse:
     body: dict[str, Any] = {"error": exc.message}
     if exc.detail is not None:
-        body["detail"] = jsonable_encoder(exc.detail)
+        body["detail"] = json_safe(jsonable_encoder(exc.detail))
     return JSONResponse(status_code=exc.status_code, content=body)
 
 
@@ -317,6 +393,120 @@ async def _on_http_exception(request: Request, exc: StarletteHTTPException) -> R
     if exc.status_code in (204, 304):
         return Response(status_code=exc.status_code, headers=headers)
     return JSONResponse(status_code=exc.status_code, content={"error": str(exc.detail)}, headers=headers)
+
+
+# --- OpenAPI: the real error bodies ----------------------------------------
+
+
+class ValidationErrorResponse(ResponseModel):
+    """A malformed request (422): each field that is wrong, why, and what came."""
+
+    error: Literal["invalid request"]
+    detail: list[FieldError] = Field(description="one entry per wrong field; ``got`` is null for a missing one")
+
+
+class ReadinessResponse(ResponseModel):
+    """``GET /readyz``: ``ready`` (200) or ``not ready`` (503) with the reason."""
+
+    status: Literal["ready", "not ready"]
+    reason: str | None = Field(None, description="why not ready (absent when ready)")
+    final: bool = Field(False, description="the service will not become ready by itself (only when not ready)")
+
+
+_REF = "#/components/schemas/"
+_HTTP_METHODS = frozenset({"get", "put", "post", "delete", "options", "head", "patch", "trace"})
+# Why every route may answer these (the middleware and the shared handlers), by status.
+ERROR_DESCRIPTIONS = {
+    "400": "the body could not be read as JSON text (e.g. it is not UTF-8)",
+    "401": "missing or wrong bearer token (this server has one): send 'Authorization: Bearer <token>'",
+    "404": "no such resource (unknown id, or its record expired)",
+    "413": "request body larger than the server's max_body_bytes",
+    "422": "invalid request: a malformed one lists each wrong field ({field, message, got}); one the service "
+    "cannot take says why (error, and detail such as {got, valid})",
+    "500": "unexpected error: {\"error\": \"internal error\", \"request_id\": ...}; the traceback is logged "
+    "under that request id",
+    "503": "cannot serve this now (no model loaded, queue full, store unreachable): retry after Retry-After seconds",
+}
+RETRY_AFTER_HEADER = {
+    "description": "seconds to wait before retrying",
+    "required": True,
+    "schema": {"type": "string", "pattern": "^[0-9]+$"},
+}
+
+
+def _model_schemas(*models: type[ResponseModel]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for model in models:
+        schema = model.model_json_schema(ref_template=_REF + "{model}", mode="serialization")
+        out.update(schema.pop("$defs", {}))
+        out[model.__name__] = schema
+    return out
+
+
+def _json_schema(response: Mapping[str, Any]) -> Any:
+    return (response.get("content") or {}).get("application/json", {}).get("schema")
+
+
+def document_errors(schema: dict[str, Any], *, token: bool = False) -> dict[str, Any]:
+    """``schema`` (an OpenAPI document built by FastAPI) with our real error bodies
+    on every operation, changed in place and returned.
+
+    * 422: :class:`ValidationErrorResponse` or :class:`~services.common.schemas.ErrorResponse`
+      (replacing FastAPI's ``HTTPValidationError``, which no route answers);
+    * 400 on routes with a body (FastAPI's answer to one it cannot decode); 413 and 500 on
+      every route; 503 (with ``Retry-After``) on every route but the probes (``/readyz``
+      answers its own 503 body); 404 on routes with a path parameter; 401 on the routes
+      behind the token when ``token``;
+    * every other 4xx/5xx a route declares without a body schema: ``ErrorResponse``.
+    """
+    components = schema.setdefault("components", {}).setdefault("schemas", {})
+    components.update(_model_schemas(ErrorResponse, ValidationErrorResponse, ReadinessResponse))
+    error = {"$ref": _REF + "ErrorResponse"}
+    invalid = {"anyOf": [{"$ref": _REF + "ValidationErrorResponse"}, error]}
+    replaceable = (None, {}, {"$ref": _REF + "HTTPValidationError"}, error)
+    for path, item in schema.get("paths", {}).items():
+        for method, operation in item.items():
+            if method not in _HTTP_METHODS:
+                continue
+            responses = operation.setdefault("responses", {})
+            params = operation.get("parameters", [])
+            wanted = {"413", "500"}
+            if params or "requestBody" in operation:
+                wanted.add("422")
+            if "requestBody" in operation:
+                wanted.add("400")  # FastAPI's answer to a body it cannot decode, before any validation
+            if any(p.get("in") == "path" for p in params):
+                wanted.add("404")
+            if path not in PUBLIC_PATHS:
+                wanted.add("503")
+                if token:
+                    wanted.add("401")
+            fastapi_422 = responses.get("422", {})
+            if _json_schema(fastapi_422) == {"$ref": _REF + "HTTPValidationError"}:
+                responses["422"] = {"description": ERROR_DESCRIPTIONS["422"]}  # FastAPI's default: ours instead
+            for code in sorted(wanted):
+                declared = responses.get(code)
+                if declared is None:
+                    responses[code] = {"description": ERROR_DESCRIPTIONS[code]}
+                elif code in ("413", "422") and ERROR_DESCRIPTIONS[code] not in declared.get("description", ""):
+                    # the middleware and the shared handlers answer these whatever the route says
+                    declared["description"] = f"{declared.get('description') or ''}; or {ERROR_DESCRIPTIONS[code]}"
+            for code, response in responses.items():
+                if code[:1] not in ("4", "5"):
+                    continue
+                body = _json_schema(response)
+                if code == "422" and body in replaceable:
+                    response["content"] = {"application/json": {"schema": invalid}}
+                elif body in (None, {}):
+                    response["content"] = {"application/json": {"schema": error}}
+                if code == "503" and _json_schema(response) == error:
+                    response.setdefault("headers", {})["Retry-After"] = RETRY_AFTER_HEADER
+    text = json.dumps(schema)
+    for name in ("HTTPValidationError", "ValidationError"):  # FastAPI's, referenced by no route now
+        if f'"{_REF}{name}"' not in text:
+            components.pop(name, None)
+            text = json.dumps(schema)
+    return schema
 
 
 # --- app factory ------------------------------------------------------------
@@ -352,31 +542,53 @@ def create_app(
     app.add_exception_handler(ImageError, _on_image_error)  # type: ignore[arg-type]
     app.add_exception_handler(StarletteHTTPException, _on_http_exception)  # type: ignore[arg-type]
 
-    @app.get("/healthz", tags=["probes"], summary="liveness")
-    def healthz() -> dict[str, str]:
-        return {"status": "ok"}
+    # The probes never wait for a thread behind the routes' work: /healthz runs on the
+    # event loop, /readyz and /metrics on a lane of their own (a check may do I/O).
+    probes = ThreadLane("probes", PROBE_THREADS)
+    app.state.probe_lane = probes
 
-    @app.get("/readyz", tags=["probes"], summary="readiness (503 until ready)")
-    def readyz() -> JSONResponse:
+    def readiness() -> tuple[bool, str | None, bool]:
         check = app.state.ready_check
-        reason = None
         try:
-            ready = True if check is None else bool(check())
-            if not ready:
-                reason = "ready check returned false"
+            if check is None or bool(check()):
+                return True, None, False
+            return False, "ready check returned false", False
         except NotReady as exc:
-            ready, reason = False, str(exc) or "not ready"
+            return False, str(exc) or "not ready", exc.final
         except Exception as exc:  # a failing check means not ready, not a crash
             logger.warning("ready check failed", exc_info=True)
-            ready, reason = False, f"ready check failed: {type(exc).__name__}: {exc}"
+            return False, f"ready check failed: {type(exc).__name__}: {exc}", False
+
+    @app.get("/healthz", tags=["probes"], summary="liveness")
+    async def healthz() -> dict[str, str]:
+        return {"status": "ok"}
+
+    @app.get("/readyz", tags=["probes"], summary="readiness (503 until ready; \"final\": true when it never will be "
+             "by itself)", response_model=None,
+             responses={200: {"model": ReadinessResponse, "description": "ready"},
+                        503: {"model": ReadinessResponse, "description": "not ready, and why"}})
+    async def readyz() -> JSONResponse:
+        ready, reason, final = await probes.run(readiness)
         if ready:
             return JSONResponse({"status": "ready"})
-        return JSONResponse({"status": "not ready", "reason": reason}, status_code=503)
+        return JSONResponse({"status": "not ready", "reason": reason, "final": final}, status_code=503)
 
-    @app.get("/metrics", tags=["probes"], summary="Prometheus metrics")
-    def metrics_endpoint() -> Response:
-        return Response(generate_latest(registry), media_type=CONTENT_TYPE_LATEST)
+    @app.get("/metrics", tags=["probes"], summary="Prometheus metrics", response_class=Response,
+             responses={200: {"description": "the Prometheus text format",
+                              "content": {"text/plain": {"schema": {"type": "string"}}}}})
+    async def metrics_endpoint() -> Response:
+        return Response(await probes.run(generate_latest, registry), media_type=CONTENT_TYPE_LATEST)
 
+    build_openapi = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        """FastAPI's document, with our error bodies (:func:`document_errors`); built once."""
+        if app.openapi_schema is None:
+            token = getattr(app.state.settings, "auth_token", None) is not None
+            app.openapi_schema = document_errors(build_openapi(), token=token)
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
     return app
 
 
@@ -472,10 +684,16 @@ __all__ = [
     "HttpMetrics",
     "JsonFormatter",
     "NotReady",
+    "PROBE_THREADS",
+    "ReadinessResponse",
     "RequestContextMiddleware",
+    "ThreadLane",
+    "ValidationErrorResponse",
     "configure_logging",
     "create_app",
+    "document_errors",
     "get_request_id",
+    "json_safe",
     "run_server",
     "validation_detail",
 ]

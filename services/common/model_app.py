@@ -4,6 +4,11 @@ background after start-up (``/healthz`` answers at once, ``/readyz`` is 503 with
 reason until the model is loaded and warmed up), the batcher every request goes
 through, the model-version gauge, and ``POST /admin/reload`` (on failure the old
 model keeps serving). Each server adds its own routes to :attr:`ModelApp.app`.
+
+Reloading is guarded: it needs the bearer token when one is set, is off without one
+unless ``allow_unauthenticated_reload`` is set (403 naming the setting), and loads
+only checkpoints under ``reload_roots`` (403 otherwise, saying nothing of whether a
+path outside them exists).
 """
 
 from __future__ import annotations
@@ -11,21 +16,60 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Any
 
-from fastapi import FastAPI, Request
+from fastapi import Depends, FastAPI, Request
 from fastapi.responses import JSONResponse
 from prometheus_client import Counter, Gauge
 
 from .batching import Batcher, BatcherError, QueueFull
 from .http import ClientError, NotReady, create_app
 from .schemas import ErrorResponse, ReloadRequest, ReloadResponse
+from .settings import env_var
 from .slot import ModelSlot
 
 UNAVAILABLE = {503: {"model": ErrorResponse, "description": "queue full or no model loaded (see Retry-After)"}}
 INVALID = {422: {"model": ErrorResponse, "description": "invalid request: the message says what was expected"}}
+FORBIDDEN = {403: {"model": ErrorResponse, "description": "reloads are disabled, or the checkpoint is outside the "
+                   "reload roots"}}
+
+
+class OutsideReloadRoots(ValueError):
+    """A checkpoint path that is not under any reload root (or cannot be resolved)."""
+
+
+def reload_target(requested: str, roots: Sequence[Path]) -> Path:
+    """The real path of the checkpoint ``requested`` when it lies under one of ``roots``.
+
+    Symlinks and ``..`` are resolved before the check, so neither leads out. A
+    relative path resolves under each root in turn; the first that is a directory wins
+    (else the first under its root, which the loader then says is missing). No ``~``
+    expansion: ``~x`` is a name under a root. Raises :class:`OutsideReloadRoots` with
+    no word on whether the path exists, so the answer tells nothing about the host's
+    files outside the roots."""
+    real_roots = []
+    for root in roots:
+        with contextlib.suppress(OSError, RuntimeError, ValueError):
+            real_roots.append(root.resolve())
+    if not requested or "\x00" in requested:
+        raise OutsideReloadRoots(requested)
+    path = Path(requested)
+    candidates = [path] if path.is_absolute() else [root / path for root in real_roots]
+    inside = []
+    for candidate in candidates:
+        try:
+            real = candidate.resolve()
+            real.exists()  # a name the OS refuses (too long) raises here, not later in the loader
+        except (OSError, RuntimeError, ValueError):  # a symlink loop, a name too long
+            continue
+        if any(real == root or real.is_relative_to(root) for root in real_roots):
+            inside.append(real)
+    if not inside:
+        raise OutsideReloadRoots(requested)
+    return next((real for real in inside if real.is_dir()), inside[0])
 
 
 class Unavailable(Exception):
@@ -137,8 +181,8 @@ class ModelApp:
     def _ready(self) -> bool:
         slot = self.slot
         if slot.current is None:
-            if slot.error:
-                raise NotReady(f"no checkpoint loaded: {slot.error}")
+            if slot.error:  # no load is under way: only a reload (POST /admin/reload) can make it ready
+                raise NotReady(f"no checkpoint loaded: {slot.error}", final=True)
             raise NotReady(f"loading checkpoint {self.checkpoint_path}")
         if not slot.warmed:
             raise NotReady(f"warming up {slot.current.model_version}")
@@ -146,14 +190,43 @@ class ModelApp:
 
     # ------------------------------------------------------------------ reload
 
-    def _add_reload_route(self) -> None:
-        slot, settings = self.slot, self.settings
+    def _reload_allowed(self) -> None:
+        """A dependency of the reload route (runs before the body is read): without a
+        token, reloads are off unless the settings allow them."""
+        settings = self.settings
+        if settings.auth_token is None and not settings.allow_unauthenticated_reload:
+            cls = type(settings)
+            raise ClientError(
+                403,
+                f"POST /admin/reload is disabled: this server has no bearer token. Set {env_var(cls, 'auth_token')} "
+                "and send it as 'Authorization: Bearer <token>', or set "
+                f"{env_var(cls, 'allow_unauthenticated_reload')}=true to allow reloads without one",
+            )
 
-        @self.app.post("/admin/reload", response_model=ReloadResponse, tags=["admin"], responses=INVALID)
+    def _reload_path(self, requested: str) -> Path:
+        roots = self.settings.reload_root_paths()
+        try:
+            return reload_target(requested, roots)
+        except OutsideReloadRoots:
+            self.reloads.labels("refused").inc()
+            listed = ", ".join(str(r) for r in roots) or "none configured"
+            var = env_var(type(self.settings), "reload_roots")
+            raise ClientError(
+                403,
+                f"checkpoint {requested!r} is not under the reload roots ({listed}): POST /admin/reload loads only "
+                f"checkpoints there (a relative path resolves under them); add its directory to {var}",
+            ) from None
+
+    def _add_reload_route(self) -> None:
+        slot = self.slot
+
+        @self.app.post("/admin/reload", response_model=ReloadResponse, tags=["admin"],
+                       responses={**INVALID, **FORBIDDEN}, dependencies=[Depends(self._reload_allowed)])
         async def reload(req: ReloadRequest) -> ReloadResponse:
-            """Load another checkpoint directory, warm it up, and swap it in. A path
-            that cannot be loaded is a 422 and the current model keeps serving."""
-            path = settings.checkpoint_path(req.checkpoint)
+            """Load another checkpoint directory (under the reload roots), warm it up,
+            and swap it in. A path outside the roots is a 403, one that cannot be
+            loaded a 422, and the current model keeps serving."""
+            path = await asyncio.to_thread(self._reload_path, req.checkpoint)
             if not slot.reload_lock.acquire(blocking=False):
                 raise ClientError(409, "another reload is in progress; try again when it has finished")
             try:
@@ -179,4 +252,4 @@ async def _on_unavailable(_request: Request, exc: Unavailable) -> JSONResponse:
     return JSONResponse({"error": exc.message}, status_code=503, headers={"Retry-After": str(exc.retry_after)})
 
 
-__all__ = ["INVALID", "UNAVAILABLE", "ModelApp", "Unavailable"]
+__all__ = ["FORBIDDEN", "INVALID", "UNAVAILABLE", "ModelApp", "OutsideReloadRoots", "Unavailable", "reload_target"]

@@ -10,7 +10,11 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+# The simulator's own limits, from their one home (leaf modules: no import cycle).
+from services.sim_worker.assembly.state import MAX_SEED
+from services.sim_worker.assembly.versions import GENERATOR_VERSION, SUPPORTED_GENERATOR_VERSIONS
 
 # Bounds shared with the services' settings and the image codec.
 MIN_IMAGE_SIDE = 16
@@ -24,9 +28,10 @@ MAX_ACTION_CHARS = 200
 
 
 class RequestModel(BaseModel):
-    """Base of every request body: unknown fields are rejected."""
+    """Base of every request body: unknown fields are rejected, and so are NaN and
+    Infinity (not JSON, though Python's parser accepts them)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class ResponseModel(BaseModel):
@@ -74,13 +79,25 @@ class TaskSpec(BaseModel):
     Frozen (and so hashable): services key their caches of compiled models on it.
     """
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    seed: int = Field(ge=0, description="generator seed")
+    seed: int = Field(ge=0, le=MAX_SEED, description="generator seed (a signed 64-bit integer, >= 0)")
     min_pieces: int = Field(MIN_PIECES, ge=MIN_PIECES, le=MAX_PIECES)
     max_pieces: int = Field(MAX_PIECES, ge=MIN_PIECES, le=MAX_PIECES)
     failure_rate: float = Field(0.0, ge=0.0, le=1.0, description="probability that a primitive fails at random")
-    generator_version: int = Field(1, ge=1, description="version of the task generator that builds the board")
+    generator_version: int = Field(
+        GENERATOR_VERSION,
+        description="version of the task generator that builds the board",
+        json_schema_extra={"enum": list(SUPPORTED_GENERATOR_VERSIONS)},
+    )
+
+    @field_validator("generator_version")
+    @classmethod
+    def _supported_version(cls, value: int) -> int:
+        if value not in SUPPORTED_GENERATOR_VERSIONS:
+            supported = ", ".join(str(v) for v in SUPPORTED_GENERATOR_VERSIONS)
+            raise ValueError(f"generator_version {value} is not supported by this simulator; supported: {supported}")
+        return value
 
     @model_validator(mode="after")
     def _pieces_ordered(self) -> TaskSpec:
@@ -112,7 +129,8 @@ ActionText = Annotated[str, Field(max_length=MAX_ACTION_CHARS, description="acti
 
 class ResetRequest(RequestModel):
     task: TaskSpec
-    init_seed: int = Field(ge=0, description="seed of the initial piece placement")
+    init_seed: int = Field(ge=0, le=MAX_SEED, description="seed of the initial piece placement (a signed 64-bit "
+                           "integer, >= 0: the state token carries it)")
     image_size: ImageSize | None = None
 
 
@@ -263,8 +281,6 @@ __all__ = [
 
 # --- vlm_server -------------------------------------------------------------
 
-from pydantic import field_validator  # noqa: E402
-
 MAX_HISTORY_ACTIONS = 50  # the prompt shows the last 10; more is accepted and cut
 MAX_REFLECT_PLAN = 10
 MAX_TOP_K = 64
@@ -392,7 +408,7 @@ class ChatMessage(BaseModel):
 class ChatCompletionRequest(BaseModel):
     """``POST /v1/chat/completions``: greedy decoding; ``temperature`` is accepted and ignored."""
 
-    model_config = ConfigDict(extra="ignore")
+    model_config = ConfigDict(extra="ignore", allow_inf_nan=False)
 
     model: str = Field(description="any name; the answer names the model actually served")
     messages: list[ChatMessage] = Field(min_length=1, max_length=MAX_CHAT_MESSAGES)
@@ -456,7 +472,9 @@ class ModelList(ResponseModel):
 
 class ReloadRequest(RequestModel):
     checkpoint: str = Field(
-        min_length=1, max_length=4096, description="a local save_pretrained directory (relative: to the repo root)"
+        min_length=1, max_length=4096,
+        description="a local checkpoint directory under the server's reload roots (REFLECTVLM_VLM_RELOAD_ROOTS, "
+        "REFLECTVLM_DYN_RELOAD_ROOTS); relative: under those roots",
     )
 
 

@@ -72,6 +72,18 @@ class SimWorkerSettings(ServiceSettings):
     max_image_size: int = Field(
         1024, ge=MIN_IMAGE_SIDE, le=MAX_IMAGE_SIDE, description="largest image side a request may ask for"
     )
+    state_key: SecretStr | None = Field(
+        None, description="sign state tokens with this key (HMAC-SHA256) and refuse unsigned or edited ones; "
+        "give every replica of a fleet the same key (unset: tokens are not signed)"
+    )
+
+    @field_validator("state_key", mode="before")
+    @classmethod
+    def _empty_key_is_none(cls, value: Any) -> Any:
+        return None if isinstance(value, str) and not value.strip() else value
+
+    def state_key_bytes(self) -> bytes | None:
+        return self.state_key.get_secret_value().encode() if self.state_key else None
 
     @model_validator(mode="after")
     def _default_fits(self) -> SimWorkerSettings:
@@ -162,11 +174,75 @@ __all__ = [
 
 
 from pathlib import Path  # noqa: E402
+from typing import Annotated  # noqa: E402
+
+from pydantic_settings import NoDecode  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parents[2]  # the parent of the ``services`` package
+DEFAULT_RELOAD_ROOTS = ("models", "runs")  # the shipped checkpoints, and what DAgger and training write
 
 
-class VLMServerSettings(ServiceSettings):
+def _path_list(value: Any) -> Any:
+    """A list of paths from the environment: a JSON list, or comma-separated."""
+    if isinstance(value, str):
+        text = value.strip()
+        if text.startswith("["):
+            import json
+
+            try:
+                return json.loads(text)
+            except ValueError as exc:
+                raise ValueError(f"not a JSON list of paths ({exc}); or give them comma-separated") from exc
+        return [part.strip() for part in text.split(",") if part.strip()]
+    return value
+
+
+class ModelServerSettings(BaseSettings):
+    """What both model servers (vlm_server, dynamics_server) have besides the common
+    fields of :class:`ServiceSettings`: the checkpoint served at start (each server
+    gives its own default) and who may swap it with ``POST /admin/reload``, from where.
+    A mixin, listed before ``ServiceSettings`` (``class X(ModelServerSettings,
+    ServiceSettings)``), so the service classes stay the direct subclasses of
+    ``ServiceSettings`` and the common fields come first."""
+
+    checkpoint: str
+
+    reload_roots: Annotated[list[str], NoDecode] = Field(
+        default_factory=lambda: list(DEFAULT_RELOAD_ROOTS),
+        description="directories POST /admin/reload may load checkpoints from (comma-separated or a JSON list; "
+        "relative: to the repo root); a relative checkpoint resolves under them, first match wins; a path "
+        "outside them (through a symlink or `..` too) is a 403; empty: no reloads",
+    )
+    allow_unauthenticated_reload: bool = Field(
+        False,
+        description="allow POST /admin/reload when no auth_token is set (else it is a 403 until a token is set); "
+        "with a token set, the token's holders may always reload",
+    )
+
+    @field_validator("reload_roots", mode="before")
+    @classmethod
+    def _split_roots(cls, value: Any) -> Any:
+        return _path_list(value)
+
+    @field_validator("reload_roots")
+    @classmethod
+    def _check_roots(cls, value: list[str]) -> list[str]:
+        for root in value:
+            if not root.strip() or "\x00" in root:
+                raise ValueError(f"every reload root must be a directory path, got {root!r}")
+        return [root.strip() for root in value]
+
+    def checkpoint_path(self, checkpoint: str | None = None) -> Path:
+        """``checkpoint`` (default: this setting) as a path; relative resolves against the repo root."""
+        path = Path(checkpoint if checkpoint is not None else self.checkpoint).expanduser()
+        return path if path.is_absolute() else REPO_ROOT / path
+
+    def reload_root_paths(self) -> list[Path]:
+        """The reload roots as absolute paths (relative ones under the repo root), not yet resolved."""
+        return [path if (path := Path(root)).is_absolute() else REPO_ROOT / path for root in self.reload_roots]
+
+
+class VLMServerSettings(ModelServerSettings, ServiceSettings):
     """Settings of the vlm_server service (``REFLECTVLM_VLM_*``)."""
 
     model_config = SettingsConfigDict(env_prefix="REFLECTVLM_VLM_", extra="ignore", case_sensitive=False)
@@ -183,7 +259,11 @@ class VLMServerSettings(ServiceSettings):
         description="how long the first request of a batch waits for others (milliseconds); 0 = greedy: a batch "
         "starts at once with what is queued, and requests arriving meanwhile form the next one",
     )
-    max_queue: int = Field(256, ge=1, description="score requests waiting at most; more are answered 503 + Retry-After")
+    max_queue: int = Field(
+        256, ge=1,
+        description="requests waiting at most (propose, reflect and chat completions share the queue); more are "
+        "answered 503 + Retry-After",
+    )
     torch_threads: int = Field(2, ge=1, le=256, description="torch intra-op threads for the model")
     image_max_side: int = Field(
         1024, ge=MIN_IMAGE_SIDE, le=4096, description="largest width or height of an image a request may send"
@@ -192,20 +272,20 @@ class VLMServerSettings(ServiceSettings):
     dtype: Literal["float32", "float16", "bfloat16"] = Field(
         "float32", description="weights and activations (float16 or bfloat16 halve a real LLaVA-1.5's memory on a GPU)"
     )
-
-    def checkpoint_path(self, checkpoint: str | None = None) -> Path:
-        """``checkpoint`` (default: this setting) as a path; relative resolves against the repo root."""
-        path = Path(checkpoint if checkpoint is not None else self.checkpoint).expanduser()
-        return path if path.is_absolute() else REPO_ROOT / path
-
-
-__all__ += ["REPO_ROOT", "VLMServerSettings"]
+    max_prompt_chars: int = Field(
+        8192, ge=16, le=1_000_000,
+        description="longest prompt /v1/chat/completions takes: characters of the user messages' text (images "
+        "not counted); longer is a 413",
+    )
 
 
+__all__ += ["DEFAULT_RELOAD_ROOTS", "REPO_ROOT", "ModelServerSettings", "VLMServerSettings"]
 
 
 
-class DynamicsServerSettings(ServiceSettings):
+
+
+class DynamicsServerSettings(ModelServerSettings, ServiceSettings):
     """Settings of the dynamics_server service (``REFLECTVLM_DYN_*``)."""
 
     model_config = SettingsConfigDict(env_prefix="REFLECTVLM_DYN_", extra="ignore", case_sensitive=False)
@@ -245,11 +325,6 @@ class DynamicsServerSettings(ServiceSettings):
             raise ValueError(f"default_inference_steps ({self.default_inference_steps}) must be <= "
                              f"max_inference_steps ({self.max_inference_steps})")
         return self
-
-    def checkpoint_path(self, checkpoint: str | None = None) -> Path:
-        """``checkpoint`` (default: this setting) as a path; relative resolves against the repo root."""
-        path = Path(checkpoint if checkpoint is not None else self.checkpoint).expanduser()
-        return path if path.is_absolute() else REPO_ROOT / path
 
 
 __all__ += ["DynamicsServerSettings"]

@@ -11,7 +11,7 @@ from fastapi import FastAPI
 from prometheus_client import Counter, Gauge, Histogram
 
 from services.common.actions import parse_action
-from services.common.http import ClientError, NotReady, create_app
+from services.common.http import ClientError, NotReady, ThreadLane, create_app
 from services.common.schemas import (
     DescribeRequest,
     DescribeResponse,
@@ -31,11 +31,16 @@ from services.common.version import VERSION
 from .assembly.state import StateTokenError
 from .simulator import Simulator, TaskError
 
+# Threads that wait for the simulator at once. Its MuJoCo work runs on one thread of
+# its own, so more would only wait; two keep the next call queued behind the current.
+SIMULATION_THREADS = 2
+
 
 def create_sim_app(settings: SimWorkerSettings | None = None, simulator: Simulator | None = None) -> FastAPI:
     settings = settings or load_settings(SimWorkerSettings)
     size = (settings.default_image_size, settings.default_image_size)
-    sim = simulator or Simulator(cache_size=settings.model_cache_size, default_image_size=size)
+    sim = simulator or Simulator(cache_size=settings.model_cache_size, default_image_size=size,
+                                 state_key=settings.state_key_bytes())
     @asynccontextmanager
     async def lifespan(_app: FastAPI):
         try:
@@ -99,35 +104,39 @@ def create_sim_app(settings: SimWorkerSettings | None = None, simulator: Simulat
             actions_total.labels(verb, str(done).lower()).inc()
         return result
 
+    # Simulation calls wait on a lane of their own, not in the pool sync routes share,
+    # so the probes answer however many calls are waiting for the simulator.
+    lane = ThreadLane("simulation", SIMULATION_THREADS)
+
     @app.post("/v1/reset", response_model=ResetResponse, tags=["simulator"])
-    def reset(req: ResetRequest) -> ResetResponse:
+    async def reset(req: ResetRequest) -> ResetResponse:
         """New episode: random board pose and table spots from ``init_seed``; the goal
         image is the board fully assembled."""
-        return call(sim.reset, req.task, req.init_seed, image_size(req.image_size))
+        return await lane.run(call, sim.reset, req.task, req.init_seed, image_size(req.image_size))
 
     @app.post("/v1/step", response_model=StepResponse, tags=["simulator"])
-    def step(req: StepRequest) -> StepResponse:
+    async def step(req: StepRequest) -> StepResponse:
         """Execute one action from ``state``; a failed precondition spends the step
         (``executed: false`` with a reason)."""
-        return timed_action([req.action], sim.step, req.task, req.state, req.action, image_size(req.image_size))
+        return await lane.run(timed_action, [req.action], sim.step, req.task, req.state, req.action,
+                              image_size(req.image_size))
 
     @app.post("/v1/rollout", response_model=RolloutResponse, tags=["simulator"])
-    def rollout(req: RolloutRequest) -> RolloutResponse:
+    async def rollout(req: RolloutRequest) -> RolloutResponse:
         """Execute a plan from ``state`` (reflection with the simulator, MCTS)."""
-        return timed_action(
-            req.actions, sim.rollout, req.task, req.state, req.actions, image_size(req.image_size), req.return_frames
-        )
+        return await lane.run(timed_action, req.actions, sim.rollout, req.task, req.state, req.actions,
+                              image_size(req.image_size), req.return_frames)
 
     @app.post("/v1/expert", response_model=ExpertResponse, tags=["simulator"])
-    def expert(req: ExpertRequest) -> ExpertResponse:
+    async def expert(req: ExpertRequest) -> ExpertResponse:
         """The privileged oracle (Algorithm 3): its action, every acceptable action,
         and the statuses it decided from."""
-        return call(sim.expert, req.task, req.state)
+        return await lane.run(call, sim.expert, req.task, req.state)
 
     @app.post("/v1/describe", response_model=DescribeResponse, tags=["simulator"])
-    def describe(req: DescribeRequest) -> DescribeResponse:
+    async def describe(req: DescribeRequest) -> DescribeResponse:
         """The board: pieces, colours, dependency edges, size."""
-        return call(sim.describe, req.task)
+        return await lane.run(call, sim.describe, req.task)
 
     app.state.simulator = sim
     return app

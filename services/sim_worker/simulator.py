@@ -52,8 +52,10 @@ class Simulator:
     EGL context can be current in one thread only, and physics is CPU-bound, so a
     process serves one call at a time (scale with processes)."""
 
-    def __init__(self, cache_size: int = 16, default_image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE):
+    def __init__(self, cache_size: int = 16, default_image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE,
+                 state_key: bytes | None = None):
         self.cache_size = cache_size
+        self.state_key = state_key  # sign every state token and refuse tokens without this key's signature
         self.default_image_size = default_image_size
         self._envs: OrderedDict[TaskConfig, AssemblyEnv] = OrderedDict()  # touched on the sim thread only
         self.cache_hits = 0
@@ -146,7 +148,7 @@ class Simulator:
         started = time.perf_counter()
         goal, image = env.reset(init_seed, self._size(image_size))
         return ResetResponse(
-            state=token_to_text(env.token()),
+            state=token_to_text(env.token(), self.state_key),
             goal_image=encode_image(goal),
             image=encode_image(image),
             colors=list(env.colors),
@@ -157,7 +159,7 @@ class Simulator:
     def _step(self, task: TaskSpec, state: str, action: str, image_size: tuple[int, int] | None = None) -> StepResponse:
         env = self._scene(task)
         parsed = parse_action(action, env.colors)
-        env.load(text_to_token(state))
+        env.load(text_to_token(state, self.state_key))
         started = time.perf_counter()
         outcome = env.apply(parsed)
         physics_ms = 1000 * (time.perf_counter() - started)
@@ -165,7 +167,7 @@ class Simulator:
         image = env.render(self._size(image_size))
         render_ms = 1000 * (time.perf_counter() - started)
         return StepResponse(
-            state=token_to_text(env.token()),
+            state=token_to_text(env.token(), self.state_key),
             image=encode_image(image),
             executed=outcome.executed,
             reason=outcome.reason,
@@ -183,7 +185,7 @@ class Simulator:
     ) -> RolloutResponse:
         env = self._scene(task)
         parsed = [parse_action(a, env.colors) for a in actions]  # all valid before anything runs
-        env.load(text_to_token(state))
+        env.load(text_to_token(state, self.state_key))
         size = self._size(image_size)
         executed, reasons, frames, physics_steps = [], [], [], 0
         for action in parsed:
@@ -195,7 +197,7 @@ class Simulator:
                 frames.append(encode_image(env.render(size)))
         image = frames[-1] if return_frames else encode_image(env.render(size))
         return RolloutResponse(
-            state=token_to_text(env.token()),
+            state=token_to_text(env.token(), self.state_key),
             image=image,
             frames=frames if return_frames else None,
             executed=executed,
@@ -206,7 +208,7 @@ class Simulator:
 
     def _expert(self, task: TaskSpec, state: str) -> ExpertResponse:
         env = self._scene(task)
-        env.load(text_to_token(state))
+        env.load(text_to_token(state, self.state_key))
         decision = env.expert()
         return ExpertResponse(
             action=decision.action,

@@ -4,7 +4,9 @@ models and call :mod:`.service` and the batcher (:mod:`services.common.model_app
 * ``POST /v1/propose``, ``POST /v1/reflect``: constrained decoding over every legal
   action; concurrent calls share one forward pass (bounded wait, bounded queue; a
   full queue is a 503 with ``Retry-After``).
-* ``POST /v1/chat/completions``, ``GET /v1/models``: an OpenAI-compatible subset.
+* ``POST /v1/chat/completions``, ``GET /v1/models``: an OpenAI-compatible subset. A
+  chat waits in the same bounded queue as the score requests (full: 503 +
+  ``Retry-After``); a prompt over ``max_prompt_chars`` is a 413.
 * ``POST /admin/reload``: load another checkpoint and swap it in; on failure the old
   one keeps serving.
 
@@ -29,28 +31,33 @@ from services.common.schemas import (
     ChatCompletionResponse,
     ChatResponseMessage,
     ChatUsage,
+    ErrorResponse,
     ModelCard,
     ModelList,
     PolicyResponse,
     ProposeRequest,
     ReflectRequest,
 )
-from services.common.settings import VLMServerSettings, load_settings
+from services.common.settings import VLMServerSettings, env_var, load_settings
 from services.common.version import VERSION
 
 from .model import ModelLoadError, VLMPolicy
 from .service import (
     ChatInputError,
+    GenerateRequest,
+    PromptTooLong,
     chat_inputs,
     count_tokens,
     load_policy,
     policy_response,
     propose_score_request,
     reflect_score_request,
+    run_batch,
     warm_up_request,
 )
 
 OWNER = "reflectvlm"
+TOO_LONG = {413: {"model": ErrorResponse, "description": "the prompt is longer than the server's limit"}}
 logger = logging.getLogger("reflectvlm.vlm")
 
 
@@ -63,13 +70,20 @@ def create_vlm_app(settings: VLMServerSettings | None = None, policy: VLMPolicy 
         load=lambda path: load_policy(path, True, settings.device, settings.dtype),
         warm_up=lambda current: current.score([warm_up_request()]),
         load_errors=(ModelLoadError,), model=policy, logger=logger,
+        batcher_options={"run": run_batch},  # chats (GenerateRequest) share the queue and its limit
     )
     app = server.app
     serving = server.serving
+    prompt_limit_var = env_var(VLMServerSettings, "max_prompt_chars")
 
     @app.exception_handler(ChatInputError)
     async def _on_chat_input(_request: Request, exc: ChatInputError) -> JSONResponse:
         return JSONResponse({"error": str(exc)}, status_code=422)
+
+    @app.exception_handler(PromptTooLong)
+    async def _on_prompt_too_long(_request: Request, exc: PromptTooLong) -> JSONResponse:
+        return JSONResponse({"error": f"{exc} (the server's {prompt_limit_var}); send a shorter prompt"},
+                            status_code=413)
 
     async def score(score_request) -> tuple[list[tuple[str, float]], str]:
         result = await server.submit(score_request)
@@ -95,19 +109,21 @@ def create_vlm_app(settings: VLMServerSettings | None = None, policy: VLMPolicy 
         return policy_response(ranked, req.top_k, version, time.perf_counter() - started)
 
     @app.post("/v1/chat/completions", response_model=ChatCompletionResponse, tags=["openai"],
-              responses={**INVALID, **UNAVAILABLE})
+              responses={**INVALID, **TOO_LONG, **UNAVAILABLE})
     async def chat_completions(req: ChatCompletionRequest) -> ChatCompletionResponse:
         """OpenAI-compatible chat (greedy, no streaming, one choice). Images come as
-        ``image_url`` data URLs; the text of the user messages is the prompt."""
+        ``image_url`` data URLs; the text of the user messages is the prompt. Chats
+        wait in the same bounded queue as propose and reflect."""
         current = serving()
-        inputs = await asyncio.to_thread(chat_inputs, req, settings.image_max_side)
-        content = await asyncio.to_thread(current.generate, inputs.prompt, inputs.images, inputs.max_new_tokens)
-        prompt_tokens = count_tokens(current, inputs.prompt)
-        completion_tokens = count_tokens(current, content) if content else 0
+        inputs = await asyncio.to_thread(chat_inputs, req, settings.image_max_side, settings.max_prompt_chars)
+        result = await server.submit(GenerateRequest(inputs.prompt, inputs.images, inputs.max_new_tokens))
+        content = result.value
+        prompt_tokens, completion_tokens = await asyncio.to_thread(
+            lambda: (count_tokens(current, inputs.prompt), count_tokens(current, content) if content else 0))
         return ChatCompletionResponse(
             id=f"chatcmpl-{uuid.uuid4().hex}",
             created=int(time.time()),
-            model=current.model_version,
+            model=result.model_version,
             choices=[ChatChoice(index=0, message=ChatResponseMessage(content=content), finish_reason="stop")],
             usage=ChatUsage(prompt_tokens=prompt_tokens, completion_tokens=completion_tokens,
                             total_tokens=prompt_tokens + completion_tokens),

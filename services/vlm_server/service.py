@@ -7,7 +7,11 @@ and back. No HTTP here: errors are :class:`ActionError` / :class:`ImageError` /
   and bounded, history and plan parsed against the board's colours, the paper's
   prompt, every legal action as a candidate.
 * :func:`chat_inputs` turns OpenAI chat messages into one prompt with an image
-  token where each image was.
+  token where each image was (refusing one over the prompt limit before any image
+  is decoded).
+* :func:`run_batch` is what the batcher runs: the score requests of a batch in one
+  forward pass, each :class:`GenerateRequest` (a chat) on its own, so chats wait in
+  the same bounded queue as ``/v1/propose`` and ``/v1/reflect``.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -40,6 +45,17 @@ DEFAULT_CHAT_TOKENS = 16
 
 class ChatInputError(ValueError):
     """Chat messages this server cannot turn into a prompt (the message says why)."""
+
+
+class PromptTooLong(ChatInputError):
+    """A chat prompt over the server's limit (``chars`` came, ``limit`` allowed)."""
+
+    def __init__(self, chars: int, limit: int) -> None:
+        super().__init__(f"the prompt is too long: {chars} characters of user message text, at most {limit} allowed")
+        self.chars = chars
+        self.limit = limit
+
+
 WARM_UP_COLORS = ("blue", "red")
 WARM_UP_SIDE = 224
 
@@ -112,12 +128,13 @@ class ChatInputs:
     max_new_tokens: int
 
 
-def chat_inputs(req: ChatCompletionRequest, max_side: int) -> ChatInputs:
+def chat_inputs(req: ChatCompletionRequest, max_side: int, max_prompt_chars: int | None = None) -> ChatInputs:
     """The text parts of the user messages, in order, with an image token where
     each image part is (parts joined by a space, messages by a newline). Only
-    ``data:image/png;base64`` URLs are accepted: nothing is fetched."""
-    messages, images = [], []
-    n_image = 0
+    ``data:image/png;base64`` URLs are accepted: nothing is fetched. A prompt whose
+    text (image tokens not counted) is longer than ``max_prompt_chars`` is a
+    :class:`PromptTooLong`, raised before any image is decoded."""
+    messages, image_urls = [], []
     for m_index, message in enumerate(req.messages):
         if message.role != "user" or message.content is None:
             continue
@@ -132,13 +149,8 @@ def chat_inputs(req: ChatCompletionRequest, max_side: int) -> ChatInputs:
                         f"{where}: only 'data:image/png;base64,...' image URLs are accepted (this server fetches "
                         f"nothing from the network), got {url[:60]!r}"
                     )
-                try:
-                    payload = data_url_to_payload(url)
-                except ImageError as exc:
-                    raise ImageError(f"{where}: {exc}") from exc
-                images.append(decode_field(payload, f"{where}.image_url", max_side))
+                image_urls.append((where, url))
                 texts.append(prompts.IMAGE_TOKEN)
-                n_image += 1
             else:
                 text = part if isinstance(part, str) else part.text
                 if prompts.IMAGE_TOKEN in text:
@@ -151,8 +163,46 @@ def chat_inputs(req: ChatCompletionRequest, max_side: int) -> ChatInputs:
     prompt = "\n".join(m for m in messages if m)
     if not prompt.strip():
         raise ChatInputError("the messages hold no user text or image: expected at least one user message with content")
+    chars = len(prompt) - len(prompts.IMAGE_TOKEN) * len(image_urls)
+    if max_prompt_chars is not None and chars > max_prompt_chars:
+        raise PromptTooLong(chars, max_prompt_chars)
+    images = []
+    for where, url in image_urls:
+        try:
+            payload = data_url_to_payload(url)
+        except ImageError as exc:
+            raise ImageError(f"{where}: {exc}") from exc
+        images.append(decode_field(payload, f"{where}.image_url", max_side))
     max_tokens = req.max_completion_tokens or req.max_tokens or DEFAULT_CHAT_TOKENS
     return ChatInputs(prompt, images, max_tokens)
+
+
+@dataclass
+class GenerateRequest:
+    """One chat completion in the batcher's queue: greedy decoding from ``prompt``."""
+
+    prompt: str
+    images: list[np.ndarray]
+    max_new_tokens: int
+
+
+def run_batch(policy: VLMPolicy, requests: Sequence[ScoreRequest | GenerateRequest]) -> list[Any]:
+    """What the VLM batcher runs on a batch: every :class:`ScoreRequest` in one
+    ``policy.score`` forward pass (its answer: the ranked candidates), each
+    :class:`GenerateRequest` on its own (its answer: the generated text), answers in
+    the order of ``requests``."""
+    unknown = [type(r).__name__ for r in requests if not isinstance(r, (ScoreRequest, GenerateRequest))]
+    if unknown:
+        raise TypeError(f"the VLM batcher runs ScoreRequest and GenerateRequest, got {', '.join(unknown)}")
+    answers: list[Any] = [None] * len(requests)
+    scored = [i for i, r in enumerate(requests) if isinstance(r, ScoreRequest)]
+    if scored:
+        for i, ranked in zip(scored, policy.score([requests[i] for i in scored]), strict=True):
+            answers[i] = ranked
+    for i, request in enumerate(requests):
+        if isinstance(request, GenerateRequest):
+            answers[i] = policy.generate(request.prompt, request.images, request.max_new_tokens)
+    return answers
 
 
 def count_tokens(policy: VLMPolicy, text: str) -> int:
@@ -214,6 +264,8 @@ __all__ = [
     "LocalPolicy",
     "ChatInputError",
     "ChatInputs",
+    "GenerateRequest",
+    "PromptTooLong",
     "chat_inputs",
     "check_actions",
     "count_tokens",
@@ -222,5 +274,6 @@ __all__ = [
     "policy_response",
     "propose_score_request",
     "reflect_score_request",
+    "run_batch",
     "warm_up_request",
 ]

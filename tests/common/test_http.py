@@ -6,6 +6,8 @@ import io
 import json
 import logging
 import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
 
 import httpx
 import pytest
@@ -65,6 +67,10 @@ def build_app(ready: Readiness | None = None, **settings_overrides) -> FastAPI:
     def item(item_id: int) -> dict:
         return {"item_id": item_id}
 
+    @app.get("/client-error-nan")
+    def client_error_nan() -> dict:
+        raise ClientError(422, "a value that is not a finite number", detail={"got": [float("nan"), float("-inf")]})
+
     return app
 
 
@@ -101,7 +107,7 @@ def test_readyz_503_then_200(client: httpx.Client, ready: Readiness) -> None:
     ready.reason = "loading checkpoint"
     resp = client.get("/readyz")
     assert resp.status_code == 503
-    assert resp.json() == {"status": "not ready", "reason": "loading checkpoint"}
+    assert resp.json() == {"status": "not ready", "reason": "loading checkpoint", "final": False}
 
     ready.reason = None
     ready.ready = True
@@ -186,6 +192,35 @@ def test_client_error(client: httpx.Client) -> None:
     resp = client.get("/client-error")
     assert resp.status_code == 409
     assert resp.json() == {"error": "state token does not fit this task", "detail": {"expected": "v1"}}
+
+
+@pytest.mark.parametrize("literal", ["NaN", "Infinity", "-Infinity"])
+def test_non_finite_number_in_a_body_is_a_422_that_echoes_it_as_a_string(client: httpx.Client, literal) -> None:
+    # JSON has no NaN/Infinity but Python's parser accepts them: the 422 must still serialise
+    body = '{"task": {"seed": 0, "failure_rate": LITERAL}, "state": "AAAA", "action": "done"}'
+    body = body.replace("LITERAL", literal)
+    resp = client.post("/v1/step", content=body, headers={"content-type": "application/json"})
+    assert resp.status_code == 422, resp.text
+    assert resp.json()["error"] == "invalid request"
+    (item,) = resp.json()["detail"]
+    assert item["field"] == "body.task.failure_rate" and item["got"] == literal and item["message"], item
+
+
+def test_client_error_detail_with_non_finite_numbers_is_json(client: httpx.Client) -> None:
+    resp = client.get("/client-error-nan")
+    assert resp.status_code == 422, resp.text
+    assert resp.json()["detail"] == {"got": ["NaN", "-Infinity"]}
+
+
+def test_validation_detail_is_json_safe() -> None:
+    nan, inf = float("nan"), float("inf")
+    detail = validation_detail([
+        {"type": "finite_number", "loc": ("body", "x"), "msg": "bad", "input": nan},
+        {"type": "x", "loc": ("body", "y"), "msg": "bad", "input": {"a": [nan, inf, 1.5], "b": -inf}},
+    ])
+    json.dumps(detail, allow_nan=False)  # strict JSON
+    assert detail[0]["got"] == "NaN"
+    assert detail[1]["got"] == {"a": ["NaN", "Infinity", 1.5], "b": "-Infinity"}
 
 
 def test_client_error_needs_4xx() -> None:
@@ -283,6 +318,40 @@ def test_concurrent_requests(client: httpx.Client) -> None:
     for t in threads:
         t.join()
     assert results == [200] * 20
+
+
+def test_probes_answer_while_every_thread_of_the_sync_routes_is_busy() -> None:
+    """Sync routes share one thread pool (40 threads); the probes must not queue behind them."""
+    app = create_app("test-service", "0.0.1", load_settings(SimWorkerSettings, auth_token=None),
+                     ready_check=lambda: True)
+    release, busy = threading.Event(), []
+
+    @app.get("/block")
+    def block() -> dict:
+        busy.append(1)
+        release.wait(60)
+        return {}
+
+    with serve_app(app) as url, ThreadPoolExecutor(48) as pool:
+        calls = [pool.submit(httpx.get, f"{url}/block", timeout=90) for _ in range(48)]
+        try:
+            deadline = time.monotonic() + 30
+            while len(busy) < 40 and time.monotonic() < deadline:  # every thread of the pool taken
+                time.sleep(0.05)
+            timings = {}
+            for path in ("/healthz", "/readyz", "/metrics"):
+                started = time.perf_counter()
+                try:
+                    status = httpx.get(f"{url}{path}", timeout=3).status_code
+                except httpx.TimeoutException:
+                    status = None
+                timings[path] = (status, time.perf_counter() - started)
+        finally:
+            release.set()
+        assert [c.result().status_code for c in calls] == [200] * 48
+    assert len(busy) == 48
+    for path, (status, seconds) in timings.items():
+        assert status == 200 and seconds < 0.5, (path, status, seconds)
 
 
 def test_validation_detail_truncates_big_inputs() -> None:

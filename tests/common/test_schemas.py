@@ -159,3 +159,33 @@ def test_responses_round_trip_and_tolerate_new_fields() -> None:
     )
     assert DescribeResponse.model_validate_json(desc.model_dump_json()).edges == [("red", "blue")]
     assert ErrorResponse(error="x").model_dump() == {"error": "x", "detail": None, "request_id": None}
+
+
+def test_task_spec_refuses_an_unsupported_generator_version_listing_the_supported_ones() -> None:
+    from services.sim_worker.assembly.generator import SUPPORTED_GENERATOR_VERSIONS
+
+    assert TaskSpec(seed=0, generator_version=SUPPORTED_GENERATOR_VERSIONS[0]).generator_version == 1
+    listed = ", ".join(str(v) for v in SUPPORTED_GENERATOR_VERSIONS)
+    for bad in (0, 2, 99):
+        with pytest.raises(ValidationError, match=rf"generator_version {bad} is not supported.*supported: {listed}"):
+            TaskSpec(seed=0, generator_version=bad)
+    schema = TaskSpec.model_json_schema()["properties"]["generator_version"]
+    assert schema["enum"] == list(SUPPORTED_GENERATOR_VERSIONS)
+
+
+def test_seeds_are_bounded_by_what_the_state_token_carries() -> None:
+    from services.sim_worker.assembly.state import MAX_SEED
+
+    assert MAX_SEED == 2**63 - 1
+    top = ResetRequest.model_validate({"task": {"seed": MAX_SEED}, "init_seed": MAX_SEED})
+    assert top.init_seed == top.task.seed == MAX_SEED
+    for body in ({"task": {"seed": 0}, "init_seed": MAX_SEED + 1}, {"task": {"seed": 0}, "init_seed": 2**64},
+                 {"task": {"seed": MAX_SEED + 1}, "init_seed": 0}):
+        with pytest.raises(ValidationError, match=f"less than or equal to {MAX_SEED}"):
+            ResetRequest.model_validate(body)
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), float("-inf")])
+def test_requests_refuse_non_finite_numbers(value) -> None:
+    with pytest.raises(ValidationError, match="finite number"):
+        TaskSpec(seed=0, failure_rate=value)

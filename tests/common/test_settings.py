@@ -97,6 +97,7 @@ def test_env_var_names() -> None:
         "REFLECTVLM_SIM_MODEL_CACHE_SIZE",
         "REFLECTVLM_SIM_DEFAULT_IMAGE_SIZE",
         "REFLECTVLM_SIM_MAX_IMAGE_SIZE",
+        "REFLECTVLM_SIM_STATE_KEY",
     }
 
 

@@ -130,8 +130,9 @@ def deployment(checkpoints, request_log, tmp_path_factory):
         start("vlm_server", create_vlm_app(VLMServerSettings(
             auth_token=SERVICE_TOKEN, checkpoint=str(checkpoints["vlm_default"]), torch_threads=1, **common)),
             SERVICE_TOKEN)
-        start("dynamics_server", create_dynamics_app(DynamicsServerSettings(
-            auth_token=SERVICE_TOKEN, checkpoint=str(checkpoints["dyn"]), torch_threads=1, **common)), SERVICE_TOKEN)
+        start("dynamics_server", create_dynamics_app(DynamicsServerSettings(  # reloads its tmp checkpoint too
+            auth_token=SERVICE_TOKEN, checkpoint=str(checkpoints["dyn"]), torch_threads=1,
+            reload_roots=[str(checkpoints["dyn"].parent)], **common)), SERVICE_TOKEN)
         orch = OrchestratorSettings(
             auth_token=API_TOKEN, service_auth_token=SERVICE_TOKEN, redis_url=REDIS_URL, redis_prefix=prefix,
             runs_dir=str(tmp_path_factory.mktemp("deploy-runs")), sim_urls=[dep.urls["sim_worker"]],
@@ -184,6 +185,20 @@ def test_admin_reload_accepts_the_token(deployment, checkpoints, name) -> None:
     resp = httpx.post(url, json={"checkpoint": checkpoint}, headers=deployment.headers(name), timeout=120)
     assert resp.status_code == 200, resp.text
     assert resp.json()["model_version"] == resp.json()["previous_version"]
+
+
+@pytest.mark.parametrize("name", ["vlm_server", "dynamics_server"])
+def test_admin_reload_with_the_token_loads_only_under_the_reload_roots(deployment, name, tmp_path) -> None:
+    url = f"{deployment.urls[name]}/admin/reload"
+    for checkpoint in ("/etc", str(tmp_path / "nothing-here"), "../../../../../../etc", "~root"):
+        body = {"checkpoint": checkpoint}
+        assert httpx.post(url, json=body, timeout=10).status_code == 401  # the token first, before any path
+        resp = httpx.post(url, json=body, headers=deployment.headers(name), timeout=60)
+        if checkpoint.startswith("~"):  # a name under a root (no home expansion), which is not there
+            assert resp.status_code == 422 and "does not exist" in resp.text, resp.text
+            continue
+        assert resp.status_code == 403, f"{checkpoint}: {resp.status_code} {resp.text}"
+        assert "_RELOAD_ROOTS" in resp.json()["error"] and "exist" not in resp.json()["error"], resp.text
 
 
 def test_orchestrator_api_accepts_the_token(deployment) -> None:

@@ -265,8 +265,14 @@ def test_full_queue_is_a_503_with_retry_after(tiny_checkpoint, model) -> None:
 # --------------------------------------------------------------------------- reload and readiness
 
 
+def reloadable(checkpoint: Path | str, *roots: Path, **kw) -> DynamicsServerSettings:
+    """Settings of a server without a token that may reload checkpoints under ``roots``."""
+    return settings_for(checkpoint, reload_roots=[str(r) for r in roots], allow_unauthenticated_reload=True, **kw)
+
+
 def test_reload_swaps_and_a_bad_path_keeps_the_old(tiny_checkpoint, tiny_checkpoint_b, model, tmp_path) -> None:
-    with serve_app(create_dynamics_app(settings_for(tiny_checkpoint), model=model)) as url:
+    settings = reloadable(tiny_checkpoint, tiny_checkpoint_b.parent, tmp_path)
+    with serve_app(create_dynamics_app(settings, model=model)) as url:
         wait_for_http(f"{url}/readyz", timeout=60)
         with httpx.Client(base_url=url, timeout=60) as http:
             before = post_ok(http, body())
@@ -280,6 +286,22 @@ def test_reload_swaps_and_a_bad_path_keeps_the_old(tiny_checkpoint, tiny_checkpo
             assert after["image"]["data"] != before["image"]["data"]
 
 
+def test_reload_is_disabled_without_a_token_and_kept_under_its_roots(tiny_checkpoint_b, model, tmp_path) -> None:
+    body = {"checkpoint": str(tiny_checkpoint_b)}
+    with serve_app(create_dynamics_app(settings_for(tiny_checkpoint_b, reload_roots=[str(tmp_path)]),
+                                       model=model)) as url:
+        resp = httpx.post(f"{url}/admin/reload", json=body, timeout=60)
+        assert resp.status_code == 403, resp.text
+        assert "REFLECTVLM_DYN_AUTH_TOKEN" in resp.text and "REFLECTVLM_DYN_ALLOW_UNAUTHENTICATED_RELOAD" in resp.text
+    with serve_app(create_dynamics_app(reloadable(tiny_checkpoint_b, tmp_path), model=model)) as url:
+        wait_for_http(f"{url}/readyz", timeout=60)
+        outside = [str(tiny_checkpoint_b), str(tiny_checkpoint_b.parent / "missing"), "../../etc"]
+        answers = [httpx.post(f"{url}/admin/reload", json={"checkpoint": c}, timeout=60) for c in outside]
+        assert [a.status_code for a in answers] == [403] * 3, [a.text for a in answers]
+        assert "REFLECTVLM_DYN_RELOAD_ROOTS" in answers[0].text and "exist" not in answers[1].text
+        assert httpx.post(f"{url}/admin/reload", json={"checkpoint": "~g"}, timeout=60).status_code == 422
+
+
 def post_ok_reload(http: httpx.Client, checkpoint: Path) -> dict:
     resp = http.post("/admin/reload", json={"checkpoint": str(checkpoint)})
     assert resp.status_code == 200, resp.text
@@ -287,7 +309,7 @@ def post_ok_reload(http: httpx.Client, checkpoint: Path) -> dict:
 
 
 def test_missing_checkpoint_is_not_ready_then_reload_fixes_it(tmp_path, tiny_checkpoint) -> None:
-    with serve_app(create_dynamics_app(settings_for(tmp_path / "no-such-model"))) as url:
+    with serve_app(create_dynamics_app(reloadable(tmp_path / "no-such-model", tiny_checkpoint.parent))) as url:
         resp = wait_not_ready(url, "does not exist")
         assert resp.status_code == 503 and "does not exist" in resp.json()["reason"], resp.text
         assert httpx.get(f"{url}/healthz").status_code == 200

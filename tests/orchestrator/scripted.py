@@ -1,7 +1,9 @@
-"""A scripted policy role for planner tests: what planners do with answers is under
-test, not the model."""
+"""Scripted roles for orchestrator tests: a policy whose answers are chosen by the test
+(what planners do with answers is under test, not the model), and a slow simulator."""
 
 from __future__ import annotations
+
+import time
 
 from services.common.actions import legal_actions
 from services.common.schemas import ActionCandidate, PolicyResponse, ProposeRequest, ReflectRequest
@@ -31,3 +33,18 @@ class ScriptedPolicy:
         self.reflections.append(request)
         best = self.revise(request) if self.revise else request.plan[0]
         return self._answer(best, request.colors, request.top_k)
+
+
+class SlowSim:
+    """The real simulator, every step ``delay`` seconds longer: a slow replica, and
+    episodes long enough to be cut."""
+
+    def __init__(self, sim, delay: float) -> None:
+        self.sim, self.delay = sim, delay
+
+    def __getattr__(self, name):
+        return getattr(self.sim, name)
+
+    def step(self, *args, **kwargs):
+        time.sleep(self.delay)
+        return self.sim.step(*args, **kwargs)

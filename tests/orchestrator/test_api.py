@@ -3,6 +3,7 @@ Redis (a key prefix of its own, deleted afterwards) and the simulator in process
 
 from __future__ import annotations
 
+import json
 import os
 import time
 import uuid
@@ -18,7 +19,7 @@ from orchestrator.store import EpisodeStore  # noqa: E402
 from orchestrator.up import redis_answers  # noqa: E402
 from services.sim_worker.simulator import Simulator  # noqa: E402
 from tests.helpers import free_port  # noqa: E402
-from tests.orchestrator.scripted import ScriptedPolicy  # noqa: E402
+from tests.orchestrator.scripted import ScriptedPolicy, SlowSim  # noqa: E402
 
 REDIS_URL = os.environ.get("REFLECTVLM_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
 TASK = {"seed": 3}  # a small board the expert solves in a few steps
@@ -213,20 +214,6 @@ def test_a_full_queue_is_a_503_with_retry_after(live_server, sim, prefix, tmp_pa
             assert wait_done(base, "episodes", resp.json()["episode_id"])["status"] == "completed"
 
 
-class SlowSim:
-    """The real simulator, with every step taking a while longer (a slow replica)."""
-
-    def __init__(self, sim, delay: float) -> None:
-        self.sim, self.delay = sim, delay
-
-    def __getattr__(self, name):
-        return getattr(self.sim, name)
-
-    def step(self, *args, **kwargs):
-        time.sleep(self.delay)
-        return self.sim.step(*args, **kwargs)
-
-
 def test_shutdown_records_unfinished_episodes_as_failed(sim, prefix, tmp_path) -> None:
     from tests.helpers import serve_app
 
@@ -273,3 +260,59 @@ def test_service_call_metrics_count_outcomes_and_retries() -> None:
                                      {"service": "sim", "path": "/v1/describe"}) == 2
     assert registry.get_sample_value("reflectvlm_orch_service_call_seconds_count",
                                      {"service": "sim", "path": "/v1/describe", "outcome": "unavailable"}) == 1
+
+
+def test_running_records_of_a_replica_without_a_lease_are_marked_interrupted(live_server, sim, prefix, tmp_path):
+    """A replica that died (kill -9) left records running: a live one ends them as it
+    starts; a record of a replica that holds its lease stays running."""
+    store = EpisodeStore(REDIS_URL, prefix=prefix)
+    dead, alive = "gone-host:4242:dead", "other-host:7:alive"
+    store.renew_lease(alive, 60)
+    for ident, replica in (("ep-dead", dead), ("ep-alive", alive)):
+        store.save_episode(ident, {"episode_id": ident, "status": "running", "replica": replica, "steps": []})
+    store.save_evaluation("ev-dead", {"evaluation_id": "ev-dead", "status": "running", "replica": dead})
+    assert set(store.running_records()) == {("episode", "ep-dead"), ("episode", "ep-alive"),
+                                            ("evaluation", "ev-dead")}
+    base = live_server(create_orchestrator_app(settings(prefix, tmp_path, replica_lease_s=3), sim=sim))
+    deadline = time.monotonic() + 10
+    while store.get_episode("ep-dead")["status"] == "running" or store.get_evaluation("ev-dead")["status"] == "running":
+        assert time.monotonic() < deadline, "the dead replica's records were not marked"
+        time.sleep(0.05)
+    for doc in (store.get_episode("ep-dead"), store.get_evaluation("ev-dead")):
+        assert doc["status"] == "interrupted" and dead in doc["reason"] and doc["finished_at"], doc
+    assert store.get_episode("ep-alive")["status"] == "running"
+    assert set(store.running_records()) == {("episode", "ep-alive")}
+
+    resp = httpx.post(f"{base}/v1/evaluations/nope/resume")
+    assert resp.status_code == 404 and "nope" in resp.json()["error"]
+    store.save_evaluation("ev-alive", {"evaluation_id": "ev-alive", "status": "running", "replica": alive})
+    resp = httpx.post(f"{base}/v1/evaluations/ev-alive/resume")
+    assert resp.status_code == 409 and alive in resp.json()["error"], resp.text
+    store.close()
+
+
+def test_a_shutdown_interrupts_an_evaluation_and_another_replica_resumes_it(sim, prefix, tmp_path) -> None:
+    from tests.helpers import serve_app
+
+    body = {"modes": ["random"], "tasks": "seeds:3-8", "seeds": 1, "max_steps": 6, "concurrency": 1}
+    app = create_orchestrator_app(settings(prefix, tmp_path), sim=SlowSim(sim, 0.05))
+    with serve_app(app) as base:
+        created = httpx.post(f"{base}/v1/evaluations", json=body).json()
+        run_dir = tmp_path / "runs" / "evaluations" / created["evaluation_id"]
+        while not (run_dir / "results.jsonl").exists():
+            time.sleep(0.02)
+    store = EpisodeStore(REDIS_URL, prefix=prefix)
+    doc = store.get_evaluation(created["evaluation_id"])
+    assert doc["status"] == "interrupted" and "/resume" in doc["reason"], doc
+    finished = doc["summary"]["modes"]["random"]["episodes"]
+    assert 1 <= finished < 6 and doc["summary"]["episodes_unrun"] == 6 - finished
+
+    with serve_app(create_orchestrator_app(settings(prefix, tmp_path), sim=sim)) as other:
+        resp = httpx.post(f"{other}/v1/evaluations/{created['evaluation_id']}/resume")
+        assert resp.status_code == 202 and resp.json()["status"] == "running", resp.text
+        done = wait_done(other, "evaluations", created["evaluation_id"])
+    assert done["status"] == "completed" and done["resumes"] == 1, done
+    assert done["summary"]["episodes_run_now"] == 6 - finished and done["summary"]["modes"]["random"]["completed"] == 6
+    lines = (run_dir / "results.jsonl").read_text().splitlines()
+    assert len(lines) == 6 and len({json.loads(line)["task"]["seed"] for line in lines}) == 6
+    store.close()

@@ -3,6 +3,12 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
+import threading
+import time
+
+import pytest
 
 from orchestrator.cli import main
 from orchestrator.clients import HttpSimClient
@@ -132,3 +138,82 @@ def test_cli_eval_sends_the_orchestrators_service_token(tmp_path, monkeypatch, c
         assert main([*argv, "--out", str(tmp_path / "with")]) == 0
         accepted = json.loads((tmp_path / "with" / "summary.json").read_text())["modes"]["expert"]
         assert accepted["success_rate"] == 100.0
+
+
+class StopsAtEpisode:
+    """A planner that calls ``action()`` as the ``n``-th episode (of all its copies)
+    starts, and from then on takes ``delay`` s a step (a stop lands mid-episode)."""
+
+    started = 0
+
+    def __init__(self, planner, n, action, delay=0.5):
+        self.planner, self.n, self.action, self.delay, self.slow = planner, n, action, delay, False
+
+    @property
+    def mode(self):
+        return self.planner.mode
+
+    def act(self, obs):
+        if obs.step == 0:
+            type(self).started += 1
+            self.slow = type(self).started >= self.n
+            if type(self).started == self.n:
+                self.action()
+        if self.slow:
+            time.sleep(self.delay)
+        return self.planner.act(obs)
+
+
+def _stopping_run(tmp_path, action, n=2, **options):
+    sim = Simulator()
+    StopsAtEpisode.started = 0
+    summary = evaluate(["expert"], [3, 5, 6, 7], [0],
+                       lambda mode: StopsAtEpisode(create_planner(mode, sim=sim), n, action), lambda: sim, tmp_path,
+                       progress=False, **options)
+    return sim, summary
+
+
+def _rows_once(out_dir):
+    rows = [json.loads(line) for line in (out_dir / "results.jsonl").read_text().splitlines()]
+    keys = [(r["task"]["seed"], r["init_seed"]) for r in rows]
+    assert len(keys) == len(set(keys)) and all(r["status"] == "completed" for r in rows), rows
+    return rows
+
+
+def test_a_stop_starts_nothing_new_lets_the_running_episode_finish_and_a_rerun_runs_the_rest(tmp_path):
+    stop = threading.Event()
+    sim, summary = _stopping_run(tmp_path, stop.set, stop=stop, stop_grace_s=60)
+    assert [r["task"]["seed"] for r in _rows_once(tmp_path)] == [3, 5]  # the second finished within the grace
+    assert summary["stopped"] and summary["episodes_run_now"] == 2 and summary["episodes_unrun"] == 2
+    assert summary["modes"]["expert"]["episodes"] == 2 and summary["modes"]["expert"]["failed"] == 0
+    assert json.loads((tmp_path / "summary.json").read_text())["modes"] == summary["modes"]
+    again = evaluate(["expert"], [3, 5, 6, 7], [0], lambda mode: create_planner(mode, sim=sim), lambda: sim, tmp_path,
+                     progress=False)
+    assert again["episodes_run_now"] == 2 and not again["stopped"] and again["modes"]["expert"]["completed"] == 4
+    assert len(_rows_once(tmp_path)) == 4
+
+
+def test_past_the_grace_a_stop_cuts_the_running_episode_at_a_step_and_writes_nothing_of_it(tmp_path):
+    stop = threading.Event()
+    _, summary = _stopping_run(tmp_path, stop.set, stop=stop, stop_grace_s=0)
+    assert [r["task"]["seed"] for r in _rows_once(tmp_path)] == [3]
+    assert summary["stopped"] and summary["episodes_run_now"] == 1 and summary["episodes_unrun"] == 3
+
+
+def test_a_keyboard_interrupt_cuts_at_once_writes_the_summary_and_is_raised_again(tmp_path):
+    with pytest.raises(KeyboardInterrupt):  # as a second Ctrl-C arrives: in the main thread
+        _stopping_run(tmp_path, lambda: os.kill(os.getpid(), signal.SIGINT))
+    assert [r["task"]["seed"] for r in _rows_once(tmp_path)] == [3]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["stopped"] and summary["modes"]["expert"]["episodes"] == 1 and summary["episodes_unrun"] == 3
+
+
+def test_a_torn_last_line_is_dropped_before_new_rows_are_appended(tmp_path):
+    sim = Simulator()
+    evaluate(["expert"], [3], [0], lambda mode: create_planner(mode, sim=sim), lambda: sim, tmp_path, progress=False)
+    path = tmp_path / "results.jsonl"
+    whole = path.read_text()
+    path.write_text(whole + whole[:40])  # a crash in the middle of writing the next row
+    evaluate(["expert"], [3, 5], [0], lambda mode: create_planner(mode, sim=sim), lambda: sim, tmp_path,
+             progress=False)
+    assert [r["task"]["seed"] for r in _rows_once(tmp_path)] == [3, 5]

@@ -12,6 +12,9 @@ import copy
 import json
 import os
 import struct
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -25,7 +28,8 @@ from services.common.images import decode_image  # noqa: E402
 from services.common.settings import SimWorkerSettings  # noqa: E402
 from services.sim_worker.app import create_sim_app  # noqa: E402
 from services.sim_worker.assembly.state import MAGIC, decode_state, text_to_token, token_to_text  # noqa: E402
-from tests.helpers import serve_app  # noqa: E402
+from services.sim_worker.simulator import Simulator  # noqa: E402
+from tests.helpers import serve_app, wait_for_http  # noqa: E402
 
 TASK = {"seed": 3}  # a small board (2 pieces): quick resets and steps
 OTHER_TASK = {"seed": 5}
@@ -368,7 +372,100 @@ def test_invalid_json_body_is_422(http, reset, expert0):
     assert_still_serves(http, reset, expert0)
 
 
+@pytest.mark.parametrize("literal", ["NaN", "Infinity", "-Infinity"])
+def test_non_finite_number_is_a_422_not_a_500(http, reset, expert0, literal):
+    body = '{"task": {"seed": 1, "failure_rate": LITERAL}}'.replace("LITERAL", literal)
+    resp = http.post("/v1/describe", content=body, headers={"content-type": "application/json"})
+    assert resp.status_code == 422, f"{resp.status_code}: {resp.text[:500]}"
+    (item,) = resp.json()["detail"]
+    assert item["field"] == "body.task.failure_rate" and item["got"] == literal, item
+    assert_still_serves(http, reset, expert0)
+
+
+@pytest.mark.parametrize("path", ["/v1/describe", "/v1/reset", "/v1/step", "/v1/expert", "/v1/rollout"])
+def test_unsupported_generator_version_is_a_422_listing_the_supported(http, reset, expert0, path):
+    from services.sim_worker.assembly.generator import SUPPORTED_GENERATOR_VERSIONS
+
+    task = {**TASK, "generator_version": 2}
+    body = {"describe": {"task": task}, "reset": {"task": task, "init_seed": 0},
+            "step": {"task": task, "state": reset["state"], "action": expert0["action"]},
+            "expert": {"task": task, "state": reset["state"]},
+            "rollout": {"task": task, "state": reset["state"], "actions": [expert0["action"]]}}[path.rsplit("/", 1)[1]]
+    resp = http.post(path, json=body)
+    assert resp.status_code == 422, f"{resp.status_code}: {resp.text[:500]}"
+    (item,) = resp.json()["detail"]
+    supported = ", ".join(str(v) for v in SUPPORTED_GENERATOR_VERSIONS)
+    assert item["field"] == "body.task.generator_version" and item["got"] == 2
+    assert f"supported: {supported}" in item["message"], item
+    assert_still_serves(http, reset, expert0)
+
+
+def test_init_seed_is_bounded_so_every_reset_token_steps(http):
+    from services.sim_worker.assembly.state import MAX_SEED
+
+    top = post_ok(http, "/v1/reset", {"task": TASK, "init_seed": MAX_SEED, "image_size": 32})
+    actions = post_ok(http, "/v1/expert", {"task": TASK, "state": top["state"]})
+    post_ok(http, "/v1/step", {"task": TASK, "state": top["state"], "action": actions["action"], "image_size": 32})
+    for init_seed in (MAX_SEED + 1, 2**64):
+        resp = http.post("/v1/reset", json={"task": TASK, "init_seed": init_seed, "image_size": 32})
+        assert resp.status_code == 422, f"init_seed {init_seed}: {resp.status_code} {resp.text[:300]}"
+        assert resp.json()["detail"][0]["field"] == "body.init_seed"
+        assert str(MAX_SEED) in resp.json()["detail"][0]["message"]
+    resp = http.post("/v1/describe", json={"task": {"seed": MAX_SEED + 1}})
+    assert resp.status_code == 422 and resp.json()["detail"][0]["field"] == "body.task.seed", resp.text
+
+
 # --------------------------------------------------------------------------- probes and metrics
+
+
+class BlockingSimulator(Simulator):
+    """A real simulator whose ``describe`` waits until released, so simulation calls
+    pile up as under a heavy load."""
+
+    def __init__(self) -> None:
+        super().__init__(cache_size=1)
+        self.entered = threading.Event()
+        self.release = threading.Event()
+
+    def _describe(self, task):
+        self.entered.set()
+        self.release.wait(60)
+        return super()._describe(task)
+
+
+def _probe(url: str) -> tuple[int | None, float]:
+    started = time.perf_counter()
+    try:
+        status = httpx.get(url, timeout=3).status_code
+    except httpx.TimeoutException:
+        status = None
+    return status, time.perf_counter() - started
+
+
+def test_probes_answer_at_once_while_every_simulation_call_waits():
+    """A worker busy with more simulation calls than it has threads still answers
+    /healthz and /readyz at once (a loaded worker must not fail its health check)."""
+    sim = BlockingSimulator()
+    clients = 48  # more than the default thread pool of sync routes (40)
+    settings = SimWorkerSettings(port=0, auth_token=None)
+    with serve_app(create_sim_app(settings, simulator=sim)) as url:
+        wait_for_http(f"{url}/readyz", timeout=60)
+        with ThreadPoolExecutor(clients) as pool:
+            calls = [pool.submit(httpx.post, f"{url}/v1/describe", json={"task": TASK}, timeout=120)
+                     for _ in range(clients)]
+            try:
+                assert sim.entered.wait(30)
+                time.sleep(1.0)  # every call reaches the server and waits for the simulator
+                probes = {path: _probe(f"{url}{path}") for path in ("/healthz", "/readyz", "/metrics")}
+            finally:
+                sim.release.set()
+            codes = [call.result().status_code for call in calls]
+    print("probes while the simulator is busy (status, seconds):", probes)
+    for path, (status, seconds) in probes.items():
+        assert status == 200 and seconds < 0.5, (path, status, seconds)
+    assert codes == [200] * clients
+
+
 
 
 def test_probes(http):
@@ -392,3 +489,24 @@ def test_metrics_has_primitive_histogram_after_a_step(http, reset, expert0):
     buckets = [s for s in hist.samples if s.name.endswith("_bucket") and s.labels.get("verb") == verb]
     assert any(s.labels["le"] == "+Inf" and s.value >= 1 for s in buckets)
     assert "reflectvlm_http_requests" in families
+
+
+def test_a_worker_with_a_state_key_signs_its_tokens_and_refuses_an_edited_one() -> None:
+    from fastapi.testclient import TestClient
+
+    from services.sim_worker.assembly.state import decode_state, encode_state, text_to_token, token_to_text
+
+    settings = SimWorkerSettings(port=0, state_key="fleet-key", default_image_size=32)
+    with TestClient(create_sim_app(settings)) as client:
+        reset = client.post("/v1/reset", json={"task": {"seed": 3}, "init_seed": 0}).json()
+        assert "." in reset["state"]
+        step = client.post("/v1/step", json={"task": {"seed": 3}, "state": reset["state"], "action": "done"})
+        assert step.status_code == 200, step.text
+        body, _, signature = reset["state"].partition(".")
+        edited = decode_state(text_to_token(body))
+        edited.physics[0] = 1e300
+        forged = f"{token_to_text(encode_state(edited))}.{signature}"
+        refused = client.post("/v1/step", json={"task": {"seed": 3}, "state": forged, "action": "done"})
+        assert refused.status_code == 422 and "signature does not match" in refused.text
+        unsigned = client.post("/v1/step", json={"task": {"seed": 3}, "state": body, "action": "done"})
+        assert unsigned.status_code == 422 and "not signed" in unsigned.text

@@ -241,3 +241,25 @@ def test_decode_never_unpickles(monkeypatch, blob, state):
     with pytest.raises(StateTokenError):
         decode_state(MAGIC + base64.b64decode(base64.b64encode(b"\x80\x05\x95")))
     assert not hasattr(state_mod, "pickle")
+
+
+# ------------------------------------------------------------------ signed tokens
+
+KEY = b"fleet-key"
+
+
+def test_a_signed_token_round_trips_and_unsigned_edited_or_foreign_ones_are_refused(state, blob):
+    signed = token_to_text(blob, KEY)
+    assert signed.startswith(token_to_text(blob) + ".") and text_to_token(signed, KEY) == blob
+    with pytest.raises(StateTokenError, match="not signed.*REFLECTVLM_SIM_STATE_KEY"):
+        text_to_token(token_to_text(blob), KEY)
+    edited = make_state()
+    edited.physics[7] = 1e300  # a finite value the codec alone takes: only the signature refuses it
+    forged = token_to_text(encode_state(edited)) + "." + signed.partition(".")[2]
+    assert decode_state(text_to_token(forged)).physics[7] == 1e300  # unsigned workers cannot tell
+    with pytest.raises(StateTokenError, match="signature does not match"):
+        text_to_token(forged, KEY)
+    with pytest.raises(StateTokenError, match="signature does not match"):
+        text_to_token(signed, b"another-key")
+    with pytest.raises(StateTokenError, match="signature does not match"):
+        text_to_token(signed[:-2] + ("AA" if not signed.endswith("AA") else "BB"), KEY)

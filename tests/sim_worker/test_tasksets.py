@@ -86,3 +86,12 @@ def test_held_out_boards_are_the_top_of_the_training_range_and_the_evaluation_ra
     assert not is_held_out(1000) and not is_held_out(EVAL_SEED_START - 1)  # extra training boards
     assert all(is_held_out(s) for s in eval100)
     assert is_held_out(50, held_out_from=50) and not is_held_out(49, held_out_from=50)
+
+
+def test_a_seed_range_past_the_largest_board_seed_is_refused() -> None:
+    from services.sim_worker.assembly.state import MAX_SEED
+    from services.sim_worker.assembly.tasksets import task_set_size
+
+    assert task_set(f"seeds:{MAX_SEED}-{MAX_SEED}") == [MAX_SEED]
+    with pytest.raises(ValueError, match="ends past the largest board seed"):
+        task_set_size(f"seeds:0-{MAX_SEED + 1}")

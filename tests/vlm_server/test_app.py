@@ -321,6 +321,54 @@ def test_bad_chat_is_a_422(http, messages, needle) -> None:
     assert needle in resp.text
 
 
+def test_non_finite_number_in_a_chat_is_a_422(http) -> None:
+    body = '{"model": "m", "temperature": NaN, "messages": [{"role": "user", "content": "hi"}]}'
+    resp = http.post("/v1/chat/completions", content=body, headers={"content-type": "application/json"})
+    assert resp.status_code == 422, resp.text
+    (item,) = resp.json()["detail"]
+    assert item["field"] == "body.temperature" and item["got"] == "NaN", item
+
+
+def test_chat_prompt_over_the_limit_is_a_413_naming_the_limit(checkpoints, policy) -> None:
+    settings = settings_for(checkpoints[0], max_prompt_chars=100)
+    with serve_app(create_vlm_app(settings, policy=policy)) as url:
+        wait_ready(url)
+        with httpx.Client(base_url=url, timeout=60) as http:
+            short = {"model": "m", "max_tokens": 2, "messages": [{"role": "user", "content": "pick up red " * 8}]}
+            assert post_ok(http, "/v1/chat/completions", short)["choices"]
+            long = {"model": "m", "messages": [{"role": "system", "content": "x" * 500},  # not part of the prompt
+                                               {"role": "user", "content": "hello " * 10},
+                                               {"role": "user", "content": [{"type": "text", "text": "red " * 20}]}]}
+            resp = http.post("/v1/chat/completions", json=long)
+            assert resp.status_code == 413, resp.text
+            error = resp.json()["error"]
+            assert "141 characters" in error and "at most 100" in error and "REFLECTVLM_VLM_MAX_PROMPT_CHARS" in error
+
+
+def test_chat_goes_through_the_queue_and_its_limit(checkpoints, policy) -> None:
+    slow = CountingPolicy(policy, delay=0.5)
+    settings = settings_for(checkpoints[0], max_batch_size=1, max_wait_ms=0, max_queue=1)
+    chat = {"model": "m", "max_tokens": 2, "messages": [{"role": "user", "content": "pick up red"}]}
+    with serve_app(create_vlm_app(settings, policy=slow)) as url:
+        wait_ready(url)
+        with httpx.Client(base_url=url, timeout=60) as http:
+            before = http.get("/metrics").text
+            post_ok(http, "/v1/chat/completions", chat)
+            after = http.get("/metrics").text
+            count = r"^reflectvlm_vlm_batch_size_count (\S+)$"
+            assert float(re.search(count, after, re.M).group(1)) == float(re.search(count, before, re.M).group(1)) + 1
+            with ThreadPoolExecutor(6) as pool:
+                responses = list(pool.map(
+                    lambda i: http.post("/v1/chat/completions", json=chat) if i % 2 else
+                    http.post("/v1/propose", json=propose_body(i)), range(6)))
+            codes = [r.status_code for r in responses]
+            assert 200 in codes and 503 in codes and set(codes) <= {200, 503}, codes
+            refused = [r for i, r in enumerate(responses) if i % 2 and r.status_code == 503]
+            assert refused, codes  # a chat, too, is refused when the queue is full
+            assert int(refused[0].headers["Retry-After"]) >= 1 and "queue is full" in refused[0].json()["error"]
+            assert post_ok(http, "/v1/chat/completions", chat)["choices"]
+
+
 def test_chat_rejects_streaming(http) -> None:
     resp = http.post("/v1/chat/completions",
                      json={"model": "m", "stream": True, "messages": [{"role": "user", "content": "hi"}]})
@@ -343,8 +391,14 @@ def test_metrics(http, policy) -> None:
 # --------------------------------------------------------------------------- reload
 
 
+def reloadable(checkpoint: Path | str, *roots: Path, **kw) -> VLMServerSettings:
+    """Settings of a server without a token that may reload checkpoints under ``roots``."""
+    return settings_for(checkpoint, reload_roots=[str(r) for r in roots], allow_unauthenticated_reload=True, **kw)
+
+
 def test_reload_swaps_and_a_bad_path_keeps_the_old(checkpoints, policy, tmp_path) -> None:
-    with serve_app(create_vlm_app(settings_for(checkpoints[0]), policy=policy)) as url:
+    settings = reloadable(checkpoints[0], checkpoints[1].parent, tmp_path)
+    with serve_app(create_vlm_app(settings, policy=policy)) as url:
         wait_ready(url)
         with httpx.Client(base_url=url, timeout=60) as http:
             before = post_ok(http, "/v1/propose", propose_body(8))
@@ -370,6 +424,65 @@ def test_reload_swaps_and_a_bad_path_keeps_the_old(checkpoints, policy, tmp_path
             assert policy.model_version not in text
 
 
+def test_reload_without_a_token_is_disabled_unless_allowed(checkpoints, policy) -> None:
+    settings = settings_for(checkpoints[0], reload_roots=[str(checkpoints[1].parent)])
+    with serve_app(create_vlm_app(settings, policy=policy)) as url:
+        wait_ready(url)
+        resp = httpx.post(f"{url}/admin/reload", json={"checkpoint": str(checkpoints[1])}, timeout=60)
+        assert resp.status_code == 403, resp.text
+        error = resp.json()["error"]
+        assert "REFLECTVLM_VLM_AUTH_TOKEN" in error and "REFLECTVLM_VLM_ALLOW_UNAUTHENTICATED_RELOAD" in error
+        assert httpx.post(f"{url}/admin/reload", json={}, timeout=60).status_code == 403  # before anything else
+        assert httpx.get(f"{url}/v1/models").json()["data"][0]["id"] == policy.model_version
+
+
+def test_reload_with_a_token_needs_it(checkpoints, policy) -> None:
+    settings = settings_for(checkpoints[0], reload_roots=[str(checkpoints[1].parent)]).model_copy(
+        update={"auth_token": __import__("pydantic").SecretStr("tok")})
+    with serve_app(create_vlm_app(settings, policy=policy)) as url:
+        wait_for_http(f"{url}/healthz")
+        body = {"checkpoint": str(checkpoints[1])}
+        assert httpx.post(f"{url}/admin/reload", json=body, timeout=60).status_code == 401
+        resp = httpx.post(f"{url}/admin/reload", json=body, headers={"Authorization": "Bearer tok"}, timeout=60)
+        assert resp.status_code == 200, resp.text
+
+
+def test_reload_loads_only_checkpoints_under_the_reload_roots(checkpoints, policy, tmp_path) -> None:
+    import shutil
+
+    root, outside = tmp_path / "models", tmp_path / "elsewhere"
+    shutil.copytree(checkpoints[1], root / "b")
+    shutil.copytree(checkpoints[1], outside / "b")  # loadable, but not under the root
+    (root / "link").symlink_to(outside / "b", target_is_directory=True)
+    with serve_app(create_vlm_app(reloadable(checkpoints[0], root), policy=policy)) as url:
+        wait_ready(url)
+
+        def reload(checkpoint: str) -> httpx.Response:
+            return httpx.post(f"{url}/admin/reload", json={"checkpoint": checkpoint}, timeout=60)
+
+        refused = {}
+        for checkpoint in (str(outside / "b"), str(outside / "missing"), "/etc", "/no/such/dir", str(root / "link"),
+                           "../elsewhere/b", str(root / ".." / "elsewhere" / "b"), "link/../../elsewhere/b"):
+            resp = reload(checkpoint)
+            assert resp.status_code == 403, (checkpoint, resp.status_code, resp.text)
+            refused[checkpoint] = resp.json()["error"].replace(repr(checkpoint), "<path>")
+        # the same words whether or not the path exists: nothing is told about the host's files
+        assert len(set(refused.values())) == 1, refused
+        message = next(iter(refused.values()))
+        assert str(root) in message and "REFLECTVLM_VLM_RELOAD_ROOTS" in message
+        assert "exist" not in message, message
+        assert httpx.get(f"{url}/v1/models").json()["data"][0]["id"] == policy.model_version
+
+        for odd in ("~g", "~root", "~"):  # no home directory expansion: a name under the root, which is not there
+            resp = reload(odd)
+            assert resp.status_code == 422 and "does not exist" in resp.text, (odd, resp.status_code, resp.text)
+        loaded = reload("b")  # relative: under the root
+        assert loaded.status_code == 200, loaded.text
+        assert loaded.json()["checkpoint"] == str((root / "b").resolve())
+        again = reload(str(root / "b"))
+        assert again.status_code == 200, again.text
+
+
 # --------------------------------------------------------------------------- batching and the queue
 
 
@@ -391,6 +504,11 @@ class CountingPolicy:
         if self.delay:
             time.sleep(self.delay)
         return self.inner.score(requests)
+
+    def generate(self, *args, **kwargs):
+        if self.delay:
+            time.sleep(self.delay)
+        return self.inner.generate(*args, **kwargs)
 
 
 def test_concurrent_requests_are_batched_and_match_alone(checkpoints, policy) -> None:
@@ -439,7 +557,7 @@ def test_full_queue_is_a_503_with_retry_after(checkpoints, policy) -> None:
 
 
 def test_missing_checkpoint_is_not_ready_then_reload_fixes_it(tmp_path, checkpoints) -> None:
-    with serve_app(create_vlm_app(settings_for(tmp_path / "no-such-model"))) as url:
+    with serve_app(create_vlm_app(reloadable(tmp_path / "no-such-model", checkpoints[0].parent))) as url:
         resp = wait_not_ready(url, "does not exist")
         assert resp.status_code == 503 and "does not exist" in resp.json()["reason"], resp.text
         assert httpx.get(f"{url}/healthz").status_code == 200

@@ -20,7 +20,8 @@ import numpy as np
 
 from services.common.actions import COLORS
 
-GENERATOR_VERSION: int = 1
+from .versions import GENERATOR_VERSION, SUPPORTED_GENERATOR_VERSIONS
+
 VOXEL_SIZE: float = 0.01  # metres per voxel
 
 Box = tuple[tuple[int, int, int], tuple[int, int, int]]  # (lo, hi) voxel corners, hi exclusive
@@ -249,8 +250,9 @@ class _Layout:
 
 
 def _check_arguments(seed, min_pieces, max_pieces, version) -> None:
-    if version != GENERATOR_VERSION:
-        raise ValueError(f"unknown generator version {version}; this is {GENERATOR_VERSION}")
+    if version not in SUPPORTED_GENERATOR_VERSIONS:
+        raise ValueError(f"unknown generator version {version}; supported: "
+                         f"{', '.join(str(v) for v in SUPPORTED_GENERATOR_VERSIONS)}")
     if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
         raise ValueError(f"seed must be a non-negative int, got {seed!r}")
     if not 1 <= min_pieces <= max_pieces <= MAX_PIECES:

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import base64
 import binascii
+import hashlib
+import hmac
 import json
 import struct
 from dataclasses import dataclass, field
@@ -18,6 +20,10 @@ import numpy as np
 
 MAGIC = b"RVS\x01"
 STATE_VERSION = 1
+# The largest seed (board seed and init_seed) the simulator takes: the token carries
+# init_seed as a signed 64-bit integer and goal-render shards store both seeds as
+# int64. The wire schema (TaskSpec, ResetRequest) refuses larger seeds up front.
+MAX_SEED = 2**63 - 1
 _ARRAYS = ("physics", "welds", "homes")
 
 
@@ -128,7 +134,7 @@ def _check_header(header: dict) -> None:
 
     integer("held", header["held"], -1, 255)
     integer("step", header["step"], 0, 2**31)
-    integer("init_seed", header["init_seed"], 0, 2**63)
+    integer("init_seed", header["init_seed"], 0, MAX_SEED)
     rng = header["rng"]
     integer("rng.has_uint32", rng["has_uint32"], 0, 1)
     integer("rng.uinteger", rng["uinteger"], 0, 2**32 - 1)
@@ -145,12 +151,29 @@ def _check_header(header: dict) -> None:
         )
 
 
-def token_to_text(blob: bytes) -> str:
-    return base64.b64encode(blob).decode("ascii")
+def _signature(key: bytes, blob: bytes) -> str:
+    return base64.urlsafe_b64encode(hmac.new(key, blob, hashlib.sha256).digest()).decode("ascii").rstrip("=")
 
 
-def text_to_token(text: str) -> bytes:
+def token_to_text(blob: bytes, key: bytes | None = None) -> str:
+    """The token as text: base64, and with ``key`` a ``.``-separated HMAC-SHA256 of the bytes."""
+    text = base64.b64encode(blob).decode("ascii")
+    return text if key is None else f"{text}.{_signature(key, blob)}"
+
+
+def text_to_token(text: str, key: bytes | None = None) -> bytes:
+    """The token's bytes. With ``key`` the token must carry that key's signature: an
+    unsigned, edited or foreign token is refused before anything reads it."""
+    body, dot, signature = text.partition(".")
+    if key is not None and not dot:
+        raise StateTokenError("state token is not signed, and this sim worker takes only tokens signed with its "
+                              "key (REFLECTVLM_SIM_STATE_KEY): pass the 'state' a worker of this fleet returned")
     try:
-        return base64.b64decode(text.encode("ascii"), validate=True)
+        blob = base64.b64decode(body.encode("ascii"), validate=True)
     except (binascii.Error, UnicodeEncodeError) as exc:
         raise StateTokenError(f"state token is not valid base64: {exc}") from exc
+    if key is not None and not hmac.compare_digest(signature.encode("ascii", "replace"),
+                                                   _signature(key, blob).encode("ascii")):
+        raise StateTokenError("state token signature does not match: the token was edited, or signed with "
+                              "another key than this worker's (REFLECTVLM_SIM_STATE_KEY)")
+    return blob

@@ -13,6 +13,7 @@ import re
 from functools import cache
 
 from services.sim_worker.assembly.generator import generate_board
+from services.sim_worker.assembly.state import MAX_SEED
 
 EVAL_SEED_START = 1_000_000
 EVAL_MIN_PIECES = 5
@@ -53,19 +54,37 @@ def _eval_task_seeds(count: int) -> tuple[int, ...]:
     return tuple(seeds)
 
 
-def task_set(name: str) -> list[int]:
-    """Seeds of a named task set.
-
-    "eval100": the 100 evaluation tasks; "eval<N>": the first N of that sequence;
-    "train": seeds 0-999; "seeds:<a>-<b>": seeds a to b, both included.
-    """
+def task_set_size(name: str) -> int:
+    """How many seeds the task set ``name`` holds, found without building it (a
+    ValueError for an unknown name or an empty range)."""
     if name == "train":
-        return list(TRAIN_SEEDS)
+        return len(TRAIN_SEEDS)
     if match := _EVAL_NAME.fullmatch(name):
-        return eval_task_seeds(int(match.group(1)))
+        return int(match.group(1))
     if match := _RANGE_NAME.fullmatch(name):
         first, last = int(match.group(1)), int(match.group(2))
         if first > last:
             raise ValueError(f"empty seed range in {name!r}: {first} > {last}")
-        return list(range(first, last + 1))
+        if last > MAX_SEED:
+            raise ValueError(f"seed range {name!r} ends past the largest board seed {MAX_SEED}")
+        return last - first + 1
     raise ValueError(f"unknown task set {name!r}; valid names: {', '.join(VALID_NAMES)}")
+
+
+def task_set(name: str, limit: int = 0) -> list[int]:
+    """Seeds of a named task set; with ``limit``, only its first ``limit`` seeds (the
+    rest are never built).
+
+    "eval100": the 100 evaluation tasks; "eval<N>": the first N of that sequence;
+    "train": seeds 0-999; "seeds:<a>-<b>": seeds a to b, both included.
+    """
+    if limit < 0:
+        raise ValueError(f"limit must be >= 0 (0: the whole set), got {limit}")
+    size = task_set_size(name)
+    count = min(size, limit) if limit else size
+    if name == "train":
+        return list(TRAIN_SEEDS)[:count]
+    if _EVAL_NAME.fullmatch(name):
+        return eval_task_seeds(count)
+    first = int(_RANGE_NAME.fullmatch(name).group(1))
+    return list(range(first, first + count))

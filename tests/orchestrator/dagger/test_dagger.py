@@ -159,7 +159,9 @@ def test_reload_vlm_serves_the_new_checkpoint_and_a_worker_refuses_another_versi
     newer = tmp_path / "newer"
     shutil.copytree(checkpoint, newer)
     old_version, new_version = checkpoint_version(checkpoint), checkpoint_version(newer)
-    settings = VLMServerSettings(port=0, checkpoint=str(checkpoint), auth_token=None, torch_threads=1)
+    # an open server reloads only when allowed to, and only checkpoints under its reload roots
+    settings = VLMServerSettings(port=0, checkpoint=str(checkpoint), auth_token=None, torch_threads=1,
+                                 allow_unauthenticated_reload=True, reload_roots=[str(tmp_path)])
     sim = Simulator(cache_size=1)
     with serve_app(create_vlm_app(settings)) as url:
         wait_for_http(f"{url}/readyz", timeout=60)
@@ -196,7 +198,8 @@ def test_reload_vlm_sends_the_workers_token_to_a_protected_vlm_server(tmp_path, 
     worker = load_settings(WorkerSettings)
     assert worker.service_token() == "s3cret"
     assert worker.to_env()["REFLECTVLM_WORKER_SERVICE_AUTH_TOKEN"] == "s3cret"  # child workers get the value
-    settings = VLMServerSettings(port=0, checkpoint=str(checkpoint), auth_token="s3cret", torch_threads=1)
+    settings = VLMServerSettings(port=0, checkpoint=str(checkpoint), auth_token="s3cret", torch_threads=1,
+                                 reload_roots=[str(tmp_path)])
     with serve_app(create_vlm_app(settings)) as url:
         wait_for_http(f"{url}/healthz", timeout=60)
         with pytest.raises(ServiceError, match="refused the bearer token.*REFLECTVLM_WORKER_SERVICE_AUTH_TOKEN"):
