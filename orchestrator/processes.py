@@ -147,9 +147,13 @@ def wait_ready(procs: list[ServiceProcess], timeout: float = 60.0) -> None:
 
 
 def start_service(service: str, port: int | None = None, host: str = "127.0.0.1", log_dir: Path | None = None,
-                  extra_env: dict[str, str] | None = None, timeout: float = 60.0) -> ServiceProcess:
-    """Start ``reflectvlm serve <service>`` as a child process and wait for /readyz."""
-    proc = spawn_service(service, port, host, log_dir, extra_env)
+                  extra_env: dict[str, str] | None = None, timeout: float = 60.0,
+                  own_session: bool = False) -> ServiceProcess:
+    """Start ``reflectvlm serve <service>`` as a child process and wait for /readyz.
+    ``own_session``: the terminal's Ctrl-C does not reach it (the caller stops it, after
+    its own clean stop), and it is sent SIGTERM if the starting thread dies."""
+    proc = spawn_service(service, port, host, log_dir, extra_env, new_session=own_session,
+                         die_with_parent=own_session)
     try:
         wait_ready([proc], timeout)
     except (TimeoutError, ServiceStartError) as exc:

@@ -44,7 +44,8 @@ def _eval(args: argparse.Namespace) -> int:
         if not sim_urls and not args.in_process:
             count = args.sim_workers or args.concurrency
             print(f"starting {count} local sim worker(s) ...", file=sys.stderr)
-            started += [start_service("sim-worker", log_dir=out / "logs") for _ in range(count)]
+            # in sessions of their own: a Ctrl-C is this command's, which lets running episodes finish on them
+            started += [start_service("sim-worker", log_dir=out / "logs", own_session=True) for _ in range(count)]
             sim_urls = [p.url for p in started]
         vlm_urls = list(args.vlm_url or [])
         policy_served = "policy" in needs and not args.in_process
@@ -169,7 +170,7 @@ def _start_model_server(service: str, prefix: str, checkpoint: str | None, threa
     if checkpoint:
         env[f"REFLECTVLM_{prefix}_CHECKPOINT"] = checkpoint
     print(f"starting a local {service} ...", file=sys.stderr)
-    return start_service(service, log_dir=out / "logs", extra_env=env, timeout=300)
+    return start_service(service, log_dir=out / "logs", extra_env=env, timeout=300, own_session=True)
 
 
 def add_commands(sub) -> None:

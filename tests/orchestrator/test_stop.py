@@ -133,3 +133,30 @@ def test_sigint_stops_cli_eval_and_a_rerun_completes_the_rest(tmp_path) -> None:
         assert [s["action"] for s in again["steps"]] == [s["action"] for s in row["steps"]]
         assert again["success"] == row["success"]
     sim.close()
+
+
+def test_a_terminal_ctrl_c_lets_the_episodes_on_local_sim_workers_finish(tmp_path) -> None:
+    """Ctrl-C at a terminal reaches the whole foreground process group: the sim workers
+    `reflectvlm eval` started must not die with it while its running episodes finish."""
+    out = tmp_path / "run"
+    command = [sys.executable, "-m", "orchestrator.cli", "eval", "--mode", "expert", "--tasks", "eval100",
+               "--seeds", "1", "--concurrency", "2", "--sim-workers", "2", "--filmstrips", "0", "--quiet",
+               "--out", str(out)]
+    proc = subprocess.Popen(command, cwd=REPO, env=dict(os.environ, MUJOCO_GL="egl"), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, start_new_session=True,  # a process group, as a shell makes
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        wait_for(lambda: len(result_lines(out)) >= 2 or proc.poll() is not None, 120, "two finished episodes")
+        assert proc.poll() is None, proc.stdout.read().decode()
+        at_signal = len(result_lines(out))
+        os.killpg(proc.pid, signal.SIGINT)  # what the terminal does: every process of the group
+        proc.wait(30)
+        printed = proc.stdout.read().decode()
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130, printed
+    rows, summary = _finished_exactly(out)
+    assert len(rows) > at_signal, f"the episodes running at Ctrl-C did not finish: {printed[-600:]}"
+    assert summary["stopped"] and summary["episodes_unrun"] == 100 - len(rows)
