@@ -145,23 +145,26 @@ class EpisodeStore:
 
     # --- episodes -----------------------------------------------------------
 
+    def _queue_write(self, pipe, kind: str, ident: str, doc: dict) -> None:
+        """Queue on ``pipe`` what storing a record is: the record with its TTL (an
+        episode's frames get theirs refreshed), and its entry in the index of running
+        records (listed while ``running``, dropped otherwise)."""
+        pipe.set(self.record_key(kind, ident), json.dumps(doc), ex=self.record_ttl_s)
+        if kind == "episode":
+            pipe.expire(self.frames_key(ident), self.frame_ttl_s)
+        if doc.get("status") == "running":
+            pipe.hset(self.running_key, f"{kind}:{ident}", doc.get("replica") or "")
+        else:
+            pipe.hdel(self.running_key, f"{kind}:{ident}")
+
     def save(self, kind: str, ident: str, doc: dict, retry_s: float = 0.0) -> None:
         """Write the whole record (episodes: and refresh the TTL of their frames), and
         list it in (status ``running``) or drop it from the index of running records.
         ``retry_s`` > 0: while Redis is unavailable, try again with a backoff (0.1 s
         doubling to 2 s) for up to that long before raising :class:`StoreUnavailable`."""
-        key, field = self.record_key(kind, ident), f"{kind}:{ident}"
-        body = json.dumps(doc)
-
         def write() -> None:
             pipe = self.redis.pipeline(transaction=True)
-            pipe.set(key, body, ex=self.record_ttl_s)
-            if kind == "episode":
-                pipe.expire(self.frames_key(ident), self.frame_ttl_s)
-            if doc.get("status") == "running":
-                pipe.hset(self.running_key, field, doc.get("replica") or "")
-            else:
-                pipe.hdel(self.running_key, field)
+            self._queue_write(pipe, kind, ident, doc)
             pipe.execute()
 
         deadline = time.monotonic() + retry_s
@@ -212,11 +215,7 @@ class EpisodeStore:
                 pipe.multi()  # an empty transaction: nothing to write
                 return False
             pipe.multi()
-            pipe.set(key, json.dumps(doc), ex=self.record_ttl_s)
-            if doc.get("status") == "running":
-                pipe.hset(self.running_key, f"{kind}:{ident}", doc.get("replica") or "")
-            else:
-                pipe.hdel(self.running_key, f"{kind}:{ident}")
+            self._queue_write(pipe, kind, ident, doc)
             return True
 
         return bool(self._call(f"updating an {kind}", self.redis.transaction, swap, key, value_from_callable=True))

@@ -62,7 +62,7 @@ def _eval(args: argparse.Namespace) -> int:
             dynamics_urls=tuple(dyn_urls), in_process=frozenset(ROLES) if args.in_process else frozenset(),
             checkpoint=args.checkpoint, dynamics_checkpoint=args.dynamics_checkpoint,
             torch_threads=args.torch_threads, call_options=service_call_options()))
-        roles.planner_roles(needs & set(ROLES))  # load the models now: a bad checkpoint fails here, not each episode
+        roles.planner_roles(needs)  # load the models now: a bad checkpoint fails here, not each episode
         zero_shot = None
         if "zero_shot" in needs:
             from services.common.settings import load_settings

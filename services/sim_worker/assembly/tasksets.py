@@ -83,7 +83,7 @@ def task_set(name: str, limit: int = 0) -> list[int]:
     size = task_set_size(name)
     count = min(size, limit) if limit else size
     if name == "train":
-        return list(TRAIN_SEEDS)[:count]
+        return list(TRAIN_SEEDS[:count])
     if _EVAL_NAME.fullmatch(name):
         return eval_task_seeds(count)
     first = int(_RANGE_NAME.fullmatch(name).group(1))
