@@ -1,6 +1,6 @@
 """The orchestrator's REST API (DESIGN.md 3.4): episodes and batch evaluations.
 
-* ``POST /v1/episodes`` ``{task, init_seed, mode, horizon=5, reflect_rounds=1, max_steps=50}`` ->
+* ``POST /v1/episodes`` ``{task, init_seed, mode, horizon=5, reflect_rounds=1, retry_refused=false, max_steps=50}`` ->
   ``{episode_id}``; the episode runs in this replica's bounded thread pool and its
   record is rewritten in Redis after every step.
 * ``GET /v1/episodes/{id}`` -> the record (status ``running``, ``completed`` or
@@ -58,7 +58,7 @@ from .dagger.jobs import QueueCollector
 from .dagger.service import DaggerEvalRequest, DaggerRunner, DaggerRunRequest  # the DAgger routes (end of the app)
 from .episode import MAX_STEPS, run_episode
 from .planners import PLANNERS, Planner, create_planner
-from .planners.vlm import DEFAULT_HORIZON, MAX_REFLECT_ROUNDS
+from .planners.vlm import DEFAULT_HORIZON, MAX_REFLECT_ROUNDS, RETRY_REFUSED_HELP
 from .roles import Roles, RoleSources
 from .settings import OrchestratorSettings, WorkerSettings
 from .store import EpisodeStore, StoreUnavailable, new_id, now
@@ -83,6 +83,7 @@ class EpisodeRequest(RequestModel):
     horizon: int = Field(DEFAULT_HORIZON, ge=1, le=50, description="reflection horizon H (reflect-* modes)")
     reflect_rounds: int = Field(1, ge=1, le=MAX_REFLECT_ROUNDS,
                                 description="reflect-* modes: reflect again on a revised plan, up to this many rounds")
+    retry_refused: bool = Field(False, description=RETRY_REFUSED_HELP)
     max_steps: int = Field(MAX_STEPS, ge=1, description="step limit of the episode")
     mcts_iterations: int | None = Field(None, ge=1, le=10_000, description="search iterations per step (mcts)")
     seed: int = Field(0, ge=0, description="planner seed (random)")
@@ -102,6 +103,7 @@ class EvaluationRequest(RequestModel):
     concurrency: int = Field(2, ge=1, le=64, description="episodes in parallel")
     horizon: int = Field(DEFAULT_HORIZON, ge=1, le=50)
     reflect_rounds: int = Field(1, ge=1, le=MAX_REFLECT_ROUNDS)
+    retry_refused: bool = Field(False, description=RETRY_REFUSED_HELP)
     mcts_iterations: int | None = Field(None, ge=1, le=10_000)
     filmstrips: int = Field(0, ge=0, description="draw filmstrips for the first N tasks (in the run directory)")
 
@@ -313,13 +315,14 @@ class Services:
                                    "(set REFLECTVLM_ORCH_DYNAMICS_URL)")
 
     def planner(self, mode: str, horizon: int = DEFAULT_HORIZON, mcts_iterations: int | None = None, seed: int = 0,
-                sim: Any | None = None, reflect_rounds: int = 1) -> Planner:
+                sim: Any | None = None, reflect_rounds: int = 1, retry_refused: bool = False) -> Planner:
         guard = self.stopping
         deps: dict[str, Any] = {
             "sim": _StopGuard(sim if sim is not None else self.sim, guard),
             "policy": _StopGuard(self.policy, guard),
             "horizon": horizon,
             "reflect_rounds": reflect_rounds,
+            "retry_refused": retry_refused,
             "seed": seed,
         }
         if self.dynamics is not None:
@@ -410,7 +413,7 @@ class EpisodeRunner:
             doc["started_at"] = now()
             self.store.save_episode(episode_id, doc)
             planner = self.services.planner(req.mode, req.horizon, req.mcts_iterations, req.seed,
-                                            reflect_rounds=req.reflect_rounds)
+                                            reflect_rounds=req.reflect_rounds, retry_refused=req.retry_refused)
 
             def on_step(record: Any) -> None:
                 last.update(record.to_json())
@@ -580,7 +583,7 @@ class EvaluationRunner:
             summary = evaluate(
                 req.modes, task_seeds, init_seeds,
                 lambda mode: self.services.planner(mode, req.horizon, req.mcts_iterations, sim=self._make_sim(),
-                                                   reflect_rounds=req.reflect_rounds),
+                                                   reflect_rounds=req.reflect_rounds, retry_refused=req.retry_refused),
                 self._make_sim, run_dir, **options,
             )
             if summary.get("stopped"):

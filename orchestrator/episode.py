@@ -126,10 +126,11 @@ def run_episode(
         frames.put("goal", reset.goal_image)
         frames.put(obs_frame(0), reset.image)
     state, image, history = reset.state, reset.image, []
+    refused: list[str] = []  # refused at the current state, since the last executed action
     success = False
     for index in range(max_steps):
         obs = Observation(task, init_seed, state, reset.goal_image, image, history[-HISTORY_LENGTH:],
-                          reset.colors, index)
+                          reset.colors, index, list(refused))
         decision = planner.act(obs)
         record.model_versions.update(decision.model_versions)
         timings = dict(decision.timings)
@@ -146,6 +147,10 @@ def run_episode(
                               decision.plan, timings)
             state, image, success = result.state, result.image, result.success
             history.append(decision.action)
+            if result.executed:
+                refused.clear()
+            elif decision.action not in refused:
+                refused.append(decision.action)
         if frames is not None:
             frames.put(obs_frame(index + 1), image)
             if decision.future_image is not None:

@@ -96,3 +96,18 @@ def serve_app(app: Any, *, host: str = LOOPBACK, timeout: float = 30.0, **config
         sock.close()
         if thread.is_alive():
             raise RuntimeError(f"uvicorn on {host}:{port} did not stop within {timeout}s")
+
+
+class StopAfter(threading.Event):
+    """A stop event that sets itself at its ``looks``-th ``is_set()``: a Ctrl-C that
+    lands at a chosen step of a loop that looks once per step."""
+
+    def __init__(self, looks: int) -> None:
+        super().__init__()
+        self.looks = looks
+
+    def is_set(self) -> bool:
+        self.looks -= 1
+        if self.looks <= 0:
+            self.set()
+        return super().is_set()

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from . import dagger, data, evaluate, serve, train
+from . import dagger, data, evaluate, reflections, serve, train
 from .common import DefaultsHelpFormatter
 
 
@@ -26,7 +26,7 @@ class _Parser(argparse.ArgumentParser):
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="reflectvlm", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    for group in (serve, evaluate, data, train):
+    for group in (serve, evaluate, data, reflections, train):
         group.add_commands(sub)
     dagger.add_dagger_commands(sub)  # worker, dagger, dagger-eval, dagger-export, dagger-table
     return parser

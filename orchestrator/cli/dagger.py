@@ -6,12 +6,13 @@ from __future__ import annotations
 
 import argparse
 import sys
+import threading
 from pathlib import Path
 
 from orchestrator.dagger.config import DaggerConfig, EvalSpec
 from orchestrator.dagger.report import TABLE_METRICS
 
-from .common import DefaultsHelpFormatter
+from .common import DefaultsHelpFormatter, StopOnSignals, same_command
 
 
 def _worker(args: argparse.Namespace) -> int:
@@ -29,7 +30,7 @@ def _worker(args: argparse.Namespace) -> int:
 
 def _dagger(args: argparse.Namespace) -> int:
     from orchestrator.dagger.jobs import QueueUnavailable
-    from orchestrator.dagger.loop import run_dagger
+    from orchestrator.dagger.loop import DaggerStopped, run_dagger
     from orchestrator.dagger.state import DaggerError
     from orchestrator.settings import WorkerSettings
     from services.common.http import configure_logging
@@ -42,16 +43,29 @@ def _dagger(args: argparse.Namespace) -> int:
     except (SettingsError, ValueError) as exc:
         raise SystemExit(str(exc)) from exc
     configure_logging(settings.log_level, json_lines=False)
-    try:
-        summary = run_dagger(config, settings, progress=not args.quiet)
-    except (QueueUnavailable, DaggerError) as exc:
-        print(f"reflectvlm dagger: {exc}", file=sys.stderr)
-        print(f"(rerun the same command to resume where it stopped; state in {config.out_dir}/state.json)",
-              file=sys.stderr)
-        return 2
+    again = same_command("dagger", config.command())
+    stop = threading.Event()
+    with StopOnSignals(stop, f"stopping at the current phase's next safe point (no new job is enqueued; the local "
+                             f"workers finish their running jobs, training writes a resume point, evaluation "
+                             f"episodes get {args.stop_grace:g} s). A second Ctrl-C or SIGTERM stops at once.",
+                       "stopping now (the state stays as it was; the phase runs again on resume)") as signals:
+        try:
+            summary = run_dagger(config, settings, progress=not args.quiet, stop=stop, stop_grace_s=args.stop_grace)
+        except DaggerStopped as exc:
+            print(f"reflectvlm dagger: {exc}; resume with: {again}", file=sys.stderr)
+            return signals.exit_code
+        except KeyboardInterrupt:  # the second signal
+            print(f"reflectvlm dagger: stopped at once; state in {config.out_dir}/state.json; resume with: {again}",
+                  file=sys.stderr)
+            return signals.exit_code or 130
+        except (QueueUnavailable, DaggerError) as exc:
+            print(f"reflectvlm dagger: {exc}", file=sys.stderr)
+            print(f"(rerun the same command to resume where it stopped; state in {config.out_dir}/state.json)",
+                  file=sys.stderr)
+            return 2
     print(summary["table"])
     print(f"\nwrote {config.out_dir}/summary.json, {config.out_dir}/table.md")
-    return 0
+    return signals.exit_code
 
 
 def _dagger_eval(args: argparse.Namespace) -> int:
@@ -125,6 +139,9 @@ def add_dagger_commands(sub) -> None:
     dg.add_argument("--queue", help="queue name (default: REFLECTVLM_WORKER_QUEUE)")
     dg.add_argument("--redis-url", help="Redis of the queue (default: REFLECTVLM_WORKER_REDIS_URL)")
     dg.add_argument("--quiet", action="store_true", help="no progress bars")
+    dg.add_argument("--stop-grace", type=float, default=30.0,
+                    help="on Ctrl-C or SIGTERM during the evaluate phase, seconds its running episodes may take to "
+                         "finish before they are cut at their next step")
     dg.set_defaults(func=_dagger)
 
     de = sub.add_parser("dagger-eval", help="evaluate finished iterations of a DAgger run again (more modes, tasks "

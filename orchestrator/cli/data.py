@@ -5,13 +5,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
+import threading
 from pathlib import Path
 
 from services.sim_worker.assembly.tasksets import HELD_OUT_FROM
 
 from ..episode import MAX_STEPS
 from ..planners.vlm import DEFAULT_HORIZON
-from .common import service_call_options
+from .common import StopOnSignals, same_command, service_call_options
 
 
 def _collect(args: argparse.Namespace) -> int:
@@ -22,9 +24,13 @@ def _collect(args: argparse.Namespace) -> int:
                                  workers=args.workers, horizon=args.horizon, image_size=args.image_size,
                                  max_steps=args.max_steps, policy=args.policy, sim_urls=tuple(args.sim_url or ()),
                                  noise=args.noise, sim_options=service_call_options() if args.sim_url else {})
-        manifest = collect(request, progress=not args.quiet)
+        manifest, signals = _stoppable(lambda stop: collect(request, progress=not args.quiet, stop=stop))
     except ValueError as exc:
         raise SystemExit(str(exc)) from exc
+    out = Path(args.out)
+    if manifest is None:
+        return _cut(signals, f"{out / LLAVA_FILE} and {out / MANIFEST_FILE}",
+                    same_command("collect", request.command()))
     run = manifest["run"]
     print(f"collected {run['episodes_new']} new episode(s), {run['steps_new']} steps in {run['wall_s']:.1f} s "
           f"({run['steps_per_s']:.2f} steps/s); skipped {manifest['episodes_skipped']} already complete")
@@ -32,9 +38,42 @@ def _collect(args: argparse.Namespace) -> int:
           f"{manifest['examples']['propose']} propose + {manifest['examples']['reflect']} reflect examples")
     for case in run["failures"]:
         print(f"  failed: task {case['task']} init_seed {case['init_seed']}: {case['reason']}")
-    out = Path(args.out)
     print(f"wrote {out / LLAVA_FILE}, {out / MANIFEST_FILE}")
-    return 1 if run["failures"] else 0
+    _say_stopped(manifest, same_command("collect", request.command()))
+    return signals.exit_code or (1 if run["failures"] else 0)
+
+
+_STOPPING = ("stopping. No new episode starts; the running ones finish, then the dataset and the manifest of the "
+             "finished ones are written. A second Ctrl-C or SIGTERM cuts them now.")
+_CUTTING = "cutting the running episodes now (a cut episode leaves no record; a rerun runs it)"
+
+
+def _stoppable(collect) -> tuple[dict | None, StopOnSignals]:
+    """``collect(stop)`` with SIGINT and SIGTERM stopping it (the first: no new
+    episode, the running ones finish; the second: cut now, and None for the manifest)."""
+    stop = threading.Event()
+    with StopOnSignals(stop, _STOPPING, _CUTTING) as signals:
+        try:
+            return collect(stop), signals
+        except KeyboardInterrupt:  # the second signal
+            signals.signum = signals.signum or signal.SIGINT
+            return None, signals
+
+
+def _cut(signals: StopOnSignals, unwritten: str, command: str) -> int:
+    """Say what a second signal left (the finished episodes; not ``unwritten``) and how to resume."""
+    print(f"cut: the running episodes left no record; {unwritten} not written this time (the finished episodes are "
+          "on disk)")
+    print(f"resume with: {command}  (finished episodes are skipped)")
+    return signals.exit_code
+
+
+def _say_stopped(manifest: dict, command: str) -> None:
+    """After a first signal: what finished, what did not run, and how to resume."""
+    if manifest["stopped"]:
+        print(f"stopped: {manifest['episodes_new']} episode(s) finished now, {manifest['episodes_unrun']} not run "
+              "(no record of them); the manifest covers the finished ones")
+        print(f"resume with: {command}  (finished episodes are skipped)")
 
 
 def _render_goals(args: argparse.Namespace) -> int:
@@ -61,9 +100,13 @@ def _collect_transitions(args: argparse.Namespace) -> int:
                                     limit=args.limit, held_out_from=args.held_out_from,
                                     sim_urls=tuple(args.sim_url or ()),
                                     sim_options=service_call_options() if args.sim_url else {})
-        manifest = collect_transitions(request, progress=not args.quiet)
+        manifest, signals = _stoppable(lambda stop: collect_transitions(request, progress=not args.quiet, stop=stop))
     except ValueError as exc:
         raise SystemExit(str(exc)) from exc
+    out = Path(args.out)
+    if manifest is None:
+        return _cut(signals, f"{out / INDEX_FILE} and {out / MANIFEST_FILE}",
+                    same_command("collect-transitions", request.command()))
     run = manifest["run"]
     print(f"collected {manifest['episodes_new']} new episode(s), {run['steps_new']} steps in {run['wall_s']:.1f} s "
           f"({run['steps_per_s']:.2f} steps/s); skipped {manifest['episodes_skipped']} already complete")
@@ -72,9 +115,9 @@ def _collect_transitions(args: argparse.Namespace) -> int:
           f"{manifest['boards']} boards; by p {json.dumps(manifest['by_p'])}")
     for case in run["failures"]:
         print(f"  failed: task {case['task']} init_seed {case['init_seed']} p {case['p']}: {case['reason']}")
-    out = Path(args.out)
     print(f"wrote {out / INDEX_FILE}, {out / MANIFEST_FILE}")
-    return 1 if run["failures"] else 0
+    _say_stopped(manifest, same_command("collect-transitions", request.command()))
+    return signals.exit_code or (1 if run["failures"] else 0)
 
 
 def add_commands(sub) -> None:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shlex
 import signal
 import sys
@@ -12,8 +11,8 @@ import threading
 from pathlib import Path
 
 from ..episode import MAX_STEPS
-from ..planners.vlm import DEFAULT_HORIZON
-from .common import service_call_options
+from ..planners.vlm import DEFAULT_HORIZON, RETRY_REFUSED_HELP
+from .common import StopOnSignals, same_command, service_call_options
 
 
 def _eval(args: argparse.Namespace) -> int:
@@ -73,11 +72,14 @@ def _eval(args: argparse.Namespace) -> int:
 
         def make_planner(mode: str):
             return create_planner(mode, **roles.planner_roles(PLANNERS[mode].needs | {"sim"}), horizon=args.horizon,
-                                  reflect_rounds=args.reflect_rounds, iterations=args.mcts_iterations,
+                                  reflect_rounds=args.reflect_rounds, retry_refused=args.retry_refused,
+                                  iterations=args.mcts_iterations,
                                   zero_shot=zero_shot, seed=0)
 
         stop = threading.Event()
-        with _StopOnSignals(stop, args.stop_grace) as signals:
+        with StopOnSignals(stop, f"stopping. No new episode starts; the running ones finish (cut after "
+                                 f"{args.stop_grace:g} s). Ctrl-C again cuts them now.",
+                           "cutting the running episodes at their next step") as signals:
             try:
                 summary = evaluate(modes, seeds, init_seeds, make_planner, roles.sim, out,
                                    concurrency=args.concurrency, max_steps=args.max_steps, progress=not args.quiet,
@@ -102,64 +104,12 @@ def _eval(args: argparse.Namespace) -> int:
             print(f"  failed: task {case['task']} init_seed {case['init_seed']}: {case['reason']}")
     print(f"\nwrote {out / 'results.jsonl'}, {out / 'summary.json'}, {out / 'results.md'}")
     if summary.get("stopped"):
+        again = same_command("eval", f"reflectvlm eval ... --out {shlex.quote(str(out))} (the same options)")
         print(f"\nstopped: {summary['episodes_run_now']} episodes finished now, {summary['episodes_unrun']} not run "
               "(not written: results.jsonl and summary.json hold the finished ones only).\n"
               f"to resume, run the same command again (the episodes finished in {out} are skipped):\n"
-              f"  {_same_command(out)}")
-    return 128 + signals.signum if signals.signum else 0
-
-
-class _StopOnSignals:
-    """While the evaluation runs, SIGINT (Ctrl-C) and SIGTERM stop it: the first sets
-    ``stop`` (no new episode starts; the running ones finish, cut at a step after
-    ``grace_s``), the second cuts the running ones now (a KeyboardInterrupt in
-    :func:`~orchestrator.evaluate.evaluate`). A SIGINT the process inherited ignored
-    (a background job of a script) stays ignored."""
-
-    def __init__(self, stop: threading.Event, grace_s: float) -> None:
-        self.stop, self.grace_s = stop, grace_s
-        self.signum: int | None = None
-        self._previous: dict[int, object] = {}
-
-    def __enter__(self) -> _StopOnSignals:
-        if threading.current_thread() is not threading.main_thread():
-            return self  # only the main thread may set handlers; the caller's own stay
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            if sig == signal.SIGINT and signal.getsignal(sig) == signal.SIG_IGN:
-                continue
-            self._previous[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        for sig, handler in self._previous.items():
-            signal.signal(sig, handler)
-
-    def _handle(self, signum: int, _frame: object) -> None:
-        name = signal.Signals(signum).name
-        if self.signum is None:
-            self.signum = signum
-            self.stop.set()
-            _say(f"\n{name}: stopping. No new episode starts; the running ones finish (cut after "
-                 f"{self.grace_s:g} s). Ctrl-C again cuts them now.\n")
-            return
-        _say(f"\n{name} again: cutting the running episodes at their next step\n")
-        raise KeyboardInterrupt
-
-
-def _say(text: str) -> None:
-    """Write to stderr from a signal handler (no buffered stream that may be mid-write)."""
-    try:
-        os.write(sys.stderr.fileno(), text.encode())
-    except (OSError, ValueError):
-        pass
-
-
-def _same_command(out: Path) -> str:
-    """This command line, to run again (``reflectvlm eval ...``)."""
-    argv = sys.argv[1:]
-    if argv[:1] == ["eval"]:
-        return shlex.join(["reflectvlm", *argv])
-    return f"reflectvlm eval ... --out {shlex.quote(str(out))} (the same options)"
+              f"  {again}")
+    return signals.exit_code
 
 
 def _start_model_server(service: str, prefix: str, checkpoint: str | None, threads: int, out: Path):
@@ -194,6 +144,7 @@ def add_commands(sub) -> None:
     ev.add_argument("--horizon", type=int, default=DEFAULT_HORIZON, help="reflection horizon H")
     ev.add_argument("--reflect-rounds", type=int, default=1,
                     help="reflect-* modes: reflect again on a revised plan, up to R rounds per step (the paper: 1)")
+    ev.add_argument("--retry-refused", action="store_true", help=RETRY_REFUSED_HELP)
     ev.add_argument("--mcts-iterations", type=int, default=50)
     ev.add_argument("--torch-threads", type=int, default=1, help="torch threads of the VLM (in process or started)")
     ev.add_argument("--filmstrips", type=int, default=3, help="keep frames and draw filmstrips for the first N tasks")

@@ -5,9 +5,50 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
+import threading
+from collections.abc import Callable
 from pathlib import Path
 
 from services.sim_worker.assembly.tasksets import HELD_OUT_FROM
+
+from .common import StopOnSignals, same_command
+
+_STOPPING = ("stopping after the current optimizer step (a resume point is written). A second Ctrl-C or SIGTERM "
+             "stops at once (the last resume point stays).")
+_CUTTING = "stopping now; the last resume point written stays"
+
+
+def _stoppable(command: str, out: str, train: Callable[[threading.Event], dict]) -> tuple[dict | None, int]:
+    """``train(stop)`` with SIGINT and SIGTERM stopping it: the first after the current
+    optimizer step with a resume point written, the second at once (the last periodic
+    point stays). Returns (the record, 0; 128 + signum when a signal came after the last
+    step), or (None, 128 + signum) with how to resume printed: the same command, which
+    continues from the point."""
+    from services.common.resume import TrainingStopped
+
+    again = same_command(command, f"reflectvlm {command} ... --out {shlex.quote(str(out))} (the same arguments)")
+    stop = threading.Event()
+    with StopOnSignals(stop, _STOPPING, _CUTTING) as signals:
+        try:
+            return train(stop), signals.exit_code
+        except TrainingStopped as stopped:
+            of = f" (phase {stopped.phase})" if stopped.phase else ""
+            print(f"stopped at step {stopped.step} of {stopped.total}{of}; resume with: {again}")
+        except KeyboardInterrupt:  # the second signal
+            print(f"stopped at once: {_last_point(Path(out) / 'resume')}; resume with: {again}")
+        return None, signals.exit_code or 130
+
+
+def _last_point(resume: Path) -> str:
+    """What the resume point a cut run left holds, in words."""
+    for path in (resume, resume.with_name(f"{resume.name}.old")):
+        if (path / "progress.json").exists():
+            meta = json.loads((path / "progress.json").read_text())
+            where = (f"{meta['epoch']} epoch(s) and {meta.get('batch', 0)} batch(es) done" if "epoch" in meta
+                     else f"step {meta.get('step')}")
+            return f"the resume point in {path} ({where}) stays"
+    return f"no resume point in {resume}: a rerun starts afresh"
 
 
 def _spec(values: list[str]) -> dict:
@@ -41,12 +82,14 @@ def _train_vlm(args: argparse.Namespace) -> int:
                              readout_weight=args.readout_weight, teacher_concepts=args.teacher_concepts,
                              concept_noise=args.concept_noise,
                              tower_lr=args.tower_lr, kinds=[k.strip() for k in args.kinds.split(",") if k.strip()])
-        record = train(config, progress=not args.quiet)
+        record, code = _stoppable("train-vlm", args.out, lambda stop: train(config, progress=not args.quiet,
+                                                                           stop=stop))
     except ValueError as exc:
         raise SystemExit(f"train-vlm: {exc}") from exc
-    print(json.dumps({k: record[k] for k in ("steps", "final_loss", "train_seconds", "held_out", "model_version")},
-                     indent=2))
-    return 0
+    if record is not None:
+        print(json.dumps({k: record[k] for k in ("steps", "final_loss", "train_seconds", "held_out",
+                                                  "model_version")}, indent=2))
+    return code
 
 
 def _eval_vlm(args: argparse.Namespace) -> int:
@@ -100,12 +143,14 @@ def _pretrain_goal_reader(args: argparse.Namespace, settings_type, pretrain, err
 def _run_reader_pretraining(args: argparse.Namespace, settings, pretrain, error_prefix: str) -> int:
     """Train a reader into ``args.out`` from ``args.init``; print its record but the history."""
     try:
-        record = pretrain(settings, args.out, args.init, progress=not args.quiet)
+        record, code = _stoppable(args.command, args.out, lambda stop: pretrain(settings, args.out, args.init,
+                                                                                progress=not args.quiet, stop=stop))
     except ValueError as exc:
         raise SystemExit(f"{error_prefix}{exc}") from exc
-    print(json.dumps({k: v for k, v in record.items() if k not in ("settings", "libraries", "machine", "history")},
-                     indent=2))
-    return 0
+    if record is not None:
+        print(json.dumps({k: v for k, v in record.items()
+                          if k not in ("settings", "libraries", "machine", "history")}, indent=2))
+    return code
 
 
 def _pretrain_heights(args: argparse.Namespace) -> int:
@@ -259,12 +304,14 @@ def _train_dynamics(args: argparse.Namespace) -> int:
             num_inference_steps=args.num_inference_steps, guidance_scale=args.guidance_scale,
             image_guidance_scale=args.image_guidance_scale, checkpoint_every=args.checkpoint_every,
         )
-        record = train(config, progress=not args.quiet)
+        record, code = _stoppable("train-dynamics", args.out, lambda stop: train(config, progress=not args.quiet,
+                                                                                stop=stop))
     except (ValueError, FileNotFoundError) as exc:
         raise SystemExit(str(exc)) from exc
-    print(json.dumps({k: record[k] for k in ("phases", "held_out_imagined", "train_seconds", "model_version")},
-                     indent=2))
-    return 0
+    if record is not None:
+        print(json.dumps({k: record[k] for k in ("phases", "held_out_imagined", "train_seconds", "model_version")},
+                         indent=2))
+    return code
 
 
 def _eval_dynamics(args: argparse.Namespace) -> int:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -40,9 +41,11 @@ MODE_FIELDS = ("success_rate", "success_std", "success_by_seed", "episodes", "co
 
 
 def evaluate_policy(checkpoint: Path, version: str, spec: EvalSpec, out_dir: Path, settings: WorkerSettings,
-                    progress: bool = True) -> dict:
+                    progress: bool = True, stop: threading.Event | None = None, stop_grace_s: float = 0.0) -> dict:
     """:func:`orchestrator.evaluate.evaluate` of one checkpoint into ``out_dir`` (episodes
-    already there are not run again); the per-mode figures an iteration keeps."""
+    already there are not run again); the per-mode figures an iteration keeps, whether
+    ``stop`` stopped it (``stopped``: no episode started after it was set, the running
+    ones had ``stop_grace_s``) and how many episodes it left unrun."""
     calls = settings.client_options()  # the workers' timeout, retries and token
     if spec.vlm_url:
         serve_checkpoint(spec.vlm_url, checkpoint, version, token=calls["token"])
@@ -61,10 +64,11 @@ def evaluate_policy(checkpoint: Path, version: str, spec: EvalSpec, out_dir: Pat
 
         summary = evaluate(list(spec.modes), eval_task_seeds(spec.tasks), list(EVAL_INIT_SEEDS[: spec.seeds]),
                            make_planner, roles.sim, out_dir, concurrency=spec.concurrency, max_steps=spec.max_steps,
-                           progress=progress, filmstrips=0)
+                           progress=progress, filmstrips=0, stop=stop, stop_grace_s=stop_grace_s)
     finally:
         roles.close()
-    return {"modes": kept_modes(summary), "eval_dir": str(out_dir)}
+    return {"modes": kept_modes(summary), "eval_dir": str(out_dir), "stopped": summary["stopped"],
+            "episodes_unrun": summary["episodes_unrun"]}
 
 
 def kept_modes(summary: dict) -> dict:

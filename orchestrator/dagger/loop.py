@@ -40,6 +40,13 @@ evaluations of a run, small enough to keep in git, into a directory that
 are :class:`orchestrator.dagger.config.DaggerConfig`; ``state.json`` is
 :mod:`orchestrator.dagger.state`.
 
+A stop (``run_dagger(stop=...)``: the CLI's Ctrl-C or SIGTERM) ends the current phase
+at its next safe point, unrecorded, and raises :class:`DaggerStopped` (``state.json``
+says ``interrupted``): no phase starts; the rollouts phase enqueues nothing more and
+stops its local workers (each finishes its running job, which RQ hands out again if
+it cannot); training writes a resume point after its current step; the evaluation
+lets its running episodes finish for ``stop_grace_s``. The same command resumes.
+
 Run directory::
 
     NAME/state.json  summary.json  table.md  logs/worker-*.log
@@ -59,7 +66,9 @@ import logging
 import os
 import random
 import re
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -83,6 +92,15 @@ logger = logging.getLogger("reflectvlm.dagger")
 
 class DaggerInterrupted(RuntimeError):
     """Raised by a test hook between phases (simulates a crash)."""
+
+
+class DaggerStopped(RuntimeError):
+    """The loop was asked to stop and did, at a safe point of ``phase`` of iteration
+    ``iteration`` (the phase is not recorded as done; the same command resumes it)."""
+
+    def __init__(self, iteration: int, phase: str, where: str) -> None:
+        self.iteration, self.phase = iteration, phase
+        super().__init__(f"stopped in iteration {iteration}, phase {phase}: {where}")
 
 
 @dataclass
@@ -195,9 +213,15 @@ class LocalWorkers:
                            proc.process.returncode, tail)
             self.procs[index] = self._spawn()
 
-    def stop(self) -> None:
+    def stop(self, timeout: float = 15.0) -> None:
+        """SIGTERM to every worker (RQ's warm shutdown: each finishes its running job),
+        then each is killed that has not exited ``timeout`` seconds later."""
         for proc in self.procs:
-            proc.stop(timeout=15.0)
+            if proc.alive:
+                proc.process.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + timeout
+        for proc in self.procs:
+            proc.stop(timeout=max(0.0, deadline - time.monotonic()))
         self.procs = []
 
 
@@ -206,19 +230,23 @@ class LocalWorkers:
 
 class _Phases:
     def __init__(self, config: DaggerConfig, settings: WorkerSettings, state: DaggerState, hooks: DaggerHooks,
-                 progress: bool):
+                 progress: bool, stop: threading.Event | None = None, stop_grace_s: float = 30.0):
         self.config = config
         self.settings = settings
         self.state = state
         self.hooks = hooks
         self.progress = progress
         self.queue = JobQueue(settings)
+        self.stop = stop if stop is not None else threading.Event()
+        self.stop_grace_s = stop_grace_s
 
     def run(self) -> dict:
         for k in range(1, self.config.iterations + 1):
             for phase in PHASES:
                 if self.state.done(k, phase):
                     continue
+                if self.stop.is_set():
+                    raise DaggerStopped(k, phase, "before it started")
                 logger.info("iteration %d: %s", k, phase)
                 info = getattr(self, f"_{phase}")(k)
                 self.state.mark(k, phase, **info)
@@ -295,8 +323,9 @@ class _Phases:
         lost_since: float | None = None
         resent: dict[str, int] = {}
         last_shown: tuple[int, int, int] | None = None
+        cut = complete = False
         try:
-            while True:
+            while not self.stop.is_set():
                 done = complete_jobs(out_dir, names.values())
                 waiting = [i for i in by_id if names[i] not in done]
                 try:
@@ -335,6 +364,7 @@ class _Phases:
                     bar.n = len(done)
                     bar.set_postfix_str(f"{len(failed)} failed, {len(waiting) - len(failed)} waiting")
                 if len(done) + len(failed) >= len(jobs) and not lost:
+                    complete = True
                     break
                 if workers is not None:
                     workers.check()
@@ -347,11 +377,18 @@ class _Phases:
                                       f"{self.config.rollout_timeout_s:.0f} s "
                                       f"({len(done)} complete, {len(failed)} failed, {len(waiting)} waiting); rerun "
                                       "the same command to go on waiting")
-                time.sleep(self.config.poll_s)
+                self.stop.wait(self.config.poll_s)
+        except KeyboardInterrupt:  # a second signal: the local workers' running jobs are cut (RQ retries them)
+            cut = True
+            raise
         finally:
             bar.close()
             if workers is not None:
-                workers.stop()
+                workers.stop(timeout=1.0 if cut else 15.0)
+        if not complete:  # stopped
+            done = complete_jobs(out_dir, names.values())
+            raise DaggerStopped(k, "rollouts", f"{len(done)} of {len(jobs)} jobs complete, the rest stay in queue "
+                                f"{self.settings.queue} (the local workers finished their running jobs)")
         wall = time.monotonic() - started
         stale = remove_staging(out_dir)
         if not done:
@@ -402,6 +439,7 @@ class _Phases:
     # 4 ---------------------------------------------------------------------------
 
     def _train(self, k: int) -> dict:
+        from services.common.resume import TrainingStopped
         from services.vlm_server.train import TrainConfig, train
 
         c = self.config
@@ -419,7 +457,11 @@ class _Phases:
                                  eval_examples=c.eval_examples, seed=c.seed + k, threads=c.train_threads,
                                  max_examples=c.max_examples, checkpoint_every=c.checkpoint_every,
                                  replay_data=list(aggregated["expert_data"]), replay_examples=c.expert_examples)
-            train(config, progress=self.progress)
+            try:
+                train(config, progress=self.progress, stop=self.stop)
+            except TrainingStopped as stopped:
+                raise DaggerStopped(k, "train", f"at step {stopped.step} of {stopped.total}, resume point in "
+                                    f"{stopped.resume}") from None
         record = json.loads(record_file.read_text())
         from services.vlm_server.model import checkpoint_version
 
@@ -444,9 +486,14 @@ class _Phases:
         if not self.config.eval_tasks:
             return {"skipped": "--eval-tasks 0"}
         train_info = self.state.info(k, "train")
-        return evaluate_policy(Path(train_info["checkpoint"]), train_info["model_version"],
+        kept = evaluate_policy(Path(train_info["checkpoint"]), train_info["model_version"],
                                EvalSpec.of_config(self.config), iteration_dir(self.config, k) / "eval",
-                               self.settings, self.progress)
+                               self.settings, self.progress, stop=self.stop, stop_grace_s=self.stop_grace_s)
+        if kept.pop("stopped"):
+            raise DaggerStopped(k, "evaluate", f"{kept.pop('episodes_unrun')} episode(s) not run; the finished ones "
+                                f"are in {kept['eval_dir']}")
+        kept.pop("episodes_unrun")
+        return kept
 
     # summaries -------------------------------------------------------------------
 
@@ -458,12 +505,18 @@ class _Phases:
 
 
 def run_dagger(config: DaggerConfig, settings: WorkerSettings, hooks: DaggerHooks | None = None,
-               progress: bool = True) -> dict:
-    """Run (or resume) the DAgger loop; returns the run summary (also ``summary.json``)."""
+               progress: bool = True, stop: threading.Event | None = None, stop_grace_s: float = 30.0) -> dict:
+    """Run (or resume) the DAgger loop; returns the run summary (also ``summary.json``).
+    Once ``stop`` is set the current phase ends at its next safe point and
+    :class:`DaggerStopped` is raised (``state.json``: ``interrupted``)."""
     Path(config.out_dir).mkdir(parents=True, exist_ok=True)
     state = DaggerState.open(config)
     try:
-        summary = _Phases(config, settings, state, hooks or DaggerHooks(), progress).run()
+        summary = _Phases(config, settings, state, hooks or DaggerHooks(), progress, stop, stop_grace_s).run()
+    except DaggerStopped as exc:
+        state.data.update(status="interrupted", error=str(exc))
+        state.save()
+        raise
     except BaseException as exc:
         state.data.update(status="failed" if isinstance(exc, Exception) else "interrupted",
                           error=f"{type(exc).__name__}: {exc}")
@@ -474,4 +527,5 @@ def run_dagger(config: DaggerConfig, settings: WorkerSettings, hooks: DaggerHook
     return summary
 
 
-__all__ = ["DaggerHooks", "DaggerInterrupted", "LocalWorkers", "policy_checkpoint", "run_dagger", "sample_jobs"]
+__all__ = ["DaggerHooks", "DaggerInterrupted", "DaggerStopped", "LocalWorkers", "policy_checkpoint", "run_dagger",
+           "sample_jobs"]

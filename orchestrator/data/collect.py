@@ -13,6 +13,7 @@ stages:
 from __future__ import annotations
 
 import shlex
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -95,6 +96,8 @@ def _manifest(request: CollectRequest, requested: int, stats: RunStats, episodes
         "episodes_new": stats.episodes_new,
         "episodes_skipped": stats.episodes_skipped,
         "episodes_failed": len(stats.failures),
+        "episodes_unrun": stats.episodes_unrun,
+        "stopped": stats.stopped,
         "run": {
             "episodes_new": stats.episodes_new,
             "steps_new": stats.steps_new,
@@ -112,9 +115,12 @@ def _manifest(request: CollectRequest, requested: int, stats: RunStats, episodes
     }
 
 
-def collect(request: CollectRequest, progress: bool = True) -> dict:
+def collect(request: CollectRequest, progress: bool = True, stop: threading.Event | None = None) -> dict:
     """Roll out what is missing, rebuild ``llava.json`` from all episodes in the output
-    directory, write ``manifest.json``; returns the manifest."""
+    directory, write ``manifest.json``; returns the manifest. Once ``stop`` is set no
+    episode starts and the running ones finish; the dataset and the manifest then
+    cover the finished episodes (``stopped``, ``episodes_unrun``) and a rerun runs the
+    rest (:func:`~orchestrator.data.episodes.run_in_workers`)."""
     out_dir = Path(request.out_dir)
     keys = request.keys()
     todo = pending(keys, out_dir)
@@ -122,7 +128,7 @@ def collect(request: CollectRequest, progress: bool = True) -> dict:
     jobs = [EpisodeJob(key, out_dir, request.policy, request.noise,
                        f"collect:{key.task_seed}:{key.init_seed}:{request.noise:g}") for key in todo]
     stats = run_in_workers(jobs, request.workers, request.image_size, request.max_steps, request.sim_urls,
-                           request.sim_options, progress=progress)
+                           request.sim_options, progress=progress, stop=stop)
     stats.episodes_skipped = len(keys) - len(todo)
     episodes = [stored.record for stored in load_episodes(out_dir)]
     examples = build_llava_dataset(out_dir, request.horizon)

@@ -14,12 +14,15 @@ with one stats type for what a run did.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import random
 import shutil
+import signal
+import threading
 import time
-from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from multiprocessing import util as mp_util
 from pathlib import Path
@@ -82,6 +85,7 @@ class StepView:
     image: ImagePayload
     history: list[str]  # every action executed so far
     colors: list[str]
+    refused: list[str] = field(default_factory=list)  # refused at this state since the last executed action
 
 
 @dataclass(frozen=True)
@@ -215,10 +219,12 @@ def run_labelled_episode(sim: SimClient, chooser: Chooser, key: EpisodeKey, out_
     (frames / frame_name(0)).write_bytes(png_bytes(reset.image))
     state, image, success = reset.state, reset.image, False
     history: list[str] = []
+    refused: list[str] = []
     steps: list[dict] = []
     for t in range(max_steps):
         expert = timed("expert_s", sim.expert, task, state)  # a*_t, the label of the state of frame t
-        choice = chooser.choose(expert, StepView(reset.goal_image, image, history, list(reset.colors)))
+        choice = chooser.choose(expert, StepView(reset.goal_image, image, history, list(reset.colors),
+                                                 list(refused)))
         result = timed("sim_s", sim.step, task, state, choice.action, size)
         (frames / frame_name(t + 1)).write_bytes(png_bytes(result.image))
         steps.append({
@@ -235,6 +241,10 @@ def run_labelled_episode(sim: SimClient, chooser: Chooser, key: EpisodeKey, out_
             "piece_facts": {color: facts.model_dump() for color, facts in expert.piece_facts.items()},
         })
         history.append(choice.action)
+        if result.executed:
+            refused.clear()
+        elif choice.action not in refused:
+            refused.append(choice.action)
         state, image, success = result.state, result.image, result.success
         if step_delay_s:
             time.sleep(step_delay_s)
@@ -322,6 +332,8 @@ class RunStats:
     expert_s: float = 0.0
     wall_s: float = 0.0
     failures: list[dict] = field(default_factory=list)
+    episodes_unrun: int = 0  # not started: the run was stopped
+    stopped: bool = False
 
     def add(self, outcome: EpisodeOutcome) -> None:
         if outcome.error is not None:
@@ -350,6 +362,9 @@ def _init_worker(sim_urls: tuple[str, ...], image_size: int, max_steps: int,
 
     roles = Roles(RoleSources(sim_urls=sim_urls, in_process=frozenset({"sim"}), sim_cache_size=4,  # boards come once
                               sim_image_size=image_size, call_options=sim_options or {}))
+    for sig in (signal.SIGINT, signal.SIGTERM):  # the parent stops the work (run_in_workers); no tracebacks here
+        signal.signal(sig, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
     mp_util.Finalize(None, roles.close, exitpriority=10)  # runs before the interpreter's thread shutdown
     _worker.update(sim=roles.sim(), image_size=image_size, max_steps=max_steps)
 
@@ -368,26 +383,69 @@ def _run_job(job: EpisodeJob) -> EpisodeOutcome:
 
 def run_in_workers(jobs: Sequence[EpisodeJob], workers: int, image_size: int, max_steps: int,
                    sim_urls: Sequence[str] = (), sim_options: dict[str, Any] | None = None,
-                   progress: bool = True) -> RunStats:
+                   progress: bool = True, stop: threading.Event | None = None) -> RunStats:
     """Run ``jobs`` in ``workers`` spawned processes, one simulator each (an in-process
-    one, or a client of ``sim_urls``); a tqdm bar over episodes."""
+    one, or a client of ``sim_urls``); a tqdm bar over episodes.
+
+    At most one job per worker is handed out at a time, so once ``stop`` is set no
+    episode starts and the running ones finish (``stats.stopped``; the rest are
+    ``episodes_unrun``). A KeyboardInterrupt here (a second Ctrl-C) kills the workers
+    at once and is raised again: a cut episode leaves no JSON, so a rerun runs it. The
+    workers ignore SIGINT and SIGTERM (a terminal's Ctrl-C reaches the whole process
+    group): this process decides when they stop."""
     stats = RunStats()
     if not jobs:
         return stats
+    stop = stop if stop is not None else threading.Event()
     started = time.perf_counter()
     context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=context, initializer=_init_worker,
-                             initargs=(tuple(sim_urls), image_size, max_steps, sim_options or {})) as pool:
-        futures: dict[Future, EpisodeJob] = {pool.submit(_run_job, job): job for job in jobs}
-        with tqdm(total=len(futures), desc="episodes", unit="ep", disable=not progress) as bar:
-            for future in as_completed(futures):
+    pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=context, initializer=_init_worker,
+                               initargs=(tuple(sim_urls), image_size, max_steps, sim_options or {}))
+    queue = iter(jobs)
+    running: dict[Future, EpisodeJob] = {}
+    bar = tqdm(total=len(jobs), desc="episodes", unit="ep", disable=not progress)
+    try:
+        while True:
+            while len(running) < workers and not stop.is_set():
+                job = next(queue, None)
+                if job is None:
+                    break
+                with _signals_held():  # a worker started now is born with them blocked, then ignores them
+                    running[pool.submit(_run_job, job)] = job
+            if not running:
+                break
+            finished, _ = wait(running, timeout=0.5, return_when=FIRST_COMPLETED)
+            for future in finished:
+                job = running.pop(future)
                 try:
                     outcome = future.result()
                 except Exception as exc:  # a worker process died (BrokenProcessPool)
-                    outcome = EpisodeOutcome(futures[future], error=f"{type(exc).__name__}: {exc}")
+                    outcome = EpisodeOutcome(job, error=f"{type(exc).__name__}: {exc}")
                 stats.add(outcome)
                 elapsed = time.perf_counter() - started
                 bar.set_postfix_str(f"{stats.steps_new / elapsed:.1f} steps/s, {len(stats.failures)} failed")
                 bar.update(1)
+    except BaseException:  # KeyboardInterrupt (a second Ctrl-C): cut the running episodes now
+        for process in list((getattr(pool, "_processes", None) or {}).values()):  # (3.14: pool.kill_workers())
+            process.kill()
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    finally:
+        bar.close()
+    pool.shutdown(wait=True)
     stats.wall_s = time.perf_counter() - started
+    stats.episodes_unrun = len(jobs) - stats.episodes_new - len(stats.failures)
+    stats.stopped = stats.episodes_unrun > 0
     return stats
+
+
+@contextlib.contextmanager
+def _signals_held() -> Iterator[None]:
+    """SIGINT and SIGTERM blocked in this thread meanwhile (a process started now
+    inherits the mask; a signal that comes is delivered when the block ends)."""
+    held = {signal.SIGINT, signal.SIGTERM}
+    before = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, before)

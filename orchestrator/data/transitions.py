@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import shlex
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -157,14 +158,18 @@ def write_index(out_dir: Path, transitions: list[Transition]) -> Path:
     return path
 
 
-def collect_transitions(request: TransitionRequest, progress: bool = True) -> dict:
-    """Roll out what is missing, rebuild the index from all episodes, write the manifest; returns it."""
+def collect_transitions(request: TransitionRequest, progress: bool = True, stop: threading.Event | None = None
+                        ) -> dict:
+    """Roll out what is missing, rebuild the index from all episodes, write the manifest;
+    returns it. Once ``stop`` is set no episode starts and the running ones finish; the
+    index and the manifest then cover the finished episodes (``stopped``,
+    ``episodes_unrun``) and a rerun runs the rest."""
     out_dir = Path(request.out_dir)
     jobs = request.jobs()
     todo = episode_jobs(jobs, out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     stats = run_in_workers(todo, request.workers, request.image_size, request.max_steps, request.sim_urls,
-                           request.sim_options, progress=progress)
+                           request.sim_options, progress=progress, stop=stop)
     transitions = build_index(out_dir, request.held_out_from)
     write_index(out_dir, transitions)
     by_split = {s: sum(1 for t in transitions if t.split == s) for s in ("train", "held_out")}
@@ -181,6 +186,8 @@ def collect_transitions(request: TransitionRequest, progress: bool = True) -> di
         "episodes_new": stats.episodes_new,
         "episodes_skipped": len(jobs) - len(todo),
         "episodes_failed": len(stats.failures),
+        "episodes_unrun": stats.episodes_unrun,
+        "stopped": stats.stopped,
         "run": {"steps_new": stats.steps_new, "wall_s": round(stats.wall_s, 3),
                 "steps_per_s": round(stats.steps_per_s, 3), "workers": request.workers,
                 "simulator": list(request.sim_urls) or "in-process", "failures": stats.failures},

@@ -23,6 +23,9 @@ class Observation:
     history: list[str]
     colors: list[str]
     step: int
+    # actions the simulator refused (did not execute) at this very state, since the last
+    # one it executed: asking for them again changes nothing
+    refused: list[str] = field(default_factory=list)
 
 
 @dataclass

@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import time
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from collections.abc import Collection
+from dataclasses import dataclass, field
 from typing import Any
 
 from services.common.actions import DONE
@@ -25,11 +26,23 @@ from .base import Observation, Planner, PlannerDecision, register
 DEFAULT_HORIZON = 5  # the paper's H
 DEFAULT_REFLECT_ROUNDS = 1  # the paper reflects once per step
 MAX_REFLECT_ROUNDS = 5  # what the API accepts: each round costs up to H proposals and H imagined steps
+RETRY_REFUSED_HELP = ("VLM modes: the policy may ask again for an action the simulator refused at the same state "
+                      "(the paper's protocol); by default its best action not refused there is taken")
 
 
 def propose_request(obs: Observation, image: ImagePayload, history: list[str], top_k: int | None = None
                     ) -> ProposeRequest:
     return ProposeRequest(goal_image=obs.goal_image, image=image, history=history, colors=obs.colors, top_k=top_k)
+
+
+def best_unrefused(answer: PolicyResponse, refused: Collection[str]) -> str:
+    """The policy's best action that the simulator has not refused at this state: asking
+    again for a refused action leaves the state as it is, so a deterministic policy would
+    ask for it to the step limit. The answer's own action when nothing was refused, or
+    when every candidate was."""
+    if answer.action not in refused:
+        return answer.action
+    return next((c.action for c in answer.candidates if c.action not in refused), answer.action)
 
 
 class Timer:
@@ -44,17 +57,20 @@ class Timer:
 
 @register("propose")
 class ProposePlanner(Planner):
-    """The VLM's proposal, executed as is."""
+    """The VLM's proposal, executed as is (its best action not refused at this state,
+    unless ``retry_refused``: the paper's protocol, which may ask again)."""
 
     needs = frozenset({"policy"})
 
-    def __init__(self, policy: PolicyClient, **_: Any):
+    def __init__(self, policy: PolicyClient, retry_refused: bool = False, **_: Any):
         self.policy = policy
+        self.retry_refused = retry_refused
 
     def act(self, obs: Observation) -> PlannerDecision:
         started = time.perf_counter()
         answer = self.policy.propose(propose_request(obs, obs.image, obs.history))
-        return PlannerDecision(action=answer.action, timings={"vlm": time.perf_counter() - started},
+        action = answer.action if self.retry_refused else best_unrefused(answer, obs.refused)
+        return PlannerDecision(action=action, timings={"vlm": time.perf_counter() - started},
                                model_versions={"vlm": answer.model_version})
 
 
@@ -65,6 +81,9 @@ class Imagined:
     image: ImagePayload
     handle: Any  # what the imagination needs to go on (a simulator state token, or nothing)
     success: bool = False  # the imagination says the goal is reached
+    # actions refused at this imagined state since the last executed one (only an
+    # imagination that knows, the simulator, says so)
+    refused: list[str] = field(default_factory=list)
 
 
 class Imagination(ABC):
@@ -89,11 +108,12 @@ class SimImagination(Imagination):
         self.sim = sim
 
     def start(self, obs: Observation) -> Imagined:
-        return Imagined(obs.image, obs.state)
+        return Imagined(obs.image, obs.state, refused=list(obs.refused))
 
     def advance(self, obs: Observation, now: Imagined, action: str) -> Imagined:
         result = self.sim.step(obs.task, now.handle, action)
-        return Imagined(result.image, result.state, result.success)
+        refused = [] if result.executed else [*now.refused, action]
+        return Imagined(result.image, result.state, result.success, refused)
 
 
 class ReflectivePlanner(Planner):
@@ -104,7 +124,7 @@ class ReflectivePlanner(Planner):
     rounds are spent. The last reflection's action is executed."""
 
     def __init__(self, policy: PolicyClient, imagination: Imagination, horizon: int = DEFAULT_HORIZON,
-                 rounds: int = DEFAULT_REFLECT_ROUNDS):
+                 rounds: int = DEFAULT_REFLECT_ROUNDS, retry_refused: bool = False):
         if horizon < 1:
             raise ValueError(f"the reflection horizon must be at least 1, got {horizon}")
         if rounds < 1:
@@ -113,6 +133,10 @@ class ReflectivePlanner(Planner):
         self.imagination = imagination
         self.horizon = horizon
         self.rounds = rounds
+        self.retry_refused = retry_refused
+
+    def _choice(self, answer: PolicyResponse, refused: Collection[str]) -> str:
+        return answer.action if self.retry_refused else best_unrefused(answer, refused)
 
     def act(self, obs: Observation) -> PlannerDecision:
         timer = Timer()
@@ -123,18 +147,19 @@ class ReflectivePlanner(Planner):
         reflections = 0
         while True:
             started = time.perf_counter()
-            revised = self.reflect(obs, future, plan)
+            answer = self.reflect(obs, future, plan)
             timer.add("vlm", started)
             reflections += 1
-            versions["vlm"] = revised.model_version
-            if revised.action in reflected or reflections >= self.rounds:  # kept, repeated, or out of rounds
+            versions["vlm"] = answer.model_version
+            revised = self._choice(answer, obs.refused)
+            if revised in reflected or reflections >= self.rounds:  # kept, repeated, or out of rounds
                 break
-            reflected.add(revised.action)
-            plan, future = self.imagine_plan(obs, revised.action, timer, versions)
+            reflected.add(revised)
+            plan, future = self.imagine_plan(obs, revised, timer, versions)
         versions.update(self.imagination.model_versions())
         return PlannerDecision(
-            action=revised.action,
-            proposed=proposal if revised.action != proposal else None,
+            action=revised,
+            proposed=proposal if revised != proposal else None,
             plan=plan,
             future_image=future,
             timings=timer.seconds,
@@ -159,7 +184,7 @@ class ReflectivePlanner(Planner):
                 answer = self.policy.propose(propose_request(obs, now.image, obs.history + plan))
                 timer.add("vlm", started)
                 versions["vlm"] = answer.model_version
-                action = answer.action
+                action = self._choice(answer, now.refused)
             plan.append(action)
             if action == DONE:
                 break
@@ -182,5 +207,5 @@ class ReflectSimPlanner(ReflectivePlanner):
     needs = frozenset({"policy", "sim"})
 
     def __init__(self, policy: PolicyClient, sim: SimClient, horizon: int = DEFAULT_HORIZON,
-                 reflect_rounds: int = DEFAULT_REFLECT_ROUNDS, **_: Any):
-        super().__init__(policy, SimImagination(sim), horizon, reflect_rounds)
+                 reflect_rounds: int = DEFAULT_REFLECT_ROUNDS, retry_refused: bool = False, **_: Any):
+        super().__init__(policy, SimImagination(sim), horizon, reflect_rounds, retry_refused)

@@ -30,7 +30,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import shutil
+import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
@@ -45,8 +45,10 @@ from tqdm import tqdm
 from services.common.provenance import provenance
 from services.common.resume import (
     OPTIMIZER_PREFIX,
+    TrainingStopped,
     optimizer_tensors,
     read_resume_point,
+    remove_resume_point,
     restore_optimizer,
     write_resume_point,
 )
@@ -367,7 +369,11 @@ def build_start(config: DynamicsTrainConfig) -> DynamicsModel:
                                image_guidance_scale=config.image_guidance_scale)
 
 
-def train(config: DynamicsTrainConfig, progress: bool = True) -> dict:
+def train(config: DynamicsTrainConfig, progress: bool = True, stop: threading.Event | None = None) -> dict:
+    """Train the phases not done yet (resuming the one a resume point is in), save the
+    pipeline and its ``training_record.json``; returns the record. Once ``stop`` is set
+    the current optimizer step finishes, a resume point is written and
+    :class:`~services.common.resume.TrainingStopped` raised."""
     torch.set_num_threads(config.threads)
     torch.set_flush_denormal(True)  # denormal activations made elementwise ops ~3x slower on CPU
     torch.manual_seed(config.seed)
@@ -405,6 +411,8 @@ def train(config: DynamicsTrainConfig, progress: bool = True) -> dict:
         if meta and meta.get("phase") == name and meta.get("step", 0) > 0:
             _restore_optimizer(optimizer, scheduler, meta, opt_tensors)
             first, losses, before = int(meta["step"]), list(meta["losses"]), meta.get("held_out_before")
+        if stop is not None and stop.is_set():  # between phases: the point there is (if any) stays
+            raise TrainingStopped(first, total, resume, phase=name)
         if before is None and held_batches is not None:
             before = held_out_loss(phase, config.eval_batches)
         phase_started = time.time()
@@ -420,10 +428,16 @@ def train(config: DynamicsTrainConfig, progress: bool = True) -> dict:
             losses.append(float(loss.detach()))
             if step % 10 == 0:
                 bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}", lr=f"{scheduler.get_last_lr()[0]:.2e}")
-            if config.checkpoint_every and (step + 1) % config.checkpoint_every == 0 and step + 1 < total:
+            stopping = stop is not None and stop.is_set()
+            if stopping or (config.checkpoint_every and (step + 1) % config.checkpoint_every == 0
+                            and step + 1 < total):
                 _save_progress(resume, config, pipe, name, step + 1, optimizer, scheduler,
                                {"losses": losses, "held_out_before": before, "done": done,
                                 "elapsed_s": elapsed + time.time() - session_started})
+            if stopping:
+                bar.close()
+                _set_training(pipe, None)
+                raise TrainingStopped(step + 1, total, resume, phase=name)
         bar.close()
         _set_training(pipe, None)
         summary = {
@@ -481,7 +495,7 @@ def train(config: DynamicsTrainConfig, progress: bool = True) -> dict:
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     (out / "training_record.json").write_text(json.dumps(record, indent=2) + "\n")
-    shutil.rmtree(resume, ignore_errors=True)
+    remove_resume_point(resume)
     return record
 
 

@@ -18,7 +18,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import random
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -29,7 +31,13 @@ import torch
 from torch import nn
 
 from services.common.actions import COLORS
-from services.common.resume import optimizer_tensors, read_resume_point, restore_optimizer, write_resume_point
+from services.common.resume import (
+    TrainingStopped,
+    optimizer_tensors,
+    read_resume_point,
+    restore_optimizer,
+    write_resume_point,
+)
 from services.sim_worker.assembly.tasksets import HELD_OUT_FROM, is_held_out
 from services.sim_worker.goal_renders import load_goal_shards
 
@@ -168,7 +176,8 @@ def predict_cases(reader: nn.Module, inputs, cases: int, batch: int = 256) -> to
 
 
 def train_height_reader(tower: ColorSlotVisionModel, processor, settings: HeightPretraining,
-                        resume: Path | None = None, progress: bool = True) -> dict:
+                        resume: Path | None = None, progress: bool = True, stop: threading.Event | None = None
+                        ) -> dict:
     """Train ``tower.height_reader`` in place; held-out order after every epoch. With
     ``resume``, a point is written after every epoch and a run started again goes on
     from the last one."""
@@ -185,7 +194,7 @@ def train_height_reader(tower: ColorSlotVisionModel, processor, settings: Height
         reader, settings, len(train.tops), resume, progress, "heights",
         lambda rows, flip: nn.functional.smooth_l1_loss(reader(train.inputs(rows, flip)) / TOP_SCALE,
                                                         train.tops[rows] / TOP_SCALE),
-        lambda: order_scores(predict_cases(reader, scored.inputs, len(scored.tops)), scored))
+        lambda: order_scores(predict_cases(reader, scored.inputs, len(scored.tops)), scored), stop)
     reader.eval()
     return {"train_goals": len(train.seeds), "train_cases": len(train.tops), "held_out_goals": len(scored.seeds),
             "history": history, "final": history[-1] if history else None,
@@ -193,34 +202,59 @@ def train_height_reader(tower: ColorSlotVisionModel, processor, settings: Height
 
 
 def train_reader_epochs(reader: nn.Module, settings, cases: int, resume: Path | None, progress: bool, name: str,
-                        batch_loss, held_out_scores) -> tuple[list[dict], float]:
+                        batch_loss, held_out_scores, stop: threading.Event | None = None) -> tuple[list[dict], float]:
     """The readers' shared loop: AdamW at a constant ``settings.lr`` over ``cases``
     training cases in seeded random batches of ``settings.batch_size`` (each batch
     mirrored or not at random), ``batch_loss(rows, flip)`` per batch,
     ``held_out_scores()`` after every epoch. With ``resume``, a point (the reader and
     its optimizer) is written after every epoch and a run started again goes on from
-    the last one. Leaves the reader in eval mode; returns (history, seconds)."""
+    the last one. Once ``stop`` is set the current step finishes, a point is written
+    (mid-epoch: the batches done of it) and :class:`TrainingStopped` raised. Leaves the
+    reader in eval mode; returns (history, seconds)."""
     optimizer = torch.optim.AdamW(reader.parameters(), settings.lr, weight_decay=1e-2)
     first, history, elapsed = 0, [], 0.0
+    first_batch, first_losses = 0, []  # a point written mid-epoch: the batches done of epoch ``first``
     point = read_resume_point(resume, settings.fingerprint()) if resume is not None else None
     if point is not None:
         meta, tensors = point
         reader.load_state_dict({k[len("reader."):]: v for k, v in tensors.items() if k.startswith("reader.")})
         restore_optimizer(optimizer, tensors, meta["param_groups"])
         first, history, elapsed = int(meta["epoch"]), meta["history"], float(meta["elapsed_s"])
+        first_batch, first_losses = int(meta.get("batch", 0)), list(meta.get("losses", []))
+    per_epoch = math.ceil(cases / settings.batch_size)
+    total = per_epoch * settings.epochs
+
+    def save(epoch: int, batch: int = 0, losses: Sequence[float] = ()) -> None:
+        moments, groups = optimizer_tensors(optimizer)
+        tensors = {f"reader.{k}": v.detach().contiguous() for k, v in reader.state_dict().items()}
+        write_resume_point(resume, {**tensors, **moments},
+                           {"fingerprint": settings.fingerprint(), "epoch": epoch, "batch": batch,
+                            "losses": list(losses), "history": history, "elapsed_s": elapsed, "param_groups": groups})
+
+    if stop is not None and stop.is_set():
+        raise TrainingStopped(first * per_epoch + first_batch, total, resume)
     for epoch in range(first, settings.epochs):
         epoch_started = time.time()
         epoch_seed = settings.seed * 1000 + epoch  # the same batches after a resume
         flips = random.Random(epoch_seed)
         order = torch.randperm(cases, generator=torch.Generator().manual_seed(epoch_seed))
         reader.train()
-        losses = []
-        for start in range(0, len(order), settings.batch_size):
-            loss = batch_loss(order[start:start + settings.batch_size], flips.random() < 0.5)
+        losses = first_losses if epoch == first else []
+        for batch, start in enumerate(range(0, len(order), settings.batch_size)):
+            flip = flips.random() < 0.5
+            if epoch == first and batch < first_batch:
+                continue  # done before the stop
+            loss = batch_loss(order[start:start + settings.batch_size], flip)
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
             losses.append(loss.item())
+            if stop is not None and stop.is_set():
+                elapsed += time.time() - epoch_started
+                if resume is not None:
+                    save(epoch, batch + 1, losses)
+                reader.eval()
+                raise TrainingStopped(epoch * per_epoch + batch + 1, total, resume)
         elapsed += time.time() - epoch_started
         record = {"epoch": epoch + 1, "train_loss": round(float(np.mean(losses)), 5), **held_out_scores(),
                   "elapsed_s": round(elapsed, 1)}
@@ -228,17 +262,13 @@ def train_reader_epochs(reader: nn.Module, settings, cases: int, resume: Path | 
         if progress:
             print(f"{name} epoch {epoch + 1}: {json.dumps(record)}", flush=True)
         if resume is not None:
-            moments, groups = optimizer_tensors(optimizer)
-            tensors = {f"reader.{k}": v.detach().contiguous() for k, v in reader.state_dict().items()}
-            write_resume_point(resume, {**tensors, **moments},
-                               {"fingerprint": settings.fingerprint(), "epoch": epoch + 1, "history": history,
-                                "elapsed_s": elapsed, "param_groups": groups})
+            save(epoch + 1)
     reader.eval()
     return history, elapsed
 
 
-def pretrain_heights_checkpoint(settings: HeightPretraining, out: str | Path, init: str, progress: bool = True
-                                ) -> dict:
+def pretrain_heights_checkpoint(settings: HeightPretraining, out: str | Path, init: str, progress: bool = True,
+                                stop: threading.Event | None = None) -> dict:
     """Load ``init`` (a colour-slot VLM checkpoint; a tower without a height reader is
     grown into ``board-heights``, its reader started afresh), train the reader, save
     the checkpoint to ``out`` with ``heights_record.json`` beside it. Resumable: each
@@ -264,7 +294,7 @@ def pretrain_heights_checkpoint(settings: HeightPretraining, out: str | Path, in
         tower.height_reader.restart()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    report = train_height_reader(tower, processor, settings, out / "resume", progress)
+    report = train_height_reader(tower, processor, settings, out / "resume", progress, stop)
     tower.clear_token_cache()
     VLMPolicy(model.eval(), processor, "pretraining").save(out)
     record = {"settings": {**asdict(settings), "init": init, "grown": grown}, **report, **provenance(),

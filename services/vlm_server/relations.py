@@ -16,6 +16,7 @@ frames that show a goal (``vision.RELATIONS``).
 from __future__ import annotations
 
 import json
+import threading
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -85,7 +86,7 @@ def relation_scores(logits: torch.Tensor, data: PairCases) -> dict:
 
 
 def train_pair_reader(tower: ColorSlotVisionModel, processor, settings: RelationPretraining,
-                      resume: Path | None = None, progress: bool = True) -> dict:
+                      resume: Path | None = None, progress: bool = True, stop: threading.Event | None = None) -> dict:
     """Train ``tower.pair_reader`` in place; held-out scores after every epoch. With
     ``resume``, a point is written after every epoch and a run started again goes on
     from the last one."""
@@ -105,14 +106,14 @@ def train_pair_reader(tower: ColorSlotVisionModel, processor, settings: Relation
         reader, settings, len(train.precedes), resume, progress, "relations",
         lambda rows, flip: nn.functional.binary_cross_entropy_with_logits(reader(train.inputs(rows, flip)),
                                                                           train.precedes[rows]),
-        lambda: relation_scores(predict_cases(reader, scored.inputs, len(scored.precedes)), scored))
+        lambda: relation_scores(predict_cases(reader, scored.inputs, len(scored.precedes)), scored), stop)
     return {"train_goals": len(train.goals.seeds), "train_pairs": len(train.precedes),
             "held_out_goals": len(scored.goals.seeds), "history": history,
             "final": history[-1] if history else None, "train_seconds": round(elapsed, 1)}
 
 
 def pretrain_relations_checkpoint(settings: RelationPretraining, out: str | Path, init: str,
-                                  progress: bool = True) -> dict:
+                                  progress: bool = True, stop: threading.Event | None = None) -> dict:
     """Load ``init`` (a board-concepts checkpoint), train its pair reader, save the
     checkpoint to ``out`` with ``relations_record.json`` beside it. Resumable: each
     epoch's point is kept under ``out/resume``."""
@@ -128,7 +129,7 @@ def pretrain_relations_checkpoint(settings: RelationPretraining, out: str | Path
                          + ("" if not isinstance(tower, ColorSlotVisionModel) else " without concepts"))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    report = train_pair_reader(tower, processor, settings, out / "resume", progress)
+    report = train_pair_reader(tower, processor, settings, out / "resume", progress, stop)
     tower.clear_token_cache()
     VLMPolicy(model.eval(), processor, "pretraining").save(out)
     record = {"settings": {**asdict(settings), "init": init}, **report, **provenance(),

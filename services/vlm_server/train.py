@@ -13,7 +13,7 @@ import json
 import math
 import random
 import re
-import shutil
+import threading
 import time
 from collections import Counter
 from collections.abc import Sequence
@@ -29,7 +29,14 @@ from tqdm import tqdm
 
 from services.common.actions import parse_action
 from services.common.provenance import provenance
-from services.common.resume import optimizer_tensors, read_resume_point, restore_optimizer, write_resume_point
+from services.common.resume import (
+    TrainingStopped,
+    optimizer_tensors,
+    read_resume_point,
+    remove_resume_point,
+    restore_optimizer,
+    write_resume_point,
+)
 from services.sim_worker.assembly.tasksets import HELD_OUT_FROM, is_held_out
 
 from .model import (
@@ -302,7 +309,12 @@ def build_model(config: TrainConfig):
     return model, processor
 
 
-def train(config: TrainConfig, progress: bool = True) -> dict:
+def train(config: TrainConfig, progress: bool = True, stop: threading.Event | None = None) -> dict:
+    """Train, save the checkpoint and its ``training_record.json``; returns the record.
+    Resume points go to ``OUT/resume`` every ``checkpoint_every`` steps, and a rerun
+    with the same configuration continues from the last one, on the same data order.
+    Once ``stop`` is set the current optimizer step finishes, a resume point is
+    written and :class:`~services.common.resume.TrainingStopped` raised."""
     torch.set_num_threads(config.threads)
     torch.set_flush_denormal(True)  # denormal activations made elementwise ops ~3x slower on CPU
     torch.manual_seed(config.seed)
@@ -361,6 +373,8 @@ def train(config: TrainConfig, progress: bool = True) -> dict:
     for _ in range(first_step):  # replay the data order up to the resume point
         next(batches)
     session_started = time.time()
+    if stop is not None and stop.is_set():  # before the first step: the point there is (if any) stays
+        raise TrainingStopped(first_step, total, resume)
     bar = tqdm(range(first_step, total), desc="train-vlm", unit="step", disable=not progress,
                initial=first_step, total=total)
     for step in bar:
@@ -389,9 +403,15 @@ def train(config: TrainConfig, progress: bool = True) -> dict:
         losses.append(float(loss.detach()))
         if step % 10 == 0:
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}", lr=f"{scheduler.get_last_lr()[0]:.2e}")
-        if config.checkpoint_every and (step + 1) % config.checkpoint_every == 0 and step + 1 < total:
+        stopping = stop is not None and stop.is_set()
+        if stopping or (config.checkpoint_every and (step + 1) % config.checkpoint_every == 0 and step + 1 < total):
             _save_progress(resume, config, model, optimizer, scheduler, step + 1, losses,
                            elapsed + time.time() - session_started, heads)
+        if stopping:
+            bar.close()
+            if perception is not None:
+                perception[1].close()
+            raise TrainingStopped(step + 1, total, resume)
     bar.close()
     if perception is not None:
         perception[1].close()
@@ -421,7 +441,7 @@ def train(config: TrainConfig, progress: bool = True) -> dict:
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     (out / "training_record.json").write_text(json.dumps(record, indent=2) + "\n")
-    shutil.rmtree(resume, ignore_errors=True)
+    remove_resume_point(resume)
     return record
 
 

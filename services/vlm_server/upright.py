@@ -17,6 +17,7 @@ pieces read off their goal from this reader.
 from __future__ import annotations
 
 import json
+import threading
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -105,7 +106,8 @@ def upright_scores(logits: torch.Tensor, data: UprightCases) -> dict:
 
 
 def train_upright_reader(tower: ColorSlotVisionModel, processor, settings: UprightPretraining,
-                         resume: Path | None = None, progress: bool = True) -> dict:
+                         resume: Path | None = None, progress: bool = True, stop: threading.Event | None = None
+                         ) -> dict:
     """Train ``tower.upright_reader`` in place; held-out scores after every epoch. With
     ``resume``, a point is written after every epoch and a run started again goes on
     from the last one."""
@@ -122,14 +124,14 @@ def train_upright_reader(tower: ColorSlotVisionModel, processor, settings: Uprig
         reader, settings, len(train.upright), resume, progress, "upright",
         lambda rows, flip: nn.functional.binary_cross_entropy_with_logits(reader(train.inputs(rows, flip)),
                                                                           train.upright[rows]),
-        lambda: upright_scores(predict_cases(reader, scored.inputs, len(scored.upright)), scored))
+        lambda: upright_scores(predict_cases(reader, scored.inputs, len(scored.upright)), scored), stop)
     return {"train_states": len(fitted), "train_pieces": len(train.upright), "held_out_states": len(scored_states),
             "held_out_pieces": len(scored.upright), "history": history,
             "final": history[-1] if history else None, "train_seconds": round(elapsed, 1)}
 
 
 def pretrain_upright_checkpoint(settings: UprightPretraining, out: str | Path, init: str,
-                                progress: bool = True) -> dict:
+                                progress: bool = True, stop: threading.Event | None = None) -> dict:
     """Load ``init`` (a board-concepts checkpoint; one without an upright reader gets a
     fresh one), train the reader, save the checkpoint to ``out`` with
     ``upright_record.json`` beside it. Resumable: each epoch's point is kept under
@@ -150,7 +152,7 @@ def pretrain_upright_checkpoint(settings: UprightPretraining, out: str | Path, i
         tower.add_upright_reader(settings.channels, settings.crop)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    report = train_upright_reader(tower.eval(), processor, settings, out / "resume", progress)
+    report = train_upright_reader(tower.eval(), processor, settings, out / "resume", progress, stop)
     tower.clear_token_cache()
     VLMPolicy(model.eval(), processor, "pretraining").save(out)
     record = {"settings": {**asdict(settings), "init": init, "grown": grown}, **report, **provenance(),

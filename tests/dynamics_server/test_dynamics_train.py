@@ -1,7 +1,7 @@
 """Training of the tiny dynamics model on a few synthetic transitions: the phases
 (VAE pre-training, UNet, decoder) lower their held-out losses, write a pipeline
-checkpoint with its record, and an interrupted run resumes from its last resume
-point to the same weights as an uninterrupted one."""
+checkpoint with its record, and an interrupted run (a crash, a stop) resumes from its
+last resume point to the same weights as an uninterrupted one."""
 
 from __future__ import annotations
 
@@ -11,10 +11,12 @@ import numpy as np
 import pytest
 
 from orchestrator.cli import main
+from services.common.resume import TrainingStopped
 from services.dynamics_server import train as train_module
 from services.dynamics_server.data import load_transitions, split_by_board
 from services.dynamics_server.model import DynamicsModel
 from services.dynamics_server.train import DynamicsTrainConfig, train
+from tests.helpers import StopAfter
 
 from .conftest import TINY_DICT, scene
 
@@ -81,6 +83,12 @@ def test_an_interrupted_run_resumes_to_the_same_weights(transitions_dir, tmp_pat
     monkeypatch.setattr(train_module, "unet_loss", real)
     with pytest.raises(ValueError, match="another training configuration"):
         train(config(transitions_dir, out, **{**small, "lr": 1e-3}), progress=False)
+    # resumed, then stopped (the CLI's Ctrl-C) after UNet step 13, between resume points: a point there
+    with pytest.raises(TrainingStopped) as stop:
+        train(config(transitions_dir, out, **small), progress=False, stop=StopAfter(1 + 3))  # phase start, 3 steps
+    assert (stop.value.phase, stop.value.step, stop.value.total) == ("unet", 13, 16)
+    progress = json.loads((out / "resume" / "progress.json").read_text())
+    assert (progress["phase"], progress["step"]) == ("unet", 13) and not (out / "training_record.json").exists()
     record = train(config(transitions_dir, out, **small), progress=False)
     assert record["phases"]["unet"]["steps"] == 16
 

@@ -201,8 +201,13 @@ def test_past_the_grace_a_stop_cuts_the_running_episode_at_a_step_and_writes_not
 
 
 def test_a_keyboard_interrupt_cuts_at_once_writes_the_summary_and_is_raised_again(tmp_path):
-    with pytest.raises(KeyboardInterrupt):  # as a second Ctrl-C arrives: in the main thread
-        _stopping_run(tmp_path, lambda: os.kill(os.getpid(), signal.SIGINT))
+    # Python's own Ctrl-C handler, also where pytest was started as a background job (SIGINT inherited ignored)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):  # as a second Ctrl-C arrives: in the main thread
+            _stopping_run(tmp_path, lambda: os.kill(os.getpid(), signal.SIGINT))
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert [r["task"]["seed"] for r in _rows_once(tmp_path)] == [3]
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["stopped"] and summary["modes"]["expert"]["episodes"] == 1 and summary["episodes_unrun"] == 3

@@ -77,3 +77,33 @@ def test_held_out_boards_never_train_and_a_tower_without_a_reader_is_refused(goa
     settings = HeightPretraining([str(goals / "train")], [str(goals / "held_out")], epochs=1)
     with pytest.raises(ValueError, match="no height reader"):
         train_height_reader(tower, policy.processor, settings, progress=False)
+
+
+
+def test_a_stop_mid_epoch_writes_a_point_there_and_the_resumed_run_ends_as_one_never_stopped(tmp_path):
+    """The readers' loop (heights, relations, upright): a stop (the CLI's Ctrl-C) after
+    any step writes a point with the batches done of the epoch; the rerun skips exactly
+    those batches and their mirror flips, to the weights and losses of a run never stopped."""
+    from services.common.resume import TrainingStopped
+    from services.vlm_server.heights import train_reader_epochs
+    from tests.helpers import StopAfter
+
+    cases = torch.Generator().manual_seed(0)
+    x, y = torch.randn(50, 4, generator=cases), torch.randn(50, 1, generator=cases)
+    settings = HeightPretraining(["unused"], ["unused"], epochs=3, batch_size=8)  # 7 batches an epoch
+
+    def run(resume, stop=None):
+        torch.manual_seed(0)
+        reader = torch.nn.Linear(4, 1)
+        history, _ = train_reader_epochs(
+            reader, settings, 50, resume, False, "test",
+            lambda rows, flip: torch.nn.functional.mse_loss(reader(-x[rows] if flip else x[rows]), y[rows]),
+            lambda: {"held_out": round(torch.nn.functional.mse_loss(reader(x), y).item(), 6)}, stop)
+        return reader.state_dict(), [{k: v for k, v in r.items() if k != "elapsed_s"} for r in history]
+
+    expected, expected_history = run(tmp_path / "straight")
+    with pytest.raises(TrainingStopped) as stopped:  # one look before the loop, then one per step
+        run(tmp_path / "stopped", StopAfter(1 + 7 + 3))
+    assert (stopped.value.step, stopped.value.total) == (7 + 3, 21)
+    weights, history = run(tmp_path / "stopped")
+    assert history == expected_history and all(torch.equal(expected[k], v) for k, v in weights.items())

@@ -24,6 +24,8 @@ DAGGER_CLI_ONLY = {
     "queue": "--queue: the runs of an API enqueue on the queue of its worker settings",
     "redis_url": "--redis-url: likewise, the Redis of its worker settings",
     "quiet": "--quiet: a run the API starts never shows progress bars (it is always passed)",
+    "stop_grace": "--stop-grace: how the process stops on Ctrl-C or SIGTERM, not what it runs (an API run keeps "
+                  "the default)",
 }
 # the options of `reflectvlm dagger-eval` the API does not take, and why
 EVAL_CLI_ONLY = {

@@ -1,0 +1,96 @@
+"""What reflection does in a finished evaluation: replays every episode of a run
+directory's ``results.jsonl`` in the in-process simulator (the same task, init seed
+and executed actions give the same states) and asks the expert at each step whether
+the first proposal and the executed action were acceptable.
+
+    python scripts/audit_reflection.py runs/eval100-x [--mode reflect-sim]
+
+Prints, per mode, the closed-loop accuracy of the executed actions and, for the
+modes that reflect, how the reflection's answers split: kept a right proposal,
+kept a wrong one, fixed a wrong one, broke a right one, changed a wrong one into
+another wrong one. Also the same split for the steps of failed episodes only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import Counter, defaultdict
+from pathlib import Path
+
+from services.common.schemas import TaskSpec
+from services.sim_worker.simulator import Simulator
+
+
+def classify(proposal_ok: bool, final_ok: bool, changed: bool) -> str:
+    if not changed:
+        return "kept right" if proposal_ok else "kept wrong"
+    if final_ok:
+        return "fixed" if not proposal_ok else "right to right"
+    return "broke" if proposal_ok else "wrong to wrong"
+
+
+def audit(records: list[dict], sim: Simulator) -> dict[str, dict[str, Counter]]:
+    """mode -> {"all"/"failed" -> Counter of step classes, plus verb accuracy}."""
+    tallies: dict[str, dict[str, Counter]] = defaultdict(lambda: defaultdict(Counter))
+    for record in records:
+        if record.get("status") != "completed":
+            continue
+        task = TaskSpec(**record["task"])
+        state = sim.reset(task, record["init_seed"]).state
+        outcome = "succeeded" if record["success"] else "failed"
+        for step in record["steps"]:
+            expert = sim.expert(task, state)
+            acceptable = set(expert.acceptable)
+            final = step["action"]
+            proposal = step.get("proposed") or final
+            cls = classify(proposal in acceptable, final in acceptable, proposal != final)
+            verb = expert.action.rsplit(" ", 1)[0] if expert.action != "done" else "done"
+            for group in ("all", outcome):
+                tallies[record["mode"]][group][cls] += 1
+                tallies[record["mode"]][group + " verb total"][verb] += 1
+                tallies[record["mode"]][group + " verb right"][verb] += final in acceptable
+            state = sim.step(task, state, final).state
+    return tallies
+
+
+def print_report(tallies: dict[str, dict[str, Counter]]) -> None:
+    classes = ["kept right", "kept wrong", "fixed", "broke", "wrong to wrong", "right to right"]
+    for mode, groups in sorted(tallies.items()):
+        print(f"\n## {mode}")
+        print("| steps of | steps | executed right | " + " | ".join(classes) + " |")
+        print("|---|---|---|" + "---|" * len(classes))
+        for group in ("all", "succeeded", "failed"):
+            counts = groups.get(group)
+            if not counts:
+                continue
+            total = sum(counts.values())
+            right = sum(groups[group + " verb right"].values())
+            cells = " | ".join(f"{counts[c]} ({100 * counts[c] / total:.1f} %)" for c in classes)
+            print(f"| {group} | {total} | {100 * right / total:.1f} % | {cells} |")
+        print("\nexecuted right by the expert's verb (all steps):")
+        totals, rights = groups["all verb total"], groups["all verb right"]
+        for verb in sorted(totals):
+            print(f"  {verb}: {rights[verb]}/{totals[verb]} = {100 * rights[verb] / totals[verb]:.1f} %")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("run", type=Path, help="an evaluation's run directory (with results.jsonl)")
+    parser.add_argument("--mode", action="append", help="only these modes (repeatable)")
+    args = parser.parse_args()
+    path = args.run / "results.jsonl" if args.run.is_dir() else args.run
+    if not path.exists():
+        raise SystemExit(f"expected an evaluation run directory with results.jsonl, got {args.run}")
+    records = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    if args.mode:
+        records = [r for r in records if r["mode"] in args.mode]
+    sim = Simulator()
+    try:
+        print_report(audit(records, sim))
+    finally:
+        sim.close()
+
+
+if __name__ == "__main__":
+    main()

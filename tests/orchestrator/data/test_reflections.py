@@ -1,0 +1,98 @@
+"""Counterfactual reflection examples: states replayed from a collected dataset, the
+policy's K best first actions each imagined H steps in the simulator, every example
+labelled with the expert's action; resumable; hard-example selection."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from orchestrator.cli import main
+from orchestrator.data.reflections import LLAVA_FILE, ReflectionRequest, collect_reflections
+from services.common.schemas import TaskSpec
+from services.sim_worker.simulator import Simulator
+from services.vlm_server.prompts import plan_in_prompt
+from services.vlm_server.train import load_examples
+from tests.orchestrator.scripted import ScriptedPolicy
+
+
+@pytest.fixture(scope="module")
+def source(tmp_path_factory):
+    out = tmp_path_factory.mktemp("expert")
+    assert main(["collect", "--tasks", "seeds:3-4", "--inits", "1", "--image-size", "64", "--workers", "1",
+                 "--quiet", "--out", str(out)]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def sim():
+    simulator = Simulator(cache_size=2, default_image_size=(64, 64))
+    yield simulator
+    simulator.close()
+
+
+def first_color_picker(req):
+    return "pick up " + req.colors[0]
+
+
+def test_k_plans_per_state_imagined_from_the_replayed_state_labelled_by_the_expert(source, sim, tmp_path):
+    request = ReflectionRequest(source=source, out_dir=tmp_path / "refl", states=3, candidates=2, horizon=2)
+    manifest = collect_reflections(request, sim, ScriptedPolicy(first_color_picker), progress=False)
+    rows = json.loads((tmp_path / "refl" / LLAVA_FILE).read_text())
+    assert manifest["states"] == 3 and manifest["examples"] == len(rows) == 6
+    episodes = {(e["task"]["seed"], e["init_seed"]): e
+                for e in (json.loads(p.read_text()) for p in (source / "episodes").glob("*.json"))}
+    for row in rows:
+        step = episodes[(row["task"], row["init_seed"])]["steps"][row["t"]]
+        assert row["kind"] == "reflect" and row["conversations"][1]["value"] == step["expert_action"]
+        assert row["acceptable"] == step["acceptable"]
+        plan = plan_in_prompt(row["conversations"][0]["value"])
+        assert 1 <= len(plan) <= 2
+        assert row["first_right"] == (plan[0] in step["acceptable"])
+    # the current frame is the replayed state's: the source's own frame t, pixel for pixel
+    from PIL import Image
+    row = rows[0]
+    replayed = Image.open(tmp_path / "refl" / row["image"][1])
+    recorded = Image.open(source / "frames" / f"{row['task']}_{row['init_seed']}" / f"{row['t']:03d}.png")
+    assert replayed.tobytes() == recorded.tobytes()
+    # the future is where the plan leads in the simulator
+    task = TaskSpec(seed=row["task"])
+    state = sim.reset(task, row["init_seed"]).state
+    for action in [s["action"] for s in episodes[(row["task"], row["init_seed"])]["steps"][: row["t"]]]:
+        state = sim.step(task, state, action).state
+    future = sim.rollout(task, state, plan_in_prompt(rows[0]["conversations"][0]["value"])).image
+    assert Image.open(tmp_path / "refl" / row["image"][2]).tobytes() == _decoded(future)
+    # train-vlm reads the dataset, and each example finds the perception labels of its state
+    examples = load_examples([tmp_path / "refl"])
+    assert len(examples) == 6 and all((tmp_path / "refl" / "episodes").glob("*.json"))
+
+
+def _decoded(payload) -> bytes:
+    from services.common.images import decode_image
+
+    return decode_image(payload).tobytes()
+
+
+def test_a_rerun_skips_written_states_and_hard_examples_drop_right_first_actions(source, sim, tmp_path):
+    out = tmp_path / "refl"
+    request = ReflectionRequest(source=source, out_dir=out, states=4, candidates=1, horizon=1)
+    expert_policy = ScriptedPolicy(lambda req: "done")  # then every legal action in order
+    collect_reflections(request, sim, expert_policy, progress=False)
+    calls = len(expert_policy.proposals)
+    again = collect_reflections(request, sim, expert_policy, progress=False)
+    assert len(expert_policy.proposals) == calls and again["run"]["states_new"] == 0
+    assert again["examples"] == 4
+
+    hard = ReflectionRequest(source=source, out_dir=tmp_path / "hard", states=4, candidates=1, horizon=1,
+                             keep_right=0.0)
+    manifest = collect_reflections(hard, sim, ScriptedPolicy(first_color_picker), progress=False)
+    assert manifest["first_right"] == 0  # every state whose best first action was right is left out
+    assert manifest["run"]["states_new"] == 4
+
+
+def test_request_errors_say_what_was_expected(tmp_path):
+    with pytest.raises(ValueError, match="collected dataset directory"):
+        ReflectionRequest(source=tmp_path, out_dir=tmp_path / "o", states=1)
+    with pytest.raises(ValueError, match="--keep-right must be in"):
+        ReflectionRequest(source=tmp_path, out_dir=tmp_path / "o", states=1, keep_right=2)
