@@ -1,6 +1,6 @@
 """The orchestrator's REST API (DESIGN.md 3.4): episodes and batch evaluations.
 
-* ``POST /v1/episodes`` ``{task, init_seed, mode, horizon=5, reflect_rounds=1, retry_refused=false, max_steps=50}`` ->
+* ``POST /v1/episodes`` ``{task, init_seed, mode, horizon=5, reflect_rounds=1, avoid_refused=false, max_steps=50}`` ->
   ``{episode_id}``; the episode runs in this replica's bounded thread pool and its
   record is rewritten in Redis after every step.
 * ``GET /v1/episodes/{id}`` -> the record (status ``running``, ``completed`` or
@@ -58,7 +58,7 @@ from .dagger.jobs import QueueCollector
 from .dagger.service import DaggerEvalRequest, DaggerRunner, DaggerRunRequest  # the DAgger routes (end of the app)
 from .episode import MAX_STEPS, run_episode
 from .planners import PLANNERS, Planner, create_planner
-from .planners.vlm import DEFAULT_HORIZON, MAX_REFLECT_ROUNDS, RETRY_REFUSED_HELP
+from .planners.vlm import AVOID_REFUSED_HELP, DEFAULT_HORIZON, MAX_REFLECT_ROUNDS
 from .roles import Roles, RoleSources
 from .settings import OrchestratorSettings, WorkerSettings
 from .store import EpisodeStore, StoreUnavailable, new_id, now
@@ -83,7 +83,7 @@ class EpisodeRequest(RequestModel):
     horizon: int = Field(DEFAULT_HORIZON, ge=1, le=50, description="reflection horizon H (reflect-* modes)")
     reflect_rounds: int = Field(1, ge=1, le=MAX_REFLECT_ROUNDS,
                                 description="reflect-* modes: reflect again on a revised plan, up to this many rounds")
-    retry_refused: bool = Field(False, description=RETRY_REFUSED_HELP)
+    avoid_refused: bool = Field(False, description=AVOID_REFUSED_HELP)
     max_steps: int = Field(MAX_STEPS, ge=1, description="step limit of the episode")
     mcts_iterations: int | None = Field(None, ge=1, le=10_000, description="search iterations per step (mcts)")
     seed: int = Field(0, ge=0, description="planner seed (random)")
@@ -103,7 +103,7 @@ class EvaluationRequest(RequestModel):
     concurrency: int = Field(2, ge=1, le=64, description="episodes in parallel")
     horizon: int = Field(DEFAULT_HORIZON, ge=1, le=50)
     reflect_rounds: int = Field(1, ge=1, le=MAX_REFLECT_ROUNDS)
-    retry_refused: bool = Field(False, description=RETRY_REFUSED_HELP)
+    avoid_refused: bool = Field(False, description=AVOID_REFUSED_HELP)
     mcts_iterations: int | None = Field(None, ge=1, le=10_000)
     filmstrips: int = Field(0, ge=0, description="draw filmstrips for the first N tasks (in the run directory)")
 
@@ -315,14 +315,14 @@ class Services:
                                    "(set REFLECTVLM_ORCH_DYNAMICS_URL)")
 
     def planner(self, mode: str, horizon: int = DEFAULT_HORIZON, mcts_iterations: int | None = None, seed: int = 0,
-                sim: Any | None = None, reflect_rounds: int = 1, retry_refused: bool = False) -> Planner:
+                sim: Any | None = None, reflect_rounds: int = 1, avoid_refused: bool = False) -> Planner:
         guard = self.stopping
         deps: dict[str, Any] = {
             "sim": _StopGuard(sim if sim is not None else self.sim, guard),
             "policy": _StopGuard(self.policy, guard),
             "horizon": horizon,
             "reflect_rounds": reflect_rounds,
-            "retry_refused": retry_refused,
+            "avoid_refused": avoid_refused,
             "seed": seed,
         }
         if self.dynamics is not None:
@@ -413,7 +413,7 @@ class EpisodeRunner:
             doc["started_at"] = now()
             self.store.save_episode(episode_id, doc)
             planner = self.services.planner(req.mode, req.horizon, req.mcts_iterations, req.seed,
-                                            reflect_rounds=req.reflect_rounds, retry_refused=req.retry_refused)
+                                            reflect_rounds=req.reflect_rounds, avoid_refused=req.avoid_refused)
 
             def on_step(record: Any) -> None:
                 last.update(record.to_json())
@@ -583,7 +583,7 @@ class EvaluationRunner:
             summary = evaluate(
                 req.modes, task_seeds, init_seeds,
                 lambda mode: self.services.planner(mode, req.horizon, req.mcts_iterations, sim=self._make_sim(),
-                                                   reflect_rounds=req.reflect_rounds, retry_refused=req.retry_refused),
+                                                   reflect_rounds=req.reflect_rounds, avoid_refused=req.avoid_refused),
                 self._make_sim, run_dir, **options,
             )
             if summary.get("stopped"):
@@ -739,12 +739,14 @@ def create_orchestrator_app(
                   if settings.service_auth_token and not os.environ.get(worker_token) else {})
     dagger_runs = DaggerRunner(settings.runs_path() / "dagger", extra_env=dagger_env)
 
-    @app.post("/v1/dagger/runs", status_code=202, tags=["dagger"])
+    @app.post("/v1/dagger/runs", status_code=202, tags=["dagger"], responses={
+        409: {"description": "a run of that name is running, or exists with other settings"}})
     def create_dagger_run(req: DaggerRunRequest) -> JSONResponse:
         """Start (or resume) a DAgger run as a `reflectvlm dagger` process; poll ``GET /v1/dagger/runs/{id}``."""
         return JSONResponse(dagger_runs.submit(req), status_code=202)
 
-    @app.post("/v1/dagger/runs/{run_id}/evaluations", status_code=202, tags=["dagger"])
+    @app.post("/v1/dagger/runs/{run_id}/evaluations", status_code=202, tags=["dagger"], responses={
+        409: {"description": "the run, or an evaluation of it, is running"}})
     def add_dagger_evaluation(run_id: str, req: DaggerEvalRequest) -> JSONResponse:
         """Evaluate finished iterations of a stopped run again (`reflectvlm dagger-eval` as a
         process): more modes, tasks or seeds; the run's table grows. Poll ``GET /v1/dagger/runs/{id}``."""

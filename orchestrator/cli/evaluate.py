@@ -11,7 +11,7 @@ import threading
 from pathlib import Path
 
 from ..episode import MAX_STEPS
-from ..planners.vlm import DEFAULT_HORIZON, RETRY_REFUSED_HELP
+from ..planners.vlm import AVOID_REFUSED_HELP, DEFAULT_HORIZON
 from .common import StopOnSignals, same_command, service_call_options
 
 
@@ -72,7 +72,7 @@ def _eval(args: argparse.Namespace) -> int:
 
         def make_planner(mode: str):
             return create_planner(mode, **roles.planner_roles(PLANNERS[mode].needs | {"sim"}), horizon=args.horizon,
-                                  reflect_rounds=args.reflect_rounds, retry_refused=args.retry_refused,
+                                  reflect_rounds=args.reflect_rounds, avoid_refused=args.avoid_refused,
                                   iterations=args.mcts_iterations,
                                   zero_shot=zero_shot, seed=0)
 
@@ -144,7 +144,7 @@ def add_commands(sub) -> None:
     ev.add_argument("--horizon", type=int, default=DEFAULT_HORIZON, help="reflection horizon H")
     ev.add_argument("--reflect-rounds", type=int, default=1,
                     help="reflect-* modes: reflect again on a revised plan, up to R rounds per step (the paper: 1)")
-    ev.add_argument("--retry-refused", action="store_true", help=RETRY_REFUSED_HELP)
+    ev.add_argument("--avoid-refused", action="store_true", help=AVOID_REFUSED_HELP)
     ev.add_argument("--mcts-iterations", type=int, default=50)
     ev.add_argument("--torch-threads", type=int, default=1, help="torch threads of the VLM (in process or started)")
     ev.add_argument("--filmstrips", type=int, default=3, help="keep frames and draw filmstrips for the first N tasks")

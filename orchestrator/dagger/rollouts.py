@@ -45,7 +45,6 @@ from ..clients import PolicyClient, SimClient
 from ..data.episodes import EPISODES_DIR, Choice, EpisodeKey, StepView, run_labelled_episode
 from ..data.files import write_json
 from ..data.relabel import KINDS, LLAVA_FILE, build_llava_dataset
-from ..planners.vlm import best_unrefused
 from .jobs import RolloutJob
 
 JOB_FILE = "job.json"
@@ -95,7 +94,7 @@ class LearnerMix:
                 answer = learner_action(self.policy, request, self.job)
             finally:
                 self._vlm_s += time.perf_counter() - tick
-            proposal = best_unrefused(answer, view.refused)  # as the planners choose
+            proposal = answer.action
             self._versions.add(answer.model_version)
         by = LEARNER if proposal is not None and self._rng.random() < self.job.p else EXPERT
         return Choice(proposal if by == LEARNER else expert.action, {"learner_action": proposal, "executed_by": by})

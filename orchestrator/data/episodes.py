@@ -85,7 +85,6 @@ class StepView:
     image: ImagePayload
     history: list[str]  # every action executed so far
     colors: list[str]
-    refused: list[str] = field(default_factory=list)  # refused at this state since the last executed action
 
 
 @dataclass(frozen=True)
@@ -219,12 +218,10 @@ def run_labelled_episode(sim: SimClient, chooser: Chooser, key: EpisodeKey, out_
     (frames / frame_name(0)).write_bytes(png_bytes(reset.image))
     state, image, success = reset.state, reset.image, False
     history: list[str] = []
-    refused: list[str] = []
     steps: list[dict] = []
     for t in range(max_steps):
         expert = timed("expert_s", sim.expert, task, state)  # a*_t, the label of the state of frame t
-        choice = chooser.choose(expert, StepView(reset.goal_image, image, history, list(reset.colors),
-                                                 list(refused)))
+        choice = chooser.choose(expert, StepView(reset.goal_image, image, history, list(reset.colors)))
         result = timed("sim_s", sim.step, task, state, choice.action, size)
         (frames / frame_name(t + 1)).write_bytes(png_bytes(result.image))
         steps.append({
@@ -241,10 +238,6 @@ def run_labelled_episode(sim: SimClient, chooser: Chooser, key: EpisodeKey, out_
             "piece_facts": {color: facts.model_dump() for color, facts in expert.piece_facts.items()},
         })
         history.append(choice.action)
-        if result.executed:
-            refused.clear()
-        elif choice.action not in refused:
-            refused.append(choice.action)
         state, image, success = result.state, result.image, result.success
         if step_delay_s:
             time.sleep(step_delay_s)

@@ -8,9 +8,9 @@ expert's trajectory the answer is always the plan's first action, and a policy's
 rollout shows one plan per state. At test time (Algorithm 2) the reflection judges the
 plan the policy imagines from its proposal, right or wrong; here every state shows K of
 them, the right first action beside wrong ones, so the reflection learns to tell them
-apart by the future they lead to. The plans are imagined exactly as ``reflect-sim``
-imagines them (:meth:`orchestrator.planners.vlm.ReflectivePlanner.imagine_plan` on a
-simulator fork), so the examples are what the reflection is asked at test time.
+apart by the future they lead to. The plans are imagined exactly as ``reflect-sim
+--avoid-refused`` imagines them (:meth:`orchestrator.planners.vlm.ReflectivePlanner.imagine_plan`
+on a simulator fork), so the examples are what the reflection is asked at test time.
 
 States are replayed from the source episodes (the same task, init seed and executed
 actions give the same state). Layout::
@@ -176,7 +176,7 @@ def collect_reflections(request: ReflectionRequest, sim: SimClient, policy: Poli
     out_dir = Path(request.out_dir)
     (out_dir / UNITS_DIR).mkdir(parents=True, exist_ok=True)
     (out_dir / EPISODES_DIR).mkdir(exist_ok=True)
-    planner = ReflectivePlanner(policy, SimImagination(sim), request.horizon)
+    planner = ReflectivePlanner(policy, SimImagination(sim), request.horizon, avoid_refused=True)
     by_episode: dict[tuple[int, int], tuple[dict, list[int]]] = {}
     for record, t in chosen_states(request):
         key = (int(record["task"]["seed"]), int(record["init_seed"]))

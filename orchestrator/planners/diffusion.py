@@ -65,13 +65,13 @@ class ReflectDiffusionPlanner(ReflectivePlanner):
 
     def __init__(self, policy: PolicyClient, dynamics: DynamicsClient | None = None, horizon: int = DEFAULT_HORIZON,
                  seed: int = 0, num_inference_steps: int | None = None,
-                 reflect_rounds: int = DEFAULT_REFLECT_ROUNDS, retry_refused: bool = False, **_: Any):
+                 reflect_rounds: int = DEFAULT_REFLECT_ROUNDS, avoid_refused: bool = False, **_: Any):
         if dynamics is None:  # say what is missing rather than fail on the first imagined step
             raise ValueError("mode 'reflect-diffusion' needs the dynamics role: an HttpDynamicsClient of a "
                              "running dynamics_server (`reflectvlm serve dynamics-server`; the API: "
                              "REFLECTVLM_ORCH_DYNAMICS_URL) or a LocalDynamics")
         super().__init__(policy, DiffusionImagination(dynamics, seed, num_inference_steps), horizon, reflect_rounds,
-                         retry_refused)
+                         avoid_refused)
 
 
 __all__ = ["DiffusionImagination", "ReflectDiffusionPlanner", "imagination_seed"]

@@ -26,8 +26,9 @@ from .base import Observation, Planner, PlannerDecision, register
 DEFAULT_HORIZON = 5  # the paper's H
 DEFAULT_REFLECT_ROUNDS = 1  # the paper reflects once per step
 MAX_REFLECT_ROUNDS = 5  # what the API accepts: each round costs up to H proposals and H imagined steps
-RETRY_REFUSED_HELP = ("VLM modes: the policy may ask again for an action the simulator refused at the same state "
-                      "(the paper's protocol); by default its best action not refused there is taken")
+AVOID_REFUSED_HELP = ("VLM modes: take the policy's best action that the simulator has not refused at this state "
+                      "since the last executed one (by default the paper's protocol: a refused action, which changes "
+                      "nothing, may be asked for again)")
 
 
 def propose_request(obs: Observation, image: ImagePayload, history: list[str], top_k: int | None = None
@@ -57,19 +58,19 @@ class Timer:
 
 @register("propose")
 class ProposePlanner(Planner):
-    """The VLM's proposal, executed as is (its best action not refused at this state,
-    unless ``retry_refused``: the paper's protocol, which may ask again)."""
+    """The VLM's proposal, executed as is (with ``avoid_refused``, its best action not
+    refused at this state)."""
 
     needs = frozenset({"policy"})
 
-    def __init__(self, policy: PolicyClient, retry_refused: bool = False, **_: Any):
+    def __init__(self, policy: PolicyClient, avoid_refused: bool = False, **_: Any):
         self.policy = policy
-        self.retry_refused = retry_refused
+        self.avoid_refused = avoid_refused
 
     def act(self, obs: Observation) -> PlannerDecision:
         started = time.perf_counter()
         answer = self.policy.propose(propose_request(obs, obs.image, obs.history))
-        action = answer.action if self.retry_refused else best_unrefused(answer, obs.refused)
+        action = best_unrefused(answer, obs.refused) if self.avoid_refused else answer.action
         return PlannerDecision(action=action, timings={"vlm": time.perf_counter() - started},
                                model_versions={"vlm": answer.model_version})
 
@@ -124,7 +125,7 @@ class ReflectivePlanner(Planner):
     rounds are spent. The last reflection's action is executed."""
 
     def __init__(self, policy: PolicyClient, imagination: Imagination, horizon: int = DEFAULT_HORIZON,
-                 rounds: int = DEFAULT_REFLECT_ROUNDS, retry_refused: bool = False):
+                 rounds: int = DEFAULT_REFLECT_ROUNDS, avoid_refused: bool = False):
         if horizon < 1:
             raise ValueError(f"the reflection horizon must be at least 1, got {horizon}")
         if rounds < 1:
@@ -133,10 +134,10 @@ class ReflectivePlanner(Planner):
         self.imagination = imagination
         self.horizon = horizon
         self.rounds = rounds
-        self.retry_refused = retry_refused
+        self.avoid_refused = avoid_refused
 
     def _choice(self, answer: PolicyResponse, refused: Collection[str]) -> str:
-        return answer.action if self.retry_refused else best_unrefused(answer, refused)
+        return best_unrefused(answer, refused) if self.avoid_refused else answer.action
 
     def act(self, obs: Observation) -> PlannerDecision:
         timer = Timer()
@@ -207,5 +208,5 @@ class ReflectSimPlanner(ReflectivePlanner):
     needs = frozenset({"policy", "sim"})
 
     def __init__(self, policy: PolicyClient, sim: SimClient, horizon: int = DEFAULT_HORIZON,
-                 reflect_rounds: int = DEFAULT_REFLECT_ROUNDS, retry_refused: bool = False, **_: Any):
-        super().__init__(policy, SimImagination(sim), horizon, reflect_rounds, retry_refused)
+                 reflect_rounds: int = DEFAULT_REFLECT_ROUNDS, avoid_refused: bool = False, **_: Any):
+        super().__init__(policy, SimImagination(sim), horizon, reflect_rounds, avoid_refused)

@@ -35,6 +35,8 @@ UNAVAILABLE = {503: {"model": ErrorResponse, "description": "queue full or no mo
 INVALID = {422: {"model": ErrorResponse, "description": "invalid request: the message says what was expected"}}
 FORBIDDEN = {403: {"model": ErrorResponse, "description": "reloads are disabled, or the checkpoint is outside the "
                    "reload roots"}}
+RELOADING = {409: {"model": ErrorResponse, "description": "another reload is in progress: try again when it has "
+                   "finished"}}
 
 
 class OutsideReloadRoots(ValueError):
@@ -221,7 +223,8 @@ class ModelApp:
         slot = self.slot
 
         @self.app.post("/admin/reload", response_model=ReloadResponse, tags=["admin"],
-                       responses={**INVALID, **FORBIDDEN}, dependencies=[Depends(self._reload_allowed)])
+                       responses={**INVALID, **FORBIDDEN, **RELOADING},
+                       dependencies=[Depends(self._reload_allowed)])
         async def reload(req: ReloadRequest) -> ReloadResponse:
             """Load another checkpoint directory (under the reload roots), warm it up,
             and swap it in. A path outside the roots is a 403, one that cannot be

@@ -122,3 +122,10 @@ schema = schemathesis.pytest.from_fixture("orchestrator_schema").exclude(method=
 @schema.parametrize()
 def test_orchestrator_api(case, fuzz_log) -> None:
     fuzz_log.call_and_validate(SERVICE, case)
+
+
+def test_every_route_that_answers_409_documents_it(orchestrator_schema) -> None:
+    paths = orchestrator_schema.app.openapi()["paths"]
+    for path in ("/v1/dagger/runs", "/v1/dagger/runs/{run_id}/evaluations", "/v1/evaluations/{evaluation_id}/resume"):
+        response = paths[path]["post"]["responses"]["409"]
+        assert response["content"]["application/json"]["schema"] == {"$ref": "#/components/schemas/ErrorResponse"}

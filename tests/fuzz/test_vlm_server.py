@@ -96,3 +96,8 @@ def test_reload_of_a_too_long_name_is_not_a_server_error(vlm_schema) -> None:
     with asgi.get_client(vlm_schema.app) as client:
         resp = client.post("/admin/reload", json=RELOAD_TOO_LONG_BODY)
     assert resp.status_code < 500, resp.text
+
+
+def test_a_reload_during_a_reload_is_a_documented_409(vlm_schema) -> None:
+    response = vlm_schema.app.openapi()["paths"]["/admin/reload"]["post"]["responses"]["409"]
+    assert response["content"]["application/json"]["schema"] == {"$ref": "#/components/schemas/ErrorResponse"}

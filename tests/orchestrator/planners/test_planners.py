@@ -172,22 +172,22 @@ def test_actions_the_simulator_refused_at_a_state_are_not_asked_again_there(sim)
     # on this board green and red start in the board under other pieces, and the gripper is empty:
     # putting down or picking up either is refused; brown can be picked up
     policy = ScriptedPolicy(lambda req: "put down green")  # then every other legal action, in order
-    record = run_episode(sim, create_planner("propose", policy=policy), TASK, 0, max_steps=4)
+    record = run_episode(sim, create_planner("propose", policy=policy, avoid_refused=True), TASK, 0, max_steps=4)
     assert [s.action for s in record.steps] == ["put down green", "pick up green", "pick up red", "pick up brown"]
     assert [s.executed for s in record.steps] == [False, False, False, True]
     # the refused actions stay in the history the policy sees: they were asked for
     assert policy.proposals[3].history == ["put down green", "pick up green", "pick up red"]
 
-    # the paper's protocol asks again: the state never changes
-    again = run_episode(sim, create_planner("propose", policy=ScriptedPolicy(lambda req: "put down green"),
-                                            retry_refused=True), TASK, 0, max_steps=3)
+    # the paper's protocol (the default) asks again: the state never changes
+    again = run_episode(sim, create_planner("propose", policy=ScriptedPolicy(lambda req: "put down green")),
+                        TASK, 0, max_steps=3)
     assert [s.action for s in again.steps] == ["put down green"] * 3
 
 
 def test_reflect_sim_imagines_past_refused_actions_and_never_executes_one_refused_here(sim):
     reset = sim.reset(TASK, 0)
     policy = ScriptedPolicy(lambda req: "put down green", revise=lambda req: "pick up red")
-    planner = create_planner("reflect-sim", policy=policy, sim=sim, horizon=3)
+    planner = create_planner("reflect-sim", policy=policy, sim=sim, horizon=3, avoid_refused=True)
     obs = observation(sim, reset, history=["pick up red"])
     obs.refused = ["pick up red"]
     decision = planner.act(obs)
@@ -199,6 +199,6 @@ def test_reflect_sim_imagines_past_refused_actions_and_never_executes_one_refuse
 
     paper = create_planner("reflect-sim", policy=ScriptedPolicy(lambda req: "put down green",
                                                                 revise=lambda req: "pick up red"),
-                           sim=sim, horizon=3, retry_refused=True)
+                           sim=sim, horizon=3)
     decision = paper.act(obs)
     assert decision.plan == ["put down green"] * 3 and decision.action == "pick up red"
