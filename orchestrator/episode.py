@@ -17,7 +17,7 @@ from services.common.schemas import ImagePayload, TaskSpec
 from services.vlm_server.prompts import HISTORY_LENGTH
 
 from .clients import SimClient
-from .planners.base import Observation, Planner
+from .planners.base import Observation, Planner, refused_after
 
 MAX_STEPS = 50  # the paper's step limit of an episode
 
@@ -147,10 +147,7 @@ def run_episode(
                               decision.plan, timings)
             state, image, success = result.state, result.image, result.success
             history.append(decision.action)
-            if result.executed:
-                refused.clear()
-            elif decision.action not in refused:
-                refused.append(decision.action)
+            refused = refused_after(refused, decision.action, result.executed)
         if frames is not None:
             frames.put(obs_frame(index + 1), image)
             if decision.future_image is not None:

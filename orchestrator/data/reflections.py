@@ -39,7 +39,7 @@ from services.common.schemas import TaskSpec
 from services.vlm_server.prompts import HISTORY_LENGTH, reflect_prompt
 
 from ..clients import PolicyClient, SimClient
-from ..planners.base import Observation
+from ..planners.base import Observation, refused_after
 from ..planners.vlm import DEFAULT_HORIZON, ReflectivePlanner, SimImagination, Timer, best_unrefused, propose_request
 from .episodes import EPISODES_DIR, FRAMES_DIR
 from .files import png_bytes, write_json
@@ -119,10 +119,7 @@ def state_examples(sim: SimClient, policy: PolicyClient, planner: ReflectivePlan
             write_unit(policy, planner, obs, record["steps"][t], request, out_dir)
             written += 1
         result = sim.step(task, state, actions[t], size)
-        if result.executed:
-            refused = []
-        elif actions[t] not in refused:
-            refused.append(actions[t])
+        refused = refused_after(refused, actions[t], result.executed)
         state, image = result.state, result.image
     return written
 

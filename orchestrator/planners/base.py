@@ -28,6 +28,14 @@ class Observation:
     refused: list[str] = field(default_factory=list)
 
 
+def refused_after(refused: list[str], action: str, executed: bool) -> list[str]:
+    """The refused actions at the state after ``action``: none once one executed (the
+    state changed), else ``refused`` with ``action`` added."""
+    if executed:
+        return []
+    return refused if action in refused else [*refused, action]
+
+
 @dataclass
 class PlannerDecision:
     action: str

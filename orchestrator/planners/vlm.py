@@ -21,7 +21,7 @@ from services.common.actions import DONE
 from services.common.schemas import ImagePayload, PolicyResponse, ProposeRequest, ReflectRequest
 
 from ..clients import PolicyClient, SimClient
-from .base import Observation, Planner, PlannerDecision, register
+from .base import Observation, Planner, PlannerDecision, refused_after, register
 
 DEFAULT_HORIZON = 5  # the paper's H
 DEFAULT_REFLECT_ROUNDS = 1  # the paper reflects once per step
@@ -113,8 +113,8 @@ class SimImagination(Imagination):
 
     def advance(self, obs: Observation, now: Imagined, action: str) -> Imagined:
         result = self.sim.step(obs.task, now.handle, action)
-        refused = [] if result.executed else [*now.refused, action]
-        return Imagined(result.image, result.state, result.success, refused)
+        return Imagined(result.image, result.state, result.success,
+                        refused_after(now.refused, action, result.executed))
 
 
 class ReflectivePlanner(Planner):
