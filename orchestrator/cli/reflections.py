@@ -52,7 +52,9 @@ def _collect_reflections(args: argparse.Namespace) -> int:
 def add_commands(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("collect-reflections", help="counterfactual reflection examples at a dataset's states",
                        description=__doc__)
-    p.add_argument("--source", required=True, help="a collected dataset directory (reflectvlm collect or DAgger)")
+    p.add_argument("--source", required=True,
+                   help="a collected dataset directory (reflectvlm collect or DAgger) or an evaluation run directory "
+                   "(reflectvlm eval --out: the closed loop's own states, labelled by the expert in the replay)")
     p.add_argument("--out", required=True, help="output directory (a rerun skips the states already written)")
     p.add_argument("--checkpoint", help="the VLM whose plans are imagined (default: the VLM server settings')")
     p.add_argument("--states", type=int, default=1000, help="states of the source used, drawn with --seed")

@@ -13,7 +13,10 @@ apart by the future they lead to. The plans are imagined exactly as ``reflect-si
 on a simulator fork), so the examples are what the reflection is asked at test time.
 
 States are replayed from the source episodes (the same task, init seed and executed
-actions give the same state). Layout::
+actions give the same state). The source is a collected dataset (its ``episodes/``,
+labelled by the expert at collection) or an evaluation's run directory (its
+``results.jsonl``: the closed loop's own states, e.g. of ``reflect-sim``, where the
+expert labels each chosen state during the replay). Layout::
 
     OUT/units/{task}_{init}_t{t}.json   the K examples of one state, written last (atomically)
     OUT/frames/{task}_{init}_t{t}/      goal.png, obs.png, future_{k}.png
@@ -39,6 +42,7 @@ from services.common.schemas import TaskSpec
 from services.vlm_server.prompts import HISTORY_LENGTH, reflect_prompt
 
 from ..clients import PolicyClient, SimClient
+from ..evaluate import RESULTS as RESULTS_FILE
 from ..planners.base import Observation, refused_after
 from ..planners.vlm import DEFAULT_HORIZON, ReflectivePlanner, SimImagination, Timer, best_unrefused, propose_request
 from .episodes import EPISODES_DIR, FRAMES_DIR
@@ -51,7 +55,7 @@ MANIFEST_FILE = "manifest.json"
 
 @dataclass(frozen=True)
 class ReflectionRequest:
-    source: Path  # a collected dataset (episodes/ and their frames)
+    source: Path  # a collected dataset (episodes/) or an evaluation run directory (results.jsonl)
     out_dir: Path
     states: int  # how many states of the source to use (drawn with ``seed``)
     candidates: int = 3  # first actions per state: the policy's best ones not refused there
@@ -70,8 +74,39 @@ class ReflectionRequest:
             raise ValueError(f"--horizon must be >= 1, got {self.horizon}")
         if not 0.0 <= self.keep_right <= 1.0:
             raise ValueError(f"--keep-right must be in [0, 1], got {self.keep_right}")
-        if not (Path(self.source) / EPISODES_DIR).is_dir():
-            raise ValueError(f"--source must be a collected dataset directory with {EPISODES_DIR}/, got {self.source}")
+        source = Path(self.source)
+        if not (source / EPISODES_DIR).is_dir() and not (source / RESULTS_FILE).is_file():
+            raise ValueError(f"--source must be a collected dataset directory with {EPISODES_DIR}/ or an evaluation "
+                             f"run directory with {RESULTS_FILE}, got {self.source}")
+
+
+def source_records(source: Path) -> list[dict]:
+    """The episode records of ``source``, sorted by (task seed, init seed): a collected
+    dataset's ``episodes/``, else the completed episodes of an evaluation's
+    ``results.jsonl`` (one mode's: the same board in two modes is two different episodes)."""
+    source = Path(source)
+    if (source / EPISODES_DIR).is_dir():
+        return [stored.record for stored in load_episodes(source)]
+    records = []
+    for number, line in enumerate((source / RESULTS_FILE).read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{source / RESULTS_FILE} line {number}: not valid JSON ({exc})") from exc
+        if record.get("status") == "completed":
+            records.append(record)
+    modes = sorted({str(r.get("mode")) for r in records})
+    if len(modes) > 1:
+        raise ValueError(f"{source / RESULTS_FILE} holds the episodes of several modes ({', '.join(modes)}); "
+                         "expected one: evaluate one mode per run directory")
+    for record in records:  # an evaluation numbers its steps by "index"
+        if any(step.get("index") != i or "action" not in step for i, step in enumerate(record["steps"])):
+            raise ValueError(f"{source / RESULTS_FILE}: an episode of task {record['task']} init seed "
+                             f"{record['init_seed']} has steps without index/action in order")
+        record["steps"] = [{"t": step["index"], "action": step["action"]} for step in record["steps"]]
+    return sorted(records, key=lambda r: (int(r["task"]["seed"]), int(r["init_seed"])))
 
 
 def unit_name(task: int, init_seed: int, t: int) -> str:
@@ -81,8 +116,7 @@ def unit_name(task: int, init_seed: int, t: int) -> str:
 def chosen_states(request: ReflectionRequest) -> list[tuple[dict, int]]:
     """(episode record, step) of the states used: ``states`` of all the source's steps,
     drawn with ``seed``, in (task, init seed, step) order."""
-    everything = [(stored.record, t) for stored in load_episodes(request.source)
-                  for t in range(len(stored.record["steps"]))]
+    everything = [(record, t) for record in source_records(request.source) for t in range(len(record["steps"]))]
     rng = random.Random(request.seed)
     picked = rng.sample(range(len(everything)), min(request.states, len(everything)))
     return [everything[i] for i in sorted(picked)]
@@ -116,7 +150,13 @@ def state_examples(sim: SimClient, policy: PolicyClient, planner: ReflectivePlan
             history = actions[max(0, t - HISTORY_LENGTH):t]
             obs = Observation(task, init_seed, state, reset.goal_image, image, history, list(reset.colors), t,
                               list(refused))
-            write_unit(policy, planner, obs, record["steps"][t], request, out_dir)
+            step = record["steps"][t]
+            if "expert_action" in step:
+                label, acceptable = step["expert_action"], list(step.get("acceptable", [step["expert_action"]]))
+            else:  # an evaluation's step: the expert labels the replayed state
+                expert = sim.expert(task, state)
+                label, acceptable = expert.action, list(expert.acceptable or [expert.action])
+            write_unit(policy, planner, obs, label, acceptable, request, out_dir)
             written += 1
         result = sim.step(task, state, actions[t], size)
         refused = refused_after(refused, actions[t], result.executed)
@@ -124,13 +164,11 @@ def state_examples(sim: SimClient, policy: PolicyClient, planner: ReflectivePlan
     return written
 
 
-def write_unit(policy: PolicyClient, planner: ReflectivePlanner, obs: Observation, step: dict,
-               request: ReflectionRequest, out_dir: Path) -> None:
+def write_unit(policy: PolicyClient, planner: ReflectivePlanner, obs: Observation, label: str,
+               acceptable: list[str], request: ReflectionRequest, out_dir: Path) -> None:
     name = unit_name(obs.task.seed, obs.init_seed, obs.step)
     frames = out_dir / FRAMES_DIR / name
     shutil.rmtree(frames, ignore_errors=True)  # leftovers of a cut run
-    label = step.get("expert_action", step["action"])
-    acceptable = list(step.get("acceptable", [label]))
     firsts = first_actions(policy, obs, request.candidates)
     rows = []
     keep = random.Random(f"{request.seed}-{name}").random() < request.keep_right
@@ -185,7 +223,8 @@ def collect_reflections(request: ReflectionRequest, sim: SimClient, policy: Poli
         if stop is not None and stop.is_set():
             break
         source = Path(request.source) / EPISODES_DIR / f"{task}_{init}.json"
-        shutil.copyfile(source, out_dir / EPISODES_DIR / source.name)  # the perception labels of its steps
+        if source.exists():
+            shutil.copyfile(source, out_dir / EPISODES_DIR / source.name)  # the perception labels of its steps
         written += state_examples(sim, policy, planner, record, steps, request, out_dir)
         bar.update(len(steps))
     bar.close()

@@ -92,7 +92,38 @@ def test_a_rerun_skips_written_states_and_hard_examples_drop_right_first_actions
 
 
 def test_request_errors_say_what_was_expected(tmp_path):
-    with pytest.raises(ValueError, match="collected dataset directory"):
+    with pytest.raises(ValueError, match="collected dataset directory with episodes/ or an evaluation run directory"):
         ReflectionRequest(source=tmp_path, out_dir=tmp_path / "o", states=1)
     with pytest.raises(ValueError, match="--keep-right must be in"):
         ReflectionRequest(source=tmp_path, out_dir=tmp_path / "o", states=1, keep_right=2)
+
+
+def test_an_evaluation_run_is_a_source_its_replayed_states_labelled_by_the_expert(sim, tmp_path):
+    """The closed loop's own states: an evaluation's results.jsonl has no expert labels,
+    the replay asks the expert at each chosen state."""
+    run = tmp_path / "eval"
+    assert main(["eval", "--mode", "random", "--tasks", "seeds:3-3", "--max-steps", "6", "--concurrency", "1",
+                 "--in-process", "--filmstrips", "0", "--quiet", "--out", str(run)]) == 0
+    record = json.loads((run / "results.jsonl").read_text().splitlines()[0])
+    request = ReflectionRequest(source=run, out_dir=tmp_path / "refl", states=4, candidates=2, horizon=2)
+    manifest = collect_reflections(request, sim, ScriptedPolicy(first_color_picker), progress=False)
+    rows = json.loads((tmp_path / "refl" / LLAVA_FILE).read_text())
+    assert manifest["states"] == 4 and len(rows) == 8
+    task = TaskSpec(**record["task"])
+    actions = [step["action"] for step in record["steps"]]
+    for row in rows:
+        state = sim.reset(task, record["init_seed"]).state
+        for action in actions[: row["t"]]:
+            state = sim.step(task, state, action).state
+        expert = sim.expert(task, state)
+        assert row["conversations"][1]["value"] == expert.action and row["acceptable"] == expert.acceptable
+    assert len(load_examples([tmp_path / "refl"])) == 8  # no perception labels: the trainer reads it all the same
+
+    both = tmp_path / "both"
+    both.mkdir()
+    lines = (run / "results.jsonl").read_text().splitlines()
+    other = json.loads(lines[0]) | {"mode": "propose"}
+    (both / "results.jsonl").write_text("\n".join([lines[0], json.dumps(other)]) + "\n")
+    with pytest.raises(ValueError, match="several modes"):
+        collect_reflections(ReflectionRequest(source=both, out_dir=tmp_path / "o", states=1), sim,
+                            ScriptedPolicy(first_color_picker), progress=False)
