@@ -42,7 +42,7 @@ from services.common.schemas import TaskSpec
 from services.vlm_server.prompts import HISTORY_LENGTH, reflect_prompt
 
 from ..clients import PolicyClient, SimClient
-from ..evaluate import RESULTS as RESULTS_FILE
+from ..evaluate import RESULTS as RESULTS_FILE, load_results
 from ..planners.base import Observation, refused_after
 from ..planners.vlm import DEFAULT_HORIZON, ReflectivePlanner, SimImagination, Timer, best_unrefused, propose_request
 from .episodes import EPISODES_DIR, FRAMES_DIR
@@ -87,16 +87,7 @@ def source_records(source: Path) -> list[dict]:
     source = Path(source)
     if (source / EPISODES_DIR).is_dir():
         return [stored.record for stored in load_episodes(source)]
-    records = []
-    for number, line in enumerate((source / RESULTS_FILE).read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{source / RESULTS_FILE} line {number}: not valid JSON ({exc})") from exc
-        if record.get("status") == "completed":
-            records.append(record)
+    records = [r for r in load_results(source).values() if r.get("status") == "completed"]
     modes = sorted({str(r.get("mode")) for r in records})
     if len(modes) > 1:
         raise ValueError(f"{source / RESULTS_FILE} holds the episodes of several modes ({', '.join(modes)}); "
