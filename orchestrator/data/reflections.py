@@ -42,7 +42,8 @@ from services.common.schemas import TaskSpec
 from services.vlm_server.prompts import HISTORY_LENGTH, reflect_prompt
 
 from ..clients import PolicyClient, SimClient
-from ..evaluate import RESULTS as RESULTS_FILE, load_results
+from ..evaluate import RESULTS as RESULTS_FILE
+from ..evaluate import load_results
 from ..planners.base import Observation, refused_after
 from ..planners.vlm import DEFAULT_HORIZON, ReflectivePlanner, SimImagination, Timer, best_unrefused, propose_request
 from .episodes import EPISODES_DIR, FRAMES_DIR
