@@ -22,7 +22,7 @@ def _collect_reflections(args: argparse.Namespace) -> int:
     try:
         request = ReflectionRequest(source=Path(args.source), out_dir=Path(args.out), states=args.states,
                                     candidates=args.candidates, horizon=args.horizon, seed=args.seed,
-                                    keep_right=args.keep_right)
+                                    keep_right=args.keep_right, propose=args.propose)
     except ValueError as exc:
         raise SystemExit(str(exc)) from exc
     roles = Roles(RoleSources(checkpoint=args.checkpoint, torch_threads=args.torch_threads))
@@ -42,7 +42,9 @@ def _collect_reflections(args: argparse.Namespace) -> int:
         roles.close()
     run = manifest["run"]
     print(f"{run['states_new']} new state(s) in {run['wall_s']:.1f} s; dataset: {manifest['states']} states, "
-          f"{manifest['examples']} reflect examples ({manifest['first_right']} with a right first action)")
+          f"{manifest['examples']} reflect examples ({manifest['first_right']} with a right first action), "
+          f"{manifest['propose_examples']} propose examples ({manifest['propose_first_right']} where the policy "
+          "was right)")
     print(f"wrote {Path(args.out) / LLAVA_FILE}, {Path(args.out) / MANIFEST_FILE}")
     if run["stopped"]:
         print(f"stopped; resume with: {rerun}  (written states are skipped)")
@@ -63,6 +65,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--keep-right", type=float, default=1.0,
                    help="share of the states whose best first action is right that are kept (hard examples: less)")
+    p.add_argument("--propose", action="store_true",
+                   help="also a propose example labelled with the expert's action at every chosen state (DAgger at "
+                   "those states), kept or not for reflection")
     p.add_argument("--torch-threads", type=int, default=1)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_collect_reflections)

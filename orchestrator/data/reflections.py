@@ -8,9 +8,12 @@ expert's trajectory the answer is always the plan's first action, and a policy's
 rollout shows one plan per state. At test time (Algorithm 2) the reflection judges the
 plan the policy imagines from its proposal, right or wrong; here every state shows K of
 them, the right first action beside wrong ones, so the reflection learns to tell them
-apart by the future they lead to. The plans are imagined exactly as ``reflect-sim
---avoid-refused`` imagines them (:meth:`orchestrator.planners.vlm.ReflectivePlanner.imagine_plan`
-on a simulator fork), so the examples are what the reflection is asked at test time.
+apart by the future they lead to. With ``propose`` each chosen state also gives a propose
+example labelled with the expert's action (DAgger at those states, paper Algorithm 1), so
+training on the reflection examples of a closed loop's states need not starve the proposal.
+The plans are imagined exactly as ``reflect-sim --avoid-refused`` imagines them
+(:meth:`orchestrator.planners.vlm.ReflectivePlanner.imagine_plan` on a simulator fork),
+so the examples are what the reflection is asked at test time.
 
 States are replayed from the source episodes (the same task, init seed and executed
 actions give the same state). The source is a collected dataset (its ``episodes/``,
@@ -39,7 +42,7 @@ from typing import Any
 
 from services.common.files import write_atomic
 from services.common.schemas import TaskSpec
-from services.vlm_server.prompts import HISTORY_LENGTH, reflect_prompt
+from services.vlm_server.prompts import HISTORY_LENGTH, propose_prompt, reflect_prompt
 
 from ..clients import PolicyClient, SimClient
 from ..evaluate import RESULTS as RESULTS_FILE
@@ -65,6 +68,8 @@ class ReflectionRequest:
     # the share of the states whose best first action is already right that are kept: the
     # states where the proposal is wrong are the ones reflection has to fix (hard examples)
     keep_right: float = 1.0
+    # also a propose example (the expert's action) at every chosen state, kept or not for reflection
+    propose: bool = False
 
     def __post_init__(self) -> None:
         if self.states < 1:
@@ -162,25 +167,34 @@ def write_unit(policy: PolicyClient, planner: ReflectivePlanner, obs: Observatio
     frames = out_dir / FRAMES_DIR / name
     shutil.rmtree(frames, ignore_errors=True)  # leftovers of a cut run
     firsts = first_actions(policy, obs, request.candidates)
+    firsts_right = firsts[0] in acceptable  # what propose would have executed here was right
     rows = []
     keep = random.Random(f"{request.seed}-{name}").random() < request.keep_right
-    if firsts[0] in acceptable and not keep:  # an empty unit: decided, and skipped on a rerun
+    if firsts[0] in acceptable and not keep:  # no reflect examples: decided, and skipped on a rerun
         firsts = []
-    if firsts:
+    rel = f"{FRAMES_DIR}/{name}"
+    common = {"task": obs.task.seed, "init_seed": obs.init_seed, "t": obs.step, "acceptable": acceptable}
+    if firsts or request.propose:
         frames.mkdir(parents=True)
         (frames / "goal.png").write_bytes(png_bytes(obs.goal_image))
         (frames / "obs.png").write_bytes(png_bytes(obs.image))
+    if request.propose:
+        rows.append({
+            "id": f"{name}_propose",
+            "image": [f"{rel}/goal.png", f"{rel}/obs.png"],
+            "conversations": [{"from": "human", "value": propose_prompt(obs.history, obs.colors)},
+                              {"from": "gpt", "value": label}],
+            "kind": "propose", **common, "first_right": firsts_right,
+        })
     for k, first in enumerate(firsts):
         plan, future = planner.imagine_plan(obs, first, Timer(), {})
         (frames / f"future_{k}.png").write_bytes(png_bytes(future))
-        rel = f"{FRAMES_DIR}/{name}"
         rows.append({
             "id": f"{name}_c{k}_reflect",
             "image": [f"{rel}/goal.png", f"{rel}/obs.png", f"{rel}/future_{k}.png"],
             "conversations": [{"from": "human", "value": reflect_prompt(obs.history, plan, obs.colors)},
                               {"from": "gpt", "value": label}],
-            "kind": "reflect",
-            "task": obs.task.seed, "init_seed": obs.init_seed, "t": obs.step, "acceptable": acceptable,
+            "kind": "reflect", **common,
             "candidate_rank": k, "first_right": first in acceptable,
         })
     write_atomic(out_dir / UNITS_DIR / f"{name}.json", json.dumps(rows).encode())
@@ -223,15 +237,19 @@ def collect_reflections(request: ReflectionRequest, sim: SimClient, policy: Poli
     rows = build_dataset(out_dir)
     write_json(out_dir / LLAVA_FILE, rows)
     wall = time.perf_counter() - started
+    reflect = [r for r in rows if r["kind"] == "reflect"]
+    proposed = [r for r in rows if r["kind"] == "propose"]
     manifest = {
         "source": str(request.source), "states_asked": request.states, "candidates": request.candidates,
         "horizon": request.horizon, "seed": request.seed, "keep_right": request.keep_right,
-        "policy_version": model_version,
-        "states": len({(r["task"], r["init_seed"], r["t"]) for r in rows}), "examples": len(rows),
-        "first_right": sum(r["first_right"] for r in rows),
-        "by_rank": {str(k): {"examples": sum(r["candidate_rank"] == k for r in rows),
-                             "first_right": sum(r["first_right"] for r in rows if r["candidate_rank"] == k)}
+        "propose": request.propose, "policy_version": model_version,
+        "states": len({(r["task"], r["init_seed"], r["t"]) for r in reflect}), "examples": len(reflect),
+        "first_right": sum(r["first_right"] for r in reflect),
+        "by_rank": {str(k): {"examples": sum(r["candidate_rank"] == k for r in reflect),
+                             "first_right": sum(r["first_right"] for r in reflect if r["candidate_rank"] == k)}
                     for k in range(request.candidates)},
+        # one per chosen state written with propose; first_right: the policy's own proposal was right
+        "propose_examples": len(proposed), "propose_first_right": sum(r["first_right"] for r in proposed),
         "run": {"states_new": written, "wall_s": round(wall, 2),
                 "states_per_s": round(written / wall, 3) if wall > 0 else None,
                 "stopped": bool(stop is not None and stop.is_set())},

@@ -127,3 +127,32 @@ def test_an_evaluation_run_is_a_source_its_replayed_states_labelled_by_the_exper
     with pytest.raises(ValueError, match="several modes"):
         collect_reflections(ReflectionRequest(source=both, out_dir=tmp_path / "o", states=1), sim,
                             ScriptedPolicy(first_color_picker), progress=False)
+
+
+def test_with_propose_every_chosen_state_also_gives_the_experts_action_as_a_propose_example(source, sim, tmp_path):
+    """DAgger at the chosen states: a propose example at each, the reflection kept or not."""
+    from services.vlm_server.prompts import HISTORY_LENGTH, propose_prompt
+
+    out = tmp_path / "refl"
+    request = ReflectionRequest(source=source, out_dir=out, states=4, candidates=1, horizon=1, keep_right=0.0,
+                                propose=True)
+    expert_policy = ScriptedPolicy(lambda req: "done")  # its first legal action is often the expert's
+    manifest = collect_reflections(request, sim, expert_policy, progress=False)
+    rows = json.loads((out / LLAVA_FILE).read_text())
+    proposed = [r for r in rows if r["kind"] == "propose"]
+    assert manifest["propose_examples"] == len(proposed) == 4
+    assert manifest["examples"] == len(rows) - 4 == sum(not r["first_right"] for r in proposed)
+    episodes = {(e["task"]["seed"], e["init_seed"]): e
+                for e in (json.loads(p.read_text()) for p in (source / "episodes").glob("*.json"))}
+    from PIL import Image
+    for row in proposed:
+        episode = episodes[(row["task"], row["init_seed"])]
+        step = episode["steps"][row["t"]]
+        history = [s["action"] for s in episode["steps"]][max(0, row["t"] - HISTORY_LENGTH):row["t"]]
+        assert row["conversations"] == [{"from": "human", "value": propose_prompt(history, episode["colors"])},
+                                        {"from": "gpt", "value": step["expert_action"]}]
+        assert len(row["image"]) == 2
+        recorded = source / "frames" / f"{row['task']}_{row['init_seed']}" / f"{row['t']:03d}.png"
+        assert Image.open(out / row["image"][1]).tobytes() == Image.open(recorded).tobytes()
+    examples = load_examples([out])
+    assert sorted(e.kind for e in examples) == sorted(r["kind"] for r in rows)
