@@ -579,7 +579,9 @@ def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: in
             right[verb] += best in example.acceptable
             exact[verb] += best == example.answer
             if example.plan:
-                count_revision(revision, example.plan[0], best, example.acceptable)
+                scored = dict(ranked)
+                margin = ranked[0][1] - scored.get(example.plan[0], float("-inf"))
+                count_revision(revision, example.plan[0], best, example.acceptable, margin)
             label = state_labels(example.root, example.task, example.init_seed, example.t) \
                 if verb == "pick up" and example.root else None
             if label is not None:
@@ -603,8 +605,16 @@ def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: in
     }
 
 
-def count_revision(counts: Counter, proposed: str, reflected: str, acceptable: Sequence[str]) -> None:
-    """One reflect example: was the plan's first action (the proposal) right, was it revised, and how."""
+# log-probability margins (nats) a revision would have to clear over the plan's first action
+REVISION_MARGINS = (0.5, 1.0, 2.0, 4.0)
+
+
+def count_revision(counts: Counter, proposed: str, reflected: str, acceptable: Sequence[str],
+                   margin: float | None = None) -> None:
+    """One reflect example: was the plan's first action (the proposal) right, was it revised, and how.
+    ``margin`` (the reflected action's log-probability above the proposal's, under the
+    reflect prompt): also whether the action is right when a revision must clear each of
+    ``REVISION_MARGINS``, the proposal kept otherwise (what a gated reflection would do)."""
     proposed_right, reflected_right = proposed in acceptable, reflected in acceptable
     counts["states"] += 1
     counts["proposed_right"] += proposed_right
@@ -612,13 +622,23 @@ def count_revision(counts: Counter, proposed: str, reflected: str, acceptable: S
         counts["revised"] += 1
         counts["fixed" if reflected_right and not proposed_right else
                "broken" if proposed_right and not reflected_right else "wrong_to_wrong"] += 1
+    if margin is not None:
+        counts["gated_states"] += 1
+        for threshold in REVISION_MARGINS:
+            revise = reflected != proposed and margin > threshold
+            counts[f"gated_right_{threshold}"] += reflected_right if revise else proposed_right
 
 
 def revision_summary(counts: Counter) -> dict:
     """What reflection did on these states: the proposals' accuracy beside the reflected
-    actions' (``accuracy`` above), how often it revised, and revisions by outcome."""
+    actions' (``accuracy`` above), how often it revised, and revisions by outcome; where
+    the margins were counted, the accuracy of a revision gated by each margin."""
     n = counts["states"]
-    return {"states": n, "proposed_accuracy": counts["proposed_right"] / n, "revised": counts["revised"] / n,
-            "fixed": counts["fixed"], "broken": counts["broken"], "wrong_to_wrong": counts["wrong_to_wrong"]}
+    summary = {"states": n, "proposed_accuracy": counts["proposed_right"] / n, "revised": counts["revised"] / n,
+               "fixed": counts["fixed"], "broken": counts["broken"], "wrong_to_wrong": counts["wrong_to_wrong"]}
+    if counts["gated_states"]:
+        summary["gated_accuracy"] = {str(m): counts[f"gated_right_{m}"] / counts["gated_states"]
+                                     for m in REVISION_MARGINS}
+    return summary
 
 

@@ -187,6 +187,17 @@ def test_revisions_are_counted_by_what_they_did_to_the_proposal():
                        "wrong_to_wrong": 1}
 
 
+def test_a_revision_gated_by_its_margin_keeps_the_proposal_below_it():
+    counts = Counter()
+    count_revision(counts, "pick up red", "pick up blue", ["pick up blue"], margin=3.0)  # fixed, clears 0.5-2
+    count_revision(counts, "pick up red", "insert red", ["pick up red"], margin=0.7)  # broken, only past 0.5
+    count_revision(counts, "insert red", "insert red", ["insert red"], margin=0.0)  # kept, right
+    count_revision(counts, "insert red", "put down red", ["pick up red"], margin=9.0)  # wrong to wrong
+    gated = revision_summary(counts)["gated_accuracy"]
+    assert gated == {"0.5": 0.5, "1.0": 0.75, "2.0": 0.75, "4.0": 0.5}
+    assert "gated_accuracy" not in revision_summary(Counter({"states": 1}))
+
+
 def test_lora_fine_tune_saves_an_adapter_that_loads_over_its_base(trained, tmp_path):
     data, base, _ = trained
     out = tmp_path / "lora"
