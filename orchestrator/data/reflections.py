@@ -51,7 +51,7 @@ from ..planners.base import Observation, refused_after
 from ..planners.vlm import DEFAULT_HORIZON, ReflectivePlanner, SimImagination, Timer, best_unrefused, propose_request
 from .episodes import EPISODES_DIR, FRAMES_DIR
 from .files import png_bytes, write_json
-from .relabel import LLAVA_FILE, load_episodes
+from .relabel import LLAVA_FILE, llava_row, load_episodes
 
 UNITS_DIR = "units"
 MANIFEST_FILE = "manifest.json"
@@ -170,7 +170,7 @@ def write_unit(policy: PolicyClient, planner: ReflectivePlanner, obs: Observatio
     firsts_right = firsts[0] in acceptable  # what propose would have executed here was right
     rows = []
     keep = random.Random(f"{request.seed}-{name}").random() < request.keep_right
-    if firsts[0] in acceptable and not keep:  # no reflect examples: decided, and skipped on a rerun
+    if firsts_right and not keep:  # no reflect examples: decided, and skipped on a rerun
         firsts = []
     rel = f"{FRAMES_DIR}/{name}"
     common = {"task": obs.task.seed, "init_seed": obs.init_seed, "t": obs.step, "acceptable": acceptable}
@@ -179,24 +179,15 @@ def write_unit(policy: PolicyClient, planner: ReflectivePlanner, obs: Observatio
         (frames / "goal.png").write_bytes(png_bytes(obs.goal_image))
         (frames / "obs.png").write_bytes(png_bytes(obs.image))
     if request.propose:
-        rows.append({
-            "id": f"{name}_propose",
-            "image": [f"{rel}/goal.png", f"{rel}/obs.png"],
-            "conversations": [{"from": "human", "value": propose_prompt(obs.history, obs.colors)},
-                              {"from": "gpt", "value": label}],
-            "kind": "propose", **common, "first_right": firsts_right,
-        })
+        rows.append(llava_row(f"{name}_propose", [f"{rel}/goal.png", f"{rel}/obs.png"],
+                              propose_prompt(obs.history, obs.colors), label, "propose", **common,
+                              first_right=firsts_right))
     for k, first in enumerate(firsts):
         plan, future = planner.imagine_plan(obs, first, Timer(), {})
         (frames / f"future_{k}.png").write_bytes(png_bytes(future))
-        rows.append({
-            "id": f"{name}_c{k}_reflect",
-            "image": [f"{rel}/goal.png", f"{rel}/obs.png", f"{rel}/future_{k}.png"],
-            "conversations": [{"from": "human", "value": reflect_prompt(obs.history, plan, obs.colors)},
-                              {"from": "gpt", "value": label}],
-            "kind": "reflect", **common,
-            "candidate_rank": k, "first_right": first in acceptable,
-        })
+        rows.append(llava_row(f"{name}_c{k}_reflect", [f"{rel}/goal.png", f"{rel}/obs.png", f"{rel}/future_{k}.png"],
+                              reflect_prompt(obs.history, plan, obs.colors), label, "reflect", **common,
+                              candidate_rank=k, first_right=first in acceptable))
     write_atomic(out_dir / UNITS_DIR / f"{name}.json", json.dumps(rows).encode())
 
 

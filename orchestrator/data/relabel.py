@@ -64,6 +64,13 @@ def _frames_dir(episode: dict) -> str:
     return episode.get("frames_dir") or f"{FRAMES_DIR}/{episode['task']['seed']}_{episode['init_seed']}"
 
 
+def llava_row(example_id: str, images: list[str], prompt: str, answer: str, kind: str, **fields) -> dict:
+    """One training example in the LLaVA layout train-vlm reads, with its own ``fields``."""
+    return {"id": example_id, "image": images,
+            "conversations": [{"from": "human", "value": prompt}, {"from": "gpt", "value": answer}],
+            "kind": kind, **fields}
+
+
 def episode_examples(episode: dict, horizon: int) -> list[dict]:
     """The propose and reflect examples of one episode (paper Fig. 2), in step order."""
     frames = _frames_dir(episode)
@@ -84,13 +91,7 @@ def episode_examples(episode: dict, horizon: int) -> list[dict]:
             ("reflect", [goal, f"{frames}/{frame_name(t)}", f"{frames}/{frame_name(future)}"],
              reflect_prompt(history, plan, episode["colors"])),
         ):
-            examples.append({
-                "id": f"{seed}_{init}_t{t:03d}_{kind}",
-                "image": images,
-                "conversations": [{"from": "human", "value": prompt}, {"from": "gpt", "value": label}],
-                "kind": kind,
-                **common,
-            })
+            examples.append(llava_row(f"{seed}_{init}_t{t:03d}_{kind}", images, prompt, label, kind, **common))
     return examples
 
 

@@ -136,8 +136,8 @@ def test_with_propose_every_chosen_state_also_gives_the_experts_action_as_a_prop
     out = tmp_path / "refl"
     request = ReflectionRequest(source=source, out_dir=out, states=4, candidates=1, horizon=1, keep_right=0.0,
                                 propose=True)
-    expert_policy = ScriptedPolicy(lambda req: "done")  # its first legal action is often the expert's
-    manifest = collect_reflections(request, sim, expert_policy, progress=False)
+    policy = ScriptedPolicy(lambda req: "done")  # right or wrong, each state still gets its propose example
+    manifest = collect_reflections(request, sim, policy, progress=False)
     rows = json.loads((out / LLAVA_FILE).read_text())
     proposed = [r for r in rows if r["kind"] == "propose"]
     assert manifest["propose_examples"] == len(proposed) == 4
