@@ -48,7 +48,7 @@ from ..clients import PolicyClient, SimClient
 from ..evaluate import RESULTS as RESULTS_FILE
 from ..evaluate import load_results
 from ..planners.base import Observation, refused_after
-from ..planners.vlm import DEFAULT_HORIZON, ReflectivePlanner, SimImagination, Timer, best_unrefused, propose_request
+from ..planners.vlm import DEFAULT_HORIZON, ReflectivePlanner, SimImagination, Timer, propose_request, ranked_firsts
 from .episodes import EPISODES_DIR, FRAMES_DIR
 from .files import png_bytes, write_json
 from .relabel import LLAVA_FILE, llava_row, load_episodes
@@ -122,10 +122,7 @@ def chosen_states(request: ReflectionRequest) -> list[tuple[dict, int]]:
 def first_actions(policy: PolicyClient, obs: Observation, k: int) -> list[str]:
     """The policy's k best actions at ``obs`` that the simulator has not refused there
     (the first is what ``propose`` would execute)."""
-    answer = policy.propose(propose_request(obs, obs.image, obs.history))
-    ranked = [best_unrefused(answer, obs.refused)]
-    ranked += [c.action for c in answer.candidates if c.action not in obs.refused and c.action not in ranked]
-    return ranked[:k]
+    return ranked_firsts(policy.propose(propose_request(obs, obs.image, obs.history)), obs.refused, k)
 
 
 def state_examples(sim: SimClient, policy: PolicyClient, planner: ReflectivePlanner, record: dict,

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from services.common.actions import DONE
+from services.common.plan_choice import choose
 from services.common.schemas import ImagePayload, PolicyResponse, ProposeRequest, ReflectRequest
 
 from ..clients import PolicyClient, SimClient
@@ -44,6 +45,14 @@ def best_unrefused(answer: PolicyResponse, refused: Collection[str]) -> str:
     if answer.action not in refused:
         return answer.action
     return next((c.action for c in answer.candidates if c.action not in refused), answer.action)
+
+
+def ranked_firsts(answer: PolicyResponse, refused: Collection[str], k: int) -> list[str]:
+    """The proposal's k best actions not refused at this state, best first (the first is
+    what ``propose --avoid-refused`` executes)."""
+    ranked = [best_unrefused(answer, refused)]
+    ranked += [c.action for c in answer.candidates if c.action not in refused and c.action not in ranked]
+    return ranked[:k]
 
 
 class Timer:
@@ -210,3 +219,61 @@ class ReflectSimPlanner(ReflectivePlanner):
     def __init__(self, policy: PolicyClient, sim: SimClient, horizon: int = DEFAULT_HORIZON,
                  reflect_rounds: int = DEFAULT_REFLECT_ROUNDS, avoid_refused: bool = False, **_: Any):
         super().__init__(policy, SimImagination(sim), horizon, reflect_rounds, avoid_refused)
+
+
+DEFAULT_PLANS = 3  # first actions whose plans are imagined and reflected on, per step
+DEFAULT_PLAN_CHOICE = "sum"
+
+
+class PlanComparingPlanner(ReflectivePlanner):
+    """Reflection on the plans of the K best first actions rather than the proposal's
+    alone (beyond the paper): each plan is imagined from its first action and reflected
+    on, and a rule of :mod:`services.common.plan_choice` takes one action from the K
+    answers. Where the proposal's future looks plausible the one-plan reflection keeps a
+    wrong proposal; here its answer stands beside the answers on the other plans'
+    futures. Costs about K times a reflect step."""
+
+    def __init__(self, policy: PolicyClient, imagination: Imagination, horizon: int = DEFAULT_HORIZON,
+                 plans: int = DEFAULT_PLANS, rule: str = DEFAULT_PLAN_CHOICE, avoid_refused: bool = False):
+        super().__init__(policy, imagination, horizon, avoid_refused=avoid_refused)
+        if plans < 1:
+            raise ValueError(f"plans to compare must be at least 1, got {plans}")
+        choose(rule, [("done", {"done": 0.0})])  # an unknown rule fails here, not at the first step
+        self.plans = plans
+        self.rule = rule
+
+    def act(self, obs: Observation) -> PlannerDecision:
+        timer = Timer()
+        started = time.perf_counter()
+        answer = self.policy.propose(propose_request(obs, obs.image, obs.history))
+        timer.add("vlm", started)
+        versions = {"vlm": answer.model_version}
+        firsts = ranked_firsts(answer, obs.refused if self.avoid_refused else (), self.plans)
+        judged, imagined = [], {}
+        for first in firsts:
+            plan, future = self.imagine_plan(obs, first, timer, versions)
+            started = time.perf_counter()
+            reflection = self.reflect(obs, future, plan)
+            timer.add("vlm", started)
+            refused = obs.refused if self.avoid_refused else ()
+            scores = {c.action: c.logprob for c in reflection.candidates if c.action not in refused}
+            judged.append((first, scores or {c.action: c.logprob for c in reflection.candidates}))
+            imagined[first] = (plan, future)
+        action = choose(self.rule, judged)
+        plan, future = imagined.get(action, imagined[firsts[0]])
+        versions.update(self.imagination.model_versions())
+        return PlannerDecision(action=action, proposed=firsts[0] if action != firsts[0] else None, plan=plan,
+                               future_image=future, timings=timer.seconds, model_versions=versions,
+                               reflections=len(judged))
+
+
+@register("reflect-sim-plans")
+class ReflectSimPlansPlanner(PlanComparingPlanner):
+    """Reflection with the simulator on the K best first actions' plans, one action
+    chosen from the K reflections (:class:`PlanComparingPlanner`)."""
+
+    needs = frozenset({"policy", "sim"})
+
+    def __init__(self, policy: PolicyClient, sim: SimClient, horizon: int = DEFAULT_HORIZON,
+                 avoid_refused: bool = False, **_: Any):
+        super().__init__(policy, SimImagination(sim), horizon, avoid_refused=avoid_refused)

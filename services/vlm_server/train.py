@@ -28,6 +28,7 @@ from torch import nn
 from tqdm import tqdm
 
 from services.common.actions import parse_action
+from services.common.plan_choice import PLAN_CHOICES, choose
 from services.common.provenance import provenance
 from services.common.resume import (
     TrainingStopped,
@@ -563,6 +564,7 @@ def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: in
     forced = true_concepts or true_readings
     right, exact = Counter(), Counter()
     revision = Counter()  # reflect examples: the plan's first action against the reflected one
+    plans_by_state: dict[tuple, tuple[list[str], list]] = {}  # reflect examples of one state: its judged plans
     totals = Counter()
     regimes: dict[str, Counter] = {}
     bar = tqdm(range(0, len(examples), batch_size), desc="eval", unit="batch", disable=not progress)
@@ -582,6 +584,8 @@ def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: in
                 scored = dict(ranked)
                 margin = ranked[0][1] - scored.get(example.plan[0], float("-inf"))
                 count_revision(revision, example.plan[0], best, example.acceptable, margin)
+                key = (example.root, example.task, example.init_seed, example.t)
+                plans_by_state.setdefault(key, (example.acceptable, []))[1].append((example.plan[0], scored))
             label = state_labels(example.root, example.task, example.init_seed, example.t) \
                 if verb == "pick up" and example.root else None
             if label is not None:
@@ -602,7 +606,17 @@ def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: in
                      "wrong_picks": {k: v for k, v in c.most_common() if k not in ("states", "right")}}
             for regime, c in sorted(regimes.items())},
         **({"reflection": revision_summary(revision)} if revision else {}),
+        **({"plan_choice": plan_choice_summary(list(plans_by_state.values()))} if plans_by_state else {}),
     }
+
+
+def plan_choice_summary(states: list[tuple[list[str], list]]) -> dict:
+    """Each rule of :mod:`services.common.plan_choice` over the states whose several plans
+    were reflected on (a collected set's K candidates, in rank order): how often the
+    action it takes is right."""
+    return {"states": len(states), "plans_per_state": sum(len(j) for _, j in states) / len(states),
+            "accuracy": {rule: sum(choose(rule, judged) in acceptable for acceptable, judged in states) / len(states)
+                         for rule in PLAN_CHOICES}}
 
 
 # log-probability margins (nats) a revision would have to clear over the plan's first action

@@ -28,6 +28,7 @@ from services.vlm_server.train import (
     evaluate_accuracy,
     load_examples,
     loss_sharing_prefix,
+    plan_choice_summary,
     revision_summary,
     train,
     training_sets,
@@ -196,6 +197,16 @@ def test_a_revision_gated_by_its_margin_keeps_the_proposal_below_it():
     gated = revision_summary(counts)["gated_accuracy"]
     assert gated == {"0.5": 0.5, "1.0": 0.75, "2.0": 0.75, "4.0": 0.5}
     assert "gated_accuracy" not in revision_summary(Counter({"states": 1}))
+
+
+def test_each_plan_choice_rule_is_scored_over_the_states_whose_plans_were_reflected_on():
+    red, blue = "pick up red", "pick up blue"
+    states = [([blue], [(red, {red: -0.1, blue: -2.0}), (blue, {red: -3.0, blue: -0.1})]),  # only sum and self fix
+              ([red], [(red, {red: -0.1, blue: -2.0})])]
+    summary = plan_choice_summary(states)
+    assert summary["states"] == 2 and summary["plans_per_state"] == 1.5
+    assert summary["accuracy"]["first"] == 0.5 and summary["accuracy"]["kept"] == 0.5
+    assert summary["accuracy"]["sum"] == 1.0 and summary["accuracy"]["self"] == 1.0
 
 
 def test_lora_fine_tune_saves_an_adapter_that_loads_over_its_base(trained, tmp_path):

@@ -202,3 +202,37 @@ def test_reflect_sim_imagines_past_refused_actions_and_never_executes_one_refuse
                            sim=sim, horizon=3)
     decision = paper.act(obs)
     assert decision.plan == ["put down green"] * 3 and decision.action == "pick up red"
+
+
+def test_reflect_sim_plans_imagines_the_k_best_first_actions_and_takes_what_their_reflections_agree_on(sim):
+    reset = sim.reset(TASK, 0)
+    order = legal_actions(reset.colors)[:3]  # the scripted proposal ranks the legal actions in their order
+    first, second, _ = order
+    policy = ScriptedPolicy(lambda req: first, revise=lambda req: second)  # every plan's reflection answers second
+    decision = create_planner("reflect-sim-plans", policy=policy, sim=sim, horizon=2).act(observation(sim, reset))
+
+    assert [r.plan[0] for r in policy.reflections] == order  # one plan per first action, best first
+    for reflection in policy.reflections:  # each plan is imagined on a fork, from its own first action
+        assert reflection.future_image == sim.rollout(TASK, reset.state, reflection.plan).image
+        assert reflection.image == reset.image and len(reflection.plan) == 2
+    assert decision.action == second and decision.proposed == first and decision.reflections == 3
+    chosen = policy.reflections[1]
+    assert decision.plan == chosen.plan and decision.future_image == chosen.future_image
+    assert {"vlm", "imagination"} <= decision.timings.keys()
+
+
+def test_reflect_sim_plans_keeps_the_proposal_when_every_plan_is_kept_and_never_executes_a_refused_action(sim):
+    reset = sim.reset(TASK, 0)
+    policy = ScriptedPolicy(lambda req: "pick up brown", revise=lambda req: "pick up brown")  # all agree
+    decision = create_planner("reflect-sim-plans", policy=policy, sim=sim, horizon=1).act(observation(sim, reset))
+    assert decision.action == "pick up brown" and decision.proposed is None
+
+    # every reflection answers an action refused at this state: with avoid_refused its scores there are dropped
+    policy = ScriptedPolicy(lambda req: "put down green", revise=lambda req: "pick up red")
+    obs = observation(sim, reset, history=["pick up red"])
+    obs.refused = ["pick up red"]
+    planner = create_planner("reflect-sim-plans", policy=policy, sim=sim, horizon=1, avoid_refused=True)
+    decision = planner.act(obs)
+    assert "pick up red" not in [r.plan[0] for r in policy.reflections]
+    assert decision.action != "pick up red" and decision.action in [r.plan[0] for r in policy.reflections]
+
