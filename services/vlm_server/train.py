@@ -613,8 +613,11 @@ def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: in
 def plan_choice_summary(states: list[tuple[list[str], list]]) -> dict:
     """Each rule of :mod:`services.common.plan_choice` over the states whose several plans
     were reflected on (a collected set's K candidates, in rank order): how often the
-    action it takes is right."""
+    action it takes is right; beside them, how often one of the plans' first actions is
+    (what a rule that picks among them could reach)."""
     return {"states": len(states), "plans_per_state": sum(len(j) for _, j in states) / len(states),
+            "some_first_right": sum(any(f in acceptable for f, _ in judged) for acceptable, judged in states)
+            / len(states),
             "accuracy": {rule: sum(choose(rule, judged) in acceptable for acceptable, judged in states) / len(states)
                          for rule in PLAN_CHOICES}}
 

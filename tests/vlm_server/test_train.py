@@ -204,7 +204,7 @@ def test_each_plan_choice_rule_is_scored_over_the_states_whose_plans_were_reflec
     states = [([blue], [(red, {red: -0.1, blue: -2.0}), (blue, {red: -3.0, blue: -0.1})]),  # only sum and self fix
               ([red], [(red, {red: -0.1, blue: -2.0})])]
     summary = plan_choice_summary(states)
-    assert summary["states"] == 2 and summary["plans_per_state"] == 1.5
+    assert summary["states"] == 2 and summary["plans_per_state"] == 1.5 and summary["some_first_right"] == 1.0
     assert summary["accuracy"]["first"] == 0.5 and summary["accuracy"]["kept"] == 0.5
     assert summary["accuracy"]["sum"] == 1.0 and summary["accuracy"]["self"] == 1.0
 
