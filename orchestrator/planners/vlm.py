@@ -267,13 +267,29 @@ class PlanComparingPlanner(ReflectivePlanner):
                                reflections=len(judged))
 
 
-@register("reflect-sim-plans")
-class ReflectSimPlansPlanner(PlanComparingPlanner):
+class SimPlansPlanner(PlanComparingPlanner):
     """Reflection with the simulator on the K best first actions' plans, one action
-    chosen from the K reflections (:class:`PlanComparingPlanner`)."""
+    chosen from the K reflections by the variant's ``rule`` (:class:`PlanComparingPlanner`)."""
 
     needs = frozenset({"policy", "sim"})
+    rule = DEFAULT_PLAN_CHOICE
 
     def __init__(self, policy: PolicyClient, sim: SimClient, horizon: int = DEFAULT_HORIZON,
                  avoid_refused: bool = False, **_: Any):
-        super().__init__(policy, SimImagination(sim), horizon, avoid_refused=avoid_refused)
+        super().__init__(policy, SimImagination(sim), horizon, rule=self.rule, avoid_refused=avoid_refused)
+
+
+@register("reflect-sim-plans")
+class ReflectSimPlansPlanner(SimPlansPlanner):
+    """The action the K plans' reflections agree on most (plan_choice ``sum``)."""
+
+    rule = "sum"
+
+
+@register("reflect-sim-kept")
+class ReflectSimKeptPlanner(SimPlansPlanner):
+    """The best-ranked first action whose own plan's reflection keeps it, else the
+    proposal's reflection (plan_choice ``kept``): the paper's reflection where it keeps
+    the proposal, the next plan it would keep where it does not."""
+
+    rule = "kept"

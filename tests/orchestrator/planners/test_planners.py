@@ -236,3 +236,13 @@ def test_reflect_sim_plans_keeps_the_proposal_when_every_plan_is_kept_and_never_
     assert "pick up red" not in [r.plan[0] for r in policy.reflections]
     assert decision.action != "pick up red" and decision.action in [r.plan[0] for r in policy.reflections]
 
+
+
+def test_reflect_sim_kept_takes_the_best_ranked_first_action_its_own_reflection_keeps(sim):
+    reset = sim.reset(TASK, 0)
+    first, second, third = legal_actions(reset.colors)[:3]
+    answers = {first: third, second: second, third: first}  # only the second plan's reflection keeps its start
+    policy = ScriptedPolicy(lambda req: first, revise=lambda req: answers[req.plan[0]])
+    decision = create_planner("reflect-sim-kept", policy=policy, sim=sim, horizon=1).act(observation(sim, reset))
+    assert decision.action == second and decision.proposed == first and decision.reflections == 3
+    assert decision.plan == [second]
