@@ -17,7 +17,7 @@ from services.common.schemas import ImagePayload, TaskSpec
 from services.vlm_server.prompts import HISTORY_LENGTH
 
 from .clients import SimClient
-from .planners.base import Observation, Planner, refused_after
+from .planners.base import Observation, Planner, frame_digest, refused_after
 
 MAX_STEPS = 50  # the paper's step limit of an episode
 
@@ -127,10 +127,11 @@ def run_episode(
         frames.put(obs_frame(0), reset.image)
     state, image, history = reset.state, reset.image, []
     refused: list[str] = []  # refused at the current state, since the last executed action
+    visited = [frame_digest(reset.image)]  # the frames seen so far (a planner may avoid going back to one)
     success = False
     for index in range(max_steps):
         obs = Observation(task, init_seed, state, reset.goal_image, image, history[-HISTORY_LENGTH:],
-                          reset.colors, index, list(refused))
+                          reset.colors, index, list(refused), list(visited))
         decision = planner.act(obs)
         record.model_versions.update(decision.model_versions)
         timings = dict(decision.timings)
@@ -148,6 +149,9 @@ def run_episode(
             state, image, success = result.state, result.image, result.success
             history.append(decision.action)
             refused = refused_after(refused, decision.action, result.executed)
+            digest = frame_digest(image)
+            if digest not in visited:
+                visited.append(digest)
         if frames is not None:
             frames.put(obs_frame(index + 1), image)
             if decision.future_image is not None:

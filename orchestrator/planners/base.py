@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -26,6 +27,15 @@ class Observation:
     # actions the simulator refused (did not execute) at this very state, since the last
     # one it executed: asking for them again changes nothing
     refused: list[str] = field(default_factory=list)
+    # frame_digest of every frame of this episode so far, the current one included
+    visited: list[str] = field(default_factory=list)
+
+
+def frame_digest(image: ImagePayload) -> str:
+    """A short digest of a frame's encoding: the simulator renders the same state to the
+    same pixels and the codec encodes them to the same bytes, so equal digests are the
+    same state seen again."""
+    return hashlib.sha256(image.data.encode()).hexdigest()[:16]
 
 
 def refused_after(refused: list[str], action: str, executed: bool) -> list[str]:

@@ -22,7 +22,7 @@ from services.common.plan_choice import choose
 from services.common.schemas import ImagePayload, PolicyResponse, ProposeRequest, ReflectRequest
 
 from ..clients import PolicyClient, SimClient
-from .base import Observation, Planner, PlannerDecision, refused_after, register
+from .base import Observation, Planner, PlannerDecision, frame_digest, refused_after, register
 
 DEFAULT_HORIZON = 5  # the paper's H
 DEFAULT_REFLECT_ROUNDS = 1  # the paper reflects once per step
@@ -166,6 +166,7 @@ class ReflectivePlanner(Planner):
                 break
             reflected.add(revised)
             plan, future = self.imagine_plan(obs, revised, timer, versions)
+        revised = self.final_action(obs, answer, revised, timer)
         versions.update(self.imagination.model_versions())
         return PlannerDecision(
             action=revised,
@@ -176,6 +177,11 @@ class ReflectivePlanner(Planner):
             model_versions=versions,
             reflections=reflections,
         )
+
+    def final_action(self, obs: Observation, answer: PolicyResponse, reflected: str, timer: Timer) -> str:
+        """The action executed, given the last reflection's ``answer`` and its choice
+        ``reflected`` (a variant may look further)."""
+        return reflected
 
     def imagine_plan(self, obs: Observation, first: str | None, timer: Timer, versions: dict[str, str]
                      ) -> tuple[list[str], ImagePayload]:
@@ -219,6 +225,32 @@ class ReflectSimPlanner(ReflectivePlanner):
     def __init__(self, policy: PolicyClient, sim: SimClient, horizon: int = DEFAULT_HORIZON,
                  reflect_rounds: int = DEFAULT_REFLECT_ROUNDS, avoid_refused: bool = False, **_: Any):
         super().__init__(policy, SimImagination(sim), horizon, reflect_rounds, avoid_refused)
+
+
+@register("reflect-sim-unvisited")
+class ReflectSimUnvisitedPlanner(ReflectSimPlanner):
+    """``reflect-sim`` that never steps back into a state the episode has already been in
+    (beyond the paper): where the reflected action leads, on a simulator fork, to a frame
+    seen before in this episode, the reflection's next best action that leads somewhere
+    new is taken instead (the reflected one where every candidate goes back). In a
+    deterministic world a shortest plan never revisits a state, and the closed loop's
+    failures are cycles back to exact earlier frames (docs/vlm.md). A refused action
+    leaves the frame as it is, so this also never repeats one. Costs a simulator step
+    per candidate tried."""
+
+    def final_action(self, obs: Observation, answer: PolicyResponse, reflected: str, timer: Timer) -> str:
+        if not obs.visited or reflected == DONE:
+            return reflected
+        skip = {reflected, DONE, *(obs.refused if self.avoid_refused else ())}
+        ranked = [reflected] + [c.action for c in answer.candidates if c.action not in skip]
+        start = self.imagination.start(obs)
+        for action in ranked:
+            started = time.perf_counter()
+            then = self.imagination.advance(obs, start, action)
+            timer.add(self.imagination.component, started)
+            if then.success or frame_digest(then.image) not in obs.visited:
+                return action
+        return reflected
 
 
 DEFAULT_PLANS = 3  # first actions whose plans are imagined and reflected on, per step

@@ -9,7 +9,7 @@ import pytest
 
 from orchestrator.episode import run_episode
 from orchestrator.planners import create_planner
-from orchestrator.planners.base import Observation
+from orchestrator.planners.base import Observation, Planner, PlannerDecision, frame_digest
 from orchestrator.planners.mcts import Edge, Node, SearchTree
 from services.common.actions import legal_actions
 from services.common.schemas import TaskSpec
@@ -246,3 +246,43 @@ def test_reflect_sim_kept_takes_the_best_ranked_first_action_its_own_reflection_
     decision = create_planner("reflect-sim-kept", policy=policy, sim=sim, horizon=1).act(observation(sim, reset))
     assert decision.action == second and decision.proposed == first and decision.reflections == 3
     assert decision.plan == [second]
+
+
+def test_reflect_sim_unvisited_turns_away_from_an_action_that_leads_back_to_a_frame_seen_before(sim):
+    reset = sim.reset(TASK, 0)
+    expert = sim.expert(TASK, reset.state).action
+    back = sim.step(TASK, reset.state, expert).image  # taken as a frame the episode has already shown
+    policy = ScriptedPolicy(lambda req: expert)  # the reflection keeps the proposal
+    planner = create_planner("reflect-sim-unvisited", policy=policy, sim=sim, horizon=1)
+    obs = observation(sim, reset)
+    obs.visited = [frame_digest(reset.image), frame_digest(back)]
+    decision = planner.act(obs)
+
+    # the reflection's ranking (the scripted one: its answer, then the legal actions in order), first new frame
+    ranked = [expert] + [a for a in legal_actions(reset.colors) if a not in (expert, "done")]
+    new = next(a for a in ranked if frame_digest(sim.step(TASK, reset.state, a).image) not in obs.visited)
+    assert decision.action == new != expert and decision.proposed == expert
+
+    obs.visited = [frame_digest(reset.image)]  # nothing else seen: the reflected action stands
+    assert planner.act(obs).action == expert and create_planner(
+        "reflect-sim", policy=policy, sim=sim, horizon=1).act(obs).action == expert
+
+
+def test_an_episode_tells_the_planner_every_frame_it_has_shown(sim):
+    reset = sim.reset(TASK, 0)
+    expert = sim.expert(TASK, reset.state).action
+    after = sim.step(TASK, reset.state, expert).image
+    actions = iter(["put down green", expert, "put down green"])  # refused, executed, refused
+    seen = []
+
+    class Recorder(Planner):
+        mode = "recorder"
+
+        def act(self, obs):
+            seen.append(list(obs.visited))
+            return PlannerDecision(action=next(actions))
+
+    record = run_episode(sim, Recorder(), TASK, 0, max_steps=3)
+    assert [s.executed for s in record.steps] == [False, True, False]
+    # a refused action shows no new frame; an executed one adds its frame once
+    assert seen == [[frame_digest(reset.image)]] * 2 + [[frame_digest(reset.image), frame_digest(after)]]
