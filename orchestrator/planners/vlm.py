@@ -76,10 +76,14 @@ class ProposePlanner(Planner):
         self.policy = policy
         self.avoid_refused = avoid_refused
 
+    def propose(self, obs: Observation) -> tuple[PolicyResponse, str]:
+        """The policy's answer at ``obs`` and the action taken from it."""
+        answer = self.policy.propose(propose_request(obs, obs.image, obs.history))
+        return answer, best_unrefused(answer, obs.refused) if self.avoid_refused else answer.action
+
     def act(self, obs: Observation) -> PlannerDecision:
         started = time.perf_counter()
-        answer = self.policy.propose(propose_request(obs, obs.image, obs.history))
-        action = best_unrefused(answer, obs.refused) if self.avoid_refused else answer.action
+        answer, action = self.propose(obs)
         return PlannerDecision(action=action, timings={"vlm": time.perf_counter() - started},
                                model_versions={"vlm": answer.model_version})
 
@@ -239,19 +243,48 @@ class ReflectSimUnvisitedPlanner(ReflectSimPlanner):
     per candidate tried."""
 
     def final_action(self, obs: Observation, answer: PolicyResponse, reflected: str, timer: Timer) -> str:
-        if not obs.visited or reflected == DONE:
-            return reflected
-        skip = {reflected, DONE, *(obs.refused if self.avoid_refused else ())}
-        ranked = [reflected] + [c.action for c in answer.candidates if c.action not in skip]
-        start = self.imagination.start(obs)
-        for action in ranked:
-            started = time.perf_counter()
-            then = self.imagination.advance(obs, start, action)
-            timer.add(self.imagination.component, started)
-            if then.success or frame_digest(then.image) not in obs.visited:
-                return action
-        return reflected
+        return first_unvisited(self.imagination, obs, answer, reflected, self.avoid_refused, timer)
 
+
+def first_unvisited(imagination: Imagination, obs: Observation, answer: PolicyResponse, chosen: str,
+                    avoid_refused: bool, timer: Timer) -> str:
+    """``chosen`` unless it leads (on the imagination, a simulator fork) to a frame the
+    episode has shown; then the answer's next best action that leads somewhere new;
+    ``chosen`` where every candidate goes back. ``done`` is never put in its place."""
+    if not obs.visited or chosen == DONE:
+        return chosen
+    skip = {chosen, DONE, *(obs.refused if avoid_refused else ())}
+    start = imagination.start(obs)
+    for action in [chosen] + [c.action for c in answer.candidates if c.action not in skip]:
+        started = time.perf_counter()
+        then = imagination.advance(obs, start, action)
+        timer.add(imagination.component, started)
+        if then.success or frame_digest(then.image) not in obs.visited:
+            return action
+    return chosen
+
+
+@register("propose-unvisited")
+class ProposeUnvisitedPlanner(ProposePlanner):
+    """``propose`` with ``reflect-sim-unvisited``'s guard and nothing else (beyond the
+    paper): the proposal, unless a simulator fork shows it leads back to a frame of this
+    episode, then the proposal's next best action that leads somewhere new. The baseline
+    that tells the guard's share of ``reflect-sim-unvisited`` from the reflection's."""
+
+    needs = frozenset({"policy", "sim"})
+
+    def __init__(self, policy: PolicyClient, sim: SimClient, avoid_refused: bool = False, **_: Any):
+        super().__init__(policy, avoid_refused)
+        self.imagination = SimImagination(sim)
+
+    def act(self, obs: Observation) -> PlannerDecision:
+        timer = Timer()
+        started = time.perf_counter()
+        answer, proposal = self.propose(obs)
+        timer.add("vlm", started)
+        action = first_unvisited(self.imagination, obs, answer, proposal, self.avoid_refused, timer)
+        return PlannerDecision(action=action, proposed=proposal if action != proposal else None,
+                               timings=timer.seconds, model_versions={"vlm": answer.model_version})
 
 DEFAULT_PLANS = 3  # first actions whose plans are imagined and reflected on, per step
 DEFAULT_PLAN_CHOICE = "sum"

@@ -253,19 +253,20 @@ def test_reflect_sim_unvisited_turns_away_from_an_action_that_leads_back_to_a_fr
     expert = sim.expert(TASK, reset.state).action
     back = sim.step(TASK, reset.state, expert).image  # taken as a frame the episode has already shown
     policy = ScriptedPolicy(lambda req: expert)  # the reflection keeps the proposal
-    planner = create_planner("reflect-sim-unvisited", policy=policy, sim=sim, horizon=1)
-    obs = observation(sim, reset)
-    obs.visited = [frame_digest(reset.image), frame_digest(back)]
-    decision = planner.act(obs)
-
-    # the reflection's ranking (the scripted one: its answer, then the legal actions in order), first new frame
+    # the answer's ranking (the scripted one: its best, then the legal actions in order): the first new frame
     ranked = [expert] + [a for a in legal_actions(reset.colors) if a not in (expert, "done")]
-    new = next(a for a in ranked if frame_digest(sim.step(TASK, reset.state, a).image) not in obs.visited)
-    assert decision.action == new != expert and decision.proposed == expert
+    seen = [frame_digest(reset.image), frame_digest(back)]
+    new = next(a for a in ranked if frame_digest(sim.step(TASK, reset.state, a).image) not in seen)
+    for mode in ("reflect-sim-unvisited", "propose-unvisited"):  # the guard with and without reflection
+        planner = create_planner(mode, policy=policy, sim=sim, horizon=1)
+        obs = observation(sim, reset)
+        obs.visited = list(seen)
+        decision = planner.act(obs)
+        assert decision.action == new != expert and decision.proposed == expert, mode
+        assert decision.timings["imagination"] > 0
 
-    obs.visited = [frame_digest(reset.image)]  # nothing else seen: the reflected action stands
-    assert planner.act(obs).action == expert and create_planner(
-        "reflect-sim", policy=policy, sim=sim, horizon=1).act(obs).action == expert
+        obs.visited = [frame_digest(reset.image)]  # nothing else seen: the chosen action stands
+        assert planner.act(obs).action == expert, mode
 
 
 def test_an_episode_tells_the_planner_every_frame_it_has_shown(sim):
