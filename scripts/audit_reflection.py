@@ -8,7 +8,9 @@ the first proposal and the executed action were acceptable.
 Prints, per mode, the closed-loop accuracy of the executed actions and, for the
 modes that reflect, how the reflection's answers split: kept a right proposal,
 kept a wrong one, fixed a wrong one, broke a right one, changed a wrong one into
-another wrong one. Also the same split for the steps of failed episodes only.
+another wrong one. Also the same split for the steps of failed episodes only, and the
+cycles: how many episodes come back to an exact earlier frame, and on how many of their
+executed steps.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import json
 from collections import Counter, defaultdict
 from pathlib import Path
 
+from orchestrator.planners.base import frame_digest
 from services.common.schemas import TaskSpec
 from services.sim_worker.simulator import Simulator
 
@@ -39,6 +42,8 @@ def audit(records: list[dict], sim: Simulator) -> dict[str, dict[str, Counter]]:
         task = TaskSpec(**record["task"])
         state = sim.reset(task, record["init_seed"]).state
         outcome = "succeeded" if record["success"] else "failed"
+        seen = {frame_digest(sim.reset(task, record["init_seed"]).image)}
+        came_back = False
         for step in record["steps"]:
             expert = sim.expert(task, state)
             acceptable = set(expert.acceptable)
@@ -50,7 +55,17 @@ def audit(records: list[dict], sim: Simulator) -> dict[str, dict[str, Counter]]:
                 tallies[record["mode"]][group][cls] += 1
                 tallies[record["mode"]][group + " verb total"][verb] += 1
                 tallies[record["mode"]][group + " verb right"][verb] += final in acceptable
-            state = sim.step(task, state, final).state
+            result = sim.step(task, state, final)
+            state = result.state
+            digest = frame_digest(result.image)
+            if result.executed:
+                tallies[record["mode"]]["cycles"][outcome + " executed"] += 1
+                if digest in seen:
+                    tallies[record["mode"]]["cycles"][outcome + " back to a seen frame"] += 1
+                    came_back = True
+            seen.add(digest)
+        tallies[record["mode"]]["cycles"][outcome + " episodes"] += 1
+        tallies[record["mode"]]["cycles"][outcome + " episodes that came back"] += came_back
     return tallies
 
 
@@ -68,6 +83,12 @@ def print_report(tallies: dict[str, dict[str, Counter]]) -> None:
             right = sum(groups[group + " verb right"].values())
             cells = " | ".join(f"{counts[c]} ({100 * counts[c] / total:.1f} %)" for c in classes)
             print(f"| {group} | {total} | {100 * right / total:.1f} % | {cells} |")
+        cycles = groups["cycles"]
+        for outcome in ("succeeded", "failed"):
+            if cycles[outcome + " episodes"]:
+                print(f"\n{outcome}: {cycles[outcome + ' episodes that came back']} of "
+                      f"{cycles[outcome + ' episodes']} episodes came back to an exact earlier frame, on "
+                      f"{cycles[outcome + ' back to a seen frame']} of {cycles[outcome + ' executed']} executed steps")
         print("\nexecuted right by the expert's verb (all steps):")
         totals, rights = groups["all verb total"], groups["all verb right"]
         for verb in sorted(totals):
