@@ -41,7 +41,7 @@ test: setup
 # The main job: start 2 sim workers and the VLM server (shipped model) as local
 # services, evaluate propose and reflect-sim on the first 20 tasks of eval100, print the table.
 run: setup
-	$(VENV)/bin/reflectvlm eval --mode propose,reflect-sim --tasks eval100 --limit 20 --seeds 1 --concurrency 2 \
+	$(VENV)/bin/reflectvlm eval --mode propose,reflect-sim,reflect-sim-unvisited --tasks eval100 --limit 20 --seeds 1 --concurrency 2 \
 		--out runs/main-eval100
 
 bench: setup
