@@ -115,8 +115,10 @@ def test_ctrl_c_at_a_terminal_stops_collect_after_the_running_episodes_and_a_rer
 
 def test_a_second_sigterm_cuts_collect_transitions_at_once_and_a_rerun_completes_it(tmp_path):
     out = tmp_path / "transitions"
+    # episodes long enough (30 steps, about a second) that the second signal, 0.2 s after the first, finds
+    # them running on a fast idle machine too: with 4 steps they could all end in between
     args = ["collect-transitions", "--tasks", "seeds:3-8", "--p", "0.5", "--workers", "2", "--image-size", "48",
-            "--max-steps", "4", "--quiet", "--out", str(out)]
+            "--max-steps", "30", "--quiet", "--out", str(out)]
     code, printed = stop_when(start(args), lambda: len(list((out / "p0.5" / "episodes").glob("*.json"))) >= 2,
                               [signal.SIGTERM, signal.SIGTERM])
     assert code == 143, printed
