@@ -40,9 +40,10 @@ def audit(records: list[dict], sim: Simulator) -> dict[str, dict[str, Counter]]:
         if record.get("status") != "completed":
             continue
         task = TaskSpec(**record["task"])
-        state = sim.reset(task, record["init_seed"]).state
+        reset = sim.reset(task, record["init_seed"])
+        state = reset.state
         outcome = "succeeded" if record["success"] else "failed"
-        seen = {frame_digest(sim.reset(task, record["init_seed"]).image)}
+        seen = {frame_digest(reset.image)}
         came_back = False
         for step in record["steps"]:
             expert = sim.expert(task, state)

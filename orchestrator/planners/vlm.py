@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from services.common.actions import DONE
-from services.common.plan_choice import choose
+from services.common.plan_choice import choose, plan_choice
 from services.common.schemas import ImagePayload, PolicyResponse, ProposeRequest, ReflectRequest
 
 from ..clients import PolicyClient, SimClient
@@ -286,6 +286,7 @@ class ProposeUnvisitedPlanner(ProposePlanner):
         return PlannerDecision(action=action, proposed=proposal if action != proposal else None,
                                timings=timer.seconds, model_versions={"vlm": answer.model_version})
 
+
 DEFAULT_PLANS = 3  # first actions whose plans are imagined and reflected on, per step
 DEFAULT_PLAN_CHOICE = "sum"
 
@@ -303,7 +304,7 @@ class PlanComparingPlanner(ReflectivePlanner):
         super().__init__(policy, imagination, horizon, avoid_refused=avoid_refused)
         if plans < 1:
             raise ValueError(f"plans to compare must be at least 1, got {plans}")
-        choose(rule, [("done", {"done": 0.0})])  # an unknown rule fails here, not at the first step
+        plan_choice(rule)  # an unknown rule fails here, not at the first step
         self.plans = plans
         self.rule = rule
 
@@ -313,16 +314,16 @@ class PlanComparingPlanner(ReflectivePlanner):
         answer = self.policy.propose(propose_request(obs, obs.image, obs.history))
         timer.add("vlm", started)
         versions = {"vlm": answer.model_version}
-        firsts = ranked_firsts(answer, obs.refused if self.avoid_refused else (), self.plans)
+        refused = obs.refused if self.avoid_refused else ()
+        firsts = ranked_firsts(answer, refused, self.plans)
         judged, imagined = [], {}
         for first in firsts:
             plan, future = self.imagine_plan(obs, first, timer, versions)
             started = time.perf_counter()
             reflection = self.reflect(obs, future, plan)
             timer.add("vlm", started)
-            refused = obs.refused if self.avoid_refused else ()
-            scores = {c.action: c.logprob for c in reflection.candidates if c.action not in refused}
-            judged.append((first, scores or {c.action: c.logprob for c in reflection.candidates}))
+            scores = {c.action: c.logprob for c in reflection.candidates}
+            judged.append((first, {a: v for a, v in scores.items() if a not in refused} or scores))
             imagined[first] = (plan, future)
         action = choose(self.rule, judged)
         plan, future = imagined.get(action, imagined[firsts[0]])

@@ -78,10 +78,16 @@ PLAN_CHOICES: dict[str, Callable[[Sequence[JudgedPlan]], str]] = {
 }
 
 
-def choose(rule: str, judged: Sequence[JudgedPlan]) -> str:
-    """The action ``rule`` (one of :data:`PLAN_CHOICES`) takes from the judged plans."""
+def plan_choice(rule: str) -> Callable[[Sequence[JudgedPlan]], str]:
+    """The rule named ``rule`` (one of :data:`PLAN_CHOICES`)."""
     if rule not in PLAN_CHOICES:
         raise ValueError(f"unknown plan choice {rule!r}; expected one of {', '.join(PLAN_CHOICES)}")
+    return PLAN_CHOICES[rule]
+
+
+def choose(rule: str, judged: Sequence[JudgedPlan]) -> str:
+    """The action ``rule`` (one of :data:`PLAN_CHOICES`) takes from the judged plans."""
+    take = plan_choice(rule)
     if not judged:
         raise ValueError("expected at least one judged plan, got none")
-    return PLAN_CHOICES[rule](judged)
+    return take(judged)
