@@ -10,7 +10,9 @@ modes that reflect, how the reflection's answers split: kept a right proposal,
 kept a wrong one, fixed a wrong one, broke a right one, changed a wrong one into
 another wrong one. Also the same split for the steps of failed episodes only, and the
 cycles: how many episodes come back to an exact earlier frame, and on how many of their
-executed steps.
+executed steps; and the same for situations (every piece's facts as the simulator
+knows them: at its goal, upright, held, misplaced), which a frame need not repeat
+(a piece put down elsewhere is a new frame of the same situation).
 """
 
 from __future__ import annotations
@@ -33,6 +35,11 @@ def classify(proposal_ok: bool, final_ok: bool, changed: bool) -> str:
     return "broke" if proposal_ok else "wrong to wrong"
 
 
+def situation(expert) -> tuple:
+    """Every piece's facts as the simulator knows them (its privileged state)."""
+    return tuple(sorted((color, *f.model_dump().values()) for color, f in expert.piece_facts.items()))
+
+
 def audit(records: list[dict], sim: Simulator) -> dict[str, dict[str, Counter]]:
     """mode -> {"all"/"failed" -> Counter of step classes, plus verb accuracy}."""
     tallies: dict[str, dict[str, Counter]] = defaultdict(lambda: defaultdict(Counter))
@@ -44,9 +51,16 @@ def audit(records: list[dict], sim: Simulator) -> dict[str, dict[str, Counter]]:
         state = reset.state
         outcome = "succeeded" if record["success"] else "failed"
         seen = {frame_digest(reset.image)}
-        came_back = False
+        came_back = came_back_to_situation = False
+        situations: set[tuple] = set()
+        executed_last = False
         for step in record["steps"]:
             expert = sim.expert(task, state)
+            now = situation(expert)
+            if executed_last and now in situations:
+                tallies[record["mode"]]["cycles"][outcome + " back to a seen situation"] += 1
+                came_back_to_situation = True
+            situations.add(now)
             acceptable = set(expert.acceptable)
             final = step["action"]
             proposal = step.get("proposed") or final
@@ -59,6 +73,7 @@ def audit(records: list[dict], sim: Simulator) -> dict[str, dict[str, Counter]]:
             result = sim.step(task, state, final)
             state = result.state
             digest = frame_digest(result.image)
+            executed_last = result.executed
             if result.executed:
                 tallies[record["mode"]]["cycles"][outcome + " executed"] += 1
                 if digest in seen:
@@ -67,6 +82,7 @@ def audit(records: list[dict], sim: Simulator) -> dict[str, dict[str, Counter]]:
             seen.add(digest)
         tallies[record["mode"]]["cycles"][outcome + " episodes"] += 1
         tallies[record["mode"]]["cycles"][outcome + " episodes that came back"] += came_back
+        tallies[record["mode"]]["cycles"][outcome + " episodes back to a situation"] += came_back_to_situation
     return tallies
 
 
@@ -90,6 +106,10 @@ def print_report(tallies: dict[str, dict[str, Counter]]) -> None:
                 print(f"\n{outcome}: {cycles[outcome + ' episodes that came back']} of "
                       f"{cycles[outcome + ' episodes']} episodes came back to an exact earlier frame, on "
                       f"{cycles[outcome + ' back to a seen frame']} of {cycles[outcome + ' executed']} executed steps")
+                print(f"{outcome}: {cycles[outcome + ' episodes back to a situation']} of "
+                      f"{cycles[outcome + ' episodes']} episodes came back to an earlier situation (the "
+                      f"simulator's facts of every piece), on {cycles[outcome + ' back to a seen situation']} "
+                      f"of {cycles[outcome + ' executed']} executed steps")
         print("\nexecuted right by the expert's verb (all steps):")
         totals, rights = groups["all verb total"], groups["all verb right"]
         for verb in sorted(totals):

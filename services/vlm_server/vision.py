@@ -90,7 +90,7 @@ class ColorSlotVisionConfig(PretrainedConfig):
                  board_box: Sequence[float] | None = None, pair_distances: Sequence[int] = (),
                  pair_shade_bins: int = 4, height_channels: int = 0, height_min_area: float = 2.0,
                  concept_hidden: int = 0, presence_threshold: float = 0.5, upright_channels: int = 0,
-                 upright_crop: int = 48, **kwargs) -> None:
+                 upright_crop: int = 48, consistent_relations: bool = False, **kwargs) -> None:
         super().__init__(**kwargs)
         if image_size % (TOKEN_GRID * 4):
             raise ValueError(f"image_size must be a multiple of {TOKEN_GRID * 4}, got {image_size}")
@@ -165,6 +165,9 @@ class ColorSlotVisionConfig(PretrainedConfig):
                              f"got {upright_channels} and {upright_crop}")
         self.upright_channels = int(upright_channels)
         self.upright_crop = int(upright_crop)
+        # the pair reader's guesses made consistent (consistent_relations below): off by
+        # default, so a checkpoint reads as it was trained
+        self.consistent_relations = bool(consistent_relations)
 
     @property
     def patch_size(self) -> int:
@@ -692,7 +695,7 @@ class ColorSlotVisionModel(PreTrainedModel):
         f, a, b = (torch.tensor(x) for x in zip(*cases, strict=True))
         logits = self.pair_reader(torch.cat([window[f], board[f, a][:, None], board[f, b][:, None]], 1))
         relations[f, b, a] = torch.sigmoid(logits)
-        return relations
+        return consistent_relations(relations) if self.config.consistent_relations else relations
 
     def concept_tokens(self, concepts: torch.Tensor) -> torch.Tensor:
         """[B, NUM_CLASSES, len(CONCEPTS)] -> the tokens [B, num_tokens, hidden]."""
@@ -705,6 +708,29 @@ class ColorSlotVisionModel(PreTrainedModel):
 
 AutoConfig.register(MODEL_TYPE, ColorSlotVisionConfig)
 AutoModel.register(ColorSlotVisionConfig, ColorSlotVisionModel)
+
+
+def consistent_relations(relations: torch.Tensor) -> torch.Tensor:
+    """The pair reader's chances [B, K, K] (entry (b, a): colour a goes in before b)
+    made an order: of a pair and its reverse at most one precedes (the likelier), then
+    what precedes what precedes precedes too (transitive closure, a chain as strong as
+    its weakest link), then the first rule again for the cycles the closure closed. Only
+    decisions change: a dropped chance is pulled under 0.5, an added one is its chain's."""
+    before = relations.transpose(1, 2).float()  # (a, b): a before b
+
+    def antisymmetric(p: torch.Tensor) -> torch.Tensor:
+        reverse = p.transpose(1, 2)
+        upper = torch.ones(p.shape[1:], dtype=torch.bool, device=p.device).triu(1)
+        loses = (p < reverse) | ((p == reverse) & upper)  # a tie keeps the lower-triangle one
+        return torch.where((p > 0.5) & (reverse > 0.5) & loses, torch.minimum(p, 1 - reverse), p)
+
+    before = antisymmetric(before)
+    strength = torch.where(before > 0.5, before, torch.zeros_like(before))
+    for k in range(before.shape[1]):  # Floyd-Warshall over max-min chains
+        strength = torch.maximum(strength, torch.minimum(strength[:, :, k, None], strength[:, None, k, :]))
+    eye = torch.eye(before.shape[1], dtype=torch.bool, device=before.device)
+    closed = torch.where((strength > 0.5) & ~eye, torch.maximum(before, strength), before)
+    return antisymmetric(closed).transpose(1, 2).to(relations.dtype)
 
 
 def palette_pixels(n: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:

@@ -19,7 +19,7 @@ from services.vlm_server.relations import (
     relation_scores,
     train_pair_reader,
 )
-from services.vlm_server.vision import CONCEPT_FACTS, CONCEPTS, RELATIONS
+from services.vlm_server.vision import CONCEPT_FACTS, CONCEPTS, RELATIONS, consistent_relations
 
 SPEC = TinyLlavaSpec(vision="board-concepts", image_size=112, vision_hidden=32, vision_layers=1, text_hidden=32,
                      text_layers=1, text_heads=2)
@@ -92,3 +92,21 @@ def test_a_tower_without_concepts_is_refused(goals, tmp_path):
     settings = RelationPretraining([str(goals / "train")], [str(goals / "held_out")], epochs=1)
     with pytest.raises(ValueError, match="without concepts"):
         pretrain_relations_checkpoint(settings, tmp_path / "out", str(tmp_path / "heights"), progress=False)
+
+
+def test_consistent_relations_keep_the_likelier_of_a_pair_and_close_chains():
+    before = torch.zeros(2, 4, 4)  # (a, b): a before b; the reader's tensor is its transpose
+    before[0, 0, 1], before[0, 1, 0] = 0.9, 0.6  # a clash: 0 before 1 is the likelier
+    before[0, 1, 2], before[0, 2, 3] = 0.7, 0.55  # a chain 0 -> 1 -> 2 -> 3
+    before[0, 3, 2] = 0.3  # not a decision: left as it is
+    out = consistent_relations(before.transpose(1, 2)).transpose(1, 2)
+    assert out[0, 1, 0] < 0.5 and out[0, 0, 1] == pytest.approx(0.9)
+    assert out[0, 0, 2] == pytest.approx(0.7) and out[0, 0, 3] == pytest.approx(0.55)
+    assert out[0, 1, 3] == pytest.approx(0.55) and out[0, 3, 2] == pytest.approx(0.3)
+    assert (out[0].diagonal() == 0).all() and (out[1] == 0).all()  # a frame with no reading stays empty
+    cycle = torch.zeros(1, 3, 3)
+    cycle[0, 0, 1], cycle[0, 1, 2], cycle[0, 2, 0] = 0.9, 0.8, 0.6  # the closure closes a cycle
+    out = consistent_relations(cycle.transpose(1, 2)).transpose(1, 2)
+    decided = out[0] > 0.5
+    assert not (decided & decided.T).any()  # of a pair and its reverse, at most one
+    assert decided[0, 1] and decided[1, 2] and decided[0, 2]  # the weakest link is what gives way
