@@ -17,6 +17,8 @@ from services.common.http import REQUEST_ID_HEADER, get_request_id
 from services.common.schemas import (
     DescribeResponse,
     ExpertResponse,
+    PerceiveRequest,
+    PerceiveResponse,
     PolicyResponse,
     ProposeRequest,
     ReflectRequest,
@@ -57,6 +59,14 @@ class PolicyClient(Protocol):
     def propose(self, request: ProposeRequest) -> PolicyResponse: ...
 
     def reflect(self, request: ReflectRequest) -> PolicyResponse: ...
+
+
+class PerceptionClient(Protocol):
+    """What the VLM's vision tower reads in a frame (``/v1/perceive``). Met by
+    :class:`HttpPolicyClient` and by ``LocalPolicy`` of a checkpoint whose tower reads
+    concepts."""
+
+    def perceive(self, request: PerceiveRequest) -> PerceiveResponse: ...
 
 
 class ServiceError(RuntimeError):
@@ -214,6 +224,9 @@ class HttpPolicyClient:
 
     def reflect(self, request: ReflectRequest) -> PolicyResponse:
         return self._client.post("/v1/reflect", request.model_dump(exclude_none=True), PolicyResponse)
+
+    def perceive(self, request: PerceiveRequest) -> PerceiveResponse:
+        return self._client.post("/v1/perceive", request.model_dump(exclude_none=True), PerceiveResponse)
 
     def close(self) -> None:
         self._client.close()

@@ -128,10 +128,11 @@ def run_episode(
     state, image, history = reset.state, reset.image, []
     refused: list[str] = []  # refused at the current state, since the last executed action
     visited = [frame_digest(reset.image)]  # the frames seen so far (a planner may avoid going back to one)
+    tried: list[tuple[str, str]] = []  # (situation as the planner read it, action) of the executed steps
     success = False
     for index in range(max_steps):
         obs = Observation(task, init_seed, state, reset.goal_image, image, history[-HISTORY_LENGTH:],
-                          reset.colors, index, list(refused), list(visited))
+                          reset.colors, index, list(refused), list(visited), list(tried))
         decision = planner.act(obs)
         record.model_versions.update(decision.model_versions)
         timings = dict(decision.timings)
@@ -149,6 +150,8 @@ def run_episode(
             state, image, success = result.state, result.image, result.success
             history.append(decision.action)
             refused = refused_after(refused, decision.action, result.executed)
+            if result.executed and decision.situation is not None:
+                tried.append((decision.situation, decision.action))
             digest = frame_digest(image)
             if digest not in visited:
                 visited.append(digest)

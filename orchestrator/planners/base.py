@@ -29,6 +29,9 @@ class Observation:
     refused: list[str] = field(default_factory=list)
     # frame_digest of every frame of this episode so far, the current one included
     visited: list[str] = field(default_factory=list)
+    # (situation, action) of every executed step so far, the situation as the planner
+    # read the state it acted in (PlannerDecision.situation; planners that read none add none)
+    tried: list[tuple[str, str]] = field(default_factory=list)
 
 
 def frame_digest(image: ImagePayload) -> str:
@@ -56,6 +59,7 @@ class PlannerDecision:
     model_versions: dict[str, str] = field(default_factory=dict)
     invalid: str | None = None  # the planner produced no legal action (e.g. an unparsable answer): why
     reflections: int = 0  # reflect calls made for this decision
+    situation: str | None = None  # the current state as the planner read it (a key), when it reads one
 
 
 class Planner(ABC):

@@ -19,9 +19,16 @@ from typing import Any
 
 from services.common.actions import DONE
 from services.common.plan_choice import choose, plan_choice
-from services.common.schemas import ImagePayload, PolicyResponse, ProposeRequest, ReflectRequest
+from services.common.schemas import (
+    ImagePayload,
+    PerceiveRequest,
+    PerceiveResponse,
+    PolicyResponse,
+    ProposeRequest,
+    ReflectRequest,
+)
 
-from ..clients import PolicyClient, SimClient
+from ..clients import PerceptionClient, PolicyClient, SimClient
 from .base import Observation, Planner, PlannerDecision, frame_digest, refused_after, register
 
 DEFAULT_HORIZON = 5  # the paper's H
@@ -155,6 +162,7 @@ class ReflectivePlanner(Planner):
     def act(self, obs: Observation) -> PlannerDecision:
         timer = Timer()
         versions: dict[str, str] = {}
+        situation = self.read_situation(obs, timer)
         plan, future = self.imagine_plan(obs, None, timer, versions)
         proposal = plan[0]
         reflected = {proposal}  # the first actions of every plan judged so far, this plan's included
@@ -170,7 +178,7 @@ class ReflectivePlanner(Planner):
                 break
             reflected.add(revised)
             plan, future = self.imagine_plan(obs, revised, timer, versions)
-        revised = self.final_action(obs, answer, revised, timer)
+        revised = self.final_action(obs, answer, revised, timer, situation)
         versions.update(self.imagination.model_versions())
         return PlannerDecision(
             action=revised,
@@ -180,9 +188,16 @@ class ReflectivePlanner(Planner):
             timings=timer.seconds,
             model_versions=versions,
             reflections=reflections,
+            situation=situation,
         )
 
-    def final_action(self, obs: Observation, answer: PolicyResponse, reflected: str, timer: Timer) -> str:
+    def read_situation(self, obs: Observation, timer: Timer) -> str | None:
+        """The current state as this planner reads it (a key the episode pairs with the
+        executed action in ``Observation.tried``); none by default."""
+        return None
+
+    def final_action(self, obs: Observation, answer: PolicyResponse, reflected: str, timer: Timer,
+                     situation: str | None = None) -> str:
         """The action executed, given the last reflection's ``answer`` and its choice
         ``reflected`` (a variant may look further)."""
         return reflected
@@ -242,20 +257,25 @@ class ReflectSimUnvisitedPlanner(ReflectSimPlanner):
     leaves the frame as it is, so this also never repeats one. Costs a simulator step
     per candidate tried."""
 
-    def final_action(self, obs: Observation, answer: PolicyResponse, reflected: str, timer: Timer) -> str:
-        return first_unvisited(self.imagination, obs, answer, reflected, self.avoid_refused, timer)
+    def final_action(self, obs: Observation, answer: PolicyResponse, reflected: str, timer: Timer,
+                     situation: str | None = None) -> str:
+        return first_unvisited(self.imagination, obs, answer, reflected, self.avoid_refused, timer,
+                               tried_here(obs, situation))
 
 
 def first_unvisited(imagination: Imagination, obs: Observation, answer: PolicyResponse, chosen: str,
-                    avoid_refused: bool, timer: Timer) -> str:
+                    avoid_refused: bool, timer: Timer, tried: Collection[str] = ()) -> str:
     """``chosen`` unless it leads (on the imagination, a simulator fork) to a frame the
-    episode has shown; then the answer's next best action that leads somewhere new;
-    ``chosen`` where every candidate goes back. ``done`` is never put in its place."""
-    if not obs.visited or chosen == DONE:
+    episode has shown, or is one of ``tried`` (actions not to repeat here); then the
+    answer's next best action that is neither; ``chosen`` where every candidate is one or
+    the other. ``done`` is never put in its place."""
+    if (not obs.visited and not tried) or chosen == DONE:
         return chosen
     skip = {chosen, DONE, *(obs.refused if avoid_refused else ())}
     start = imagination.start(obs)
     for action in [chosen] + [c.action for c in answer.candidates if c.action not in skip]:
+        if action in tried:
+            continue
         started = time.perf_counter()
         then = imagination.advance(obs, start, action)
         timer.add(imagination.component, started)
@@ -279,12 +299,72 @@ class ProposeUnvisitedPlanner(ProposePlanner):
 
     def act(self, obs: Observation) -> PlannerDecision:
         timer = Timer()
+        situation = self.read_situation(obs, timer)
         started = time.perf_counter()
         answer, proposal = self.propose(obs)
         timer.add("vlm", started)
-        action = first_unvisited(self.imagination, obs, answer, proposal, self.avoid_refused, timer)
+        action = first_unvisited(self.imagination, obs, answer, proposal, self.avoid_refused, timer,
+                                 tried_here(obs, situation))
         return PlannerDecision(action=action, proposed=proposal if action != proposal else None,
-                               timings=timer.seconds, model_versions={"vlm": answer.model_version})
+                               timings=timer.seconds, model_versions={"vlm": answer.model_version},
+                               situation=situation)
+
+    def read_situation(self, obs: Observation, timer: Timer) -> str | None:
+        return None
+
+
+SITUATION_FACTS = ("at_goal", "held", "upright", "misplaced")
+
+
+def situation_key(reading: PerceiveResponse) -> str:
+    """A state as the VLM's tower reads it, where it does not matter where on the table
+    a piece lies: per colour, whether it shows and which of SITUATION_FACTS hold (chance
+    above one half), e.g. ``blue:1100,red:10000``."""
+    return ",".join(f"{color}:{int(r.present > 0.5)}" + "".join(str(int(getattr(r, f) > 0.5)) for f in SITUATION_FACTS)
+                    for color, r in sorted(reading.readings.items()))
+
+
+def tried_here(obs: Observation, situation: str | None) -> set[str]:
+    """The actions this episode has executed from ``situation`` before."""
+    return {action for seen, action in obs.tried if seen == situation} if situation is not None else set()
+
+
+class SituationReading:
+    """Reads the situation of each step through the VLM's ``/v1/perceive`` (for the
+    ``-untried`` planners)."""
+
+    def __init__(self, policy: PolicyClient, **kwargs: Any) -> None:
+        if not callable(getattr(policy, "perceive", None)):
+            raise ValueError(f"mode {self.mode!r} reads situations through the VLM's perceive "
+                             f"(/v1/perceive); {type(policy).__name__} has none")
+        super().__init__(policy=policy, **kwargs)
+        self.perception: PerceptionClient = policy
+
+    def read_situation(self, obs: Observation, timer: Timer) -> str | None:
+        started = time.perf_counter()
+        reading = self.perception.perceive(PerceiveRequest(image=obs.image, colors=obs.colors))
+        timer.add("vlm", started)
+        return situation_key(reading)
+
+
+@register("propose-untried")
+class ProposeUntriedPlanner(SituationReading, ProposeUnvisitedPlanner):
+    """``propose-unvisited`` that also never repeats an action from a situation it was
+    taken in before (beyond the paper). The situation is what the VLM's tower reads
+    (which piece is in its place, held, upright, misplaced), not the pixels: a piece put
+    down elsewhere on the table is a new frame of the same situation, and the closed
+    loop's failures wander through such frames (pick up X, insert X stopped above the
+    goal, put down X, pick up X again). A shortest plan never takes the same action from
+    the same situation twice; a failed insert leaves the situation as it was, so the
+    action after it must differ too. Costs one ``/v1/perceive`` a step."""
+
+
+@register("reflect-sim-untried")
+class ReflectSimUntriedPlanner(SituationReading, ReflectSimUnvisitedPlanner):
+    """``reflect-sim-unvisited`` with ``propose-untried``'s second guard: the reflected
+    action, unless the episode already took it from this situation (as the VLM reads it)
+    or it leads back to a frame seen before; then the reflection's next best action that
+    does neither."""
 
 
 DEFAULT_PLANS = 3  # first actions whose plans are imagined and reflected on, per step

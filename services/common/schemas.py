@@ -369,6 +369,37 @@ ProposeResponse = PolicyResponse
 ReflectResponse = PolicyResponse
 
 
+class PerceiveRequest(RequestModel):
+    """``POST /v1/perceive``: what the policy's vision tower reads in one frame."""
+
+    image: ImagePayload = Field(description="the frame to read")
+    colors: BoardColors
+
+    @field_validator("colors", mode="before")
+    @classmethod
+    def _check_colors(cls, value: Any) -> list[str]:
+        return check_colors(value)
+
+
+class PieceReading(ResponseModel):
+    """What the tower reads of one colour, each a chance in [0, 1] (the simulator's
+    PieceFactsModel is the truth it is trained against)."""
+
+    present: float = Field(description="the piece shows in the frame")
+    at_goal: float = Field(description="at its goal pose in the board")
+    held: float = Field(description="in the gripper")
+    upright: float = Field(description="standing as it stands in the goal")
+    misplaced: float = Field(description="in the board area but off its goal")
+
+
+class PerceiveResponse(ResponseModel):
+    """Answer of ``/v1/perceive``: the reading of every colour asked for."""
+
+    readings: dict[str, PieceReading]
+    model_version: str
+    latency_ms: float = Field(description="time spent in the server, queueing and batching included")
+
+
 # OpenAI-compatible chat subset. Requests ignore fields they do not know (OpenAI
 # clients send many optional parameters); the ones this server cannot honour are
 # checked explicitly.
@@ -503,6 +534,9 @@ __all__ += [
     "ChatUsage",
     "ModelCard",
     "ModelList",
+    "PerceiveRequest",
+    "PerceiveResponse",
+    "PieceReading",
     "PolicyResponse",
     "ProposeRequest",
     "ProposeResponse",

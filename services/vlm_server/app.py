@@ -34,6 +34,8 @@ from services.common.schemas import (
     ErrorResponse,
     ModelCard,
     ModelList,
+    PerceiveRequest,
+    PerceiveResponse,
     PolicyResponse,
     ProposeRequest,
     ReflectRequest,
@@ -41,7 +43,7 @@ from services.common.schemas import (
 from services.common.settings import VLMServerSettings, env_var, load_settings
 from services.common.version import VERSION
 
-from .model import ModelLoadError, VLMPolicy
+from .model import ModelLoadError, PerceptionUnavailable, VLMPolicy
 from .service import (
     ChatInputError,
     GenerateRequest,
@@ -49,8 +51,10 @@ from .service import (
     chat_inputs,
     count_tokens,
     load_policy,
+    perceive_response,
     policy_response,
     propose_score_request,
+    read_request,
     reflect_score_request,
     run_batch,
     warm_up_request,
@@ -107,6 +111,21 @@ def create_vlm_app(settings: VLMServerSettings | None = None, policy: VLMPolicy 
         request = await asyncio.to_thread(reflect_score_request, req, settings.image_max_side)
         ranked, version = await score(request)
         return policy_response(ranked, req.top_k, version, time.perf_counter() - started)
+
+    @app.exception_handler(PerceptionUnavailable)
+    async def _on_no_perception(_request: Request, exc: PerceptionUnavailable) -> JSONResponse:
+        return JSONResponse({"error": str(exc)}, status_code=422)
+
+    @app.post("/v1/perceive", response_model=PerceiveResponse, tags=["policy"], responses={**INVALID, **UNAVAILABLE})
+    async def perceive(req: PerceiveRequest) -> PerceiveResponse:
+        """What the policy's vision tower reads in a frame: per colour asked for, the
+        chances that it shows, sits at its goal, is held, stands upright, is misplaced.
+        A checkpoint whose tower reads no concepts answers 422."""
+        started = time.perf_counter()
+        serving()
+        request = await asyncio.to_thread(read_request, req, settings.image_max_side)
+        result = await server.submit(request)
+        return perceive_response(result.value, req.colors, result.model_version, time.perf_counter() - started)
 
     @app.post("/v1/chat/completions", response_model=ChatCompletionResponse, tags=["openai"],
               responses={**INVALID, **TOO_LONG, **UNAVAILABLE})

@@ -38,6 +38,10 @@ PREFIX_MIN_TOKENS = 8  # a shorter shared prefix is not worth a cache
 PREFIX_CACHE_ENTRIES = 4  # propose and reflect share one preamble; a few spare
 
 
+class PerceptionUnavailable(ValueError):
+    """The checkpoint's vision tower reads no concepts, so it cannot say what a frame shows."""
+
+
 class ModelLoadError(RuntimeError):
     """A checkpoint directory that cannot be loaded (missing, incomplete, wrong kind)."""
 
@@ -422,6 +426,27 @@ class VLMPolicy:
         finally:
             self.model = self.model.to(own)
         self.processor.save_pretrained(str(path))
+
+    # ------------------------------------------------------------------ perception
+    @torch.inference_mode()
+    def read(self, images: Sequence[np.ndarray]) -> list[dict[str, dict[str, float]]]:
+        """What the vision tower reads in each frame: per palette colour, its facts
+        (``vision.CONCEPT_FACTS``, chances in [0, 1]; a colour read as absent reads 0
+        throughout). Only a tower that reads concepts can say: others raise
+        :class:`PerceptionUnavailable`."""
+        tower = self.model.model.vision_tower
+        if not getattr(tower.config, "concept_hidden", 0):
+            raise PerceptionUnavailable(
+                f"this checkpoint's vision tower ({getattr(tower.config, 'model_type', type(tower).__name__)}) reads "
+                "no concepts; perception needs a concept tower (vision board-concepts, as models/vlm-default)")
+        if not images:
+            return []
+        pixels = self.processor.image_processor([_to_pil(im) for im in images], return_tensors="pt")["pixel_values"]
+        with self._lock:
+            concepts = tower.read_concepts(pixels.to(self.device, dtype=self.model.dtype)).float().cpu()
+        columns = [vision.CONCEPTS.index(name) for name in vision.CONCEPT_FACTS]
+        return [{color: dict(zip(vision.CONCEPT_FACTS, (round(float(v), 4) for v in row[i, columns]), strict=True))
+                 for i, color in enumerate(COLORS)} for row in concepts]
 
     # ------------------------------------------------------------------ scoring
     @torch.inference_mode()

@@ -10,8 +10,9 @@ and back. No HTTP here: errors are :class:`ActionError` / :class:`ImageError` /
   token where each image was (refusing one over the prompt limit before any image
   is decoded).
 * :func:`run_batch` is what the batcher runs: the score requests of a batch in one
-  forward pass, each :class:`GenerateRequest` (a chat) on its own, so chats wait in
-  the same bounded queue as ``/v1/propose`` and ``/v1/reflect``.
+  forward pass, the :class:`ReadRequest` frames of ``/v1/perceive`` through the vision
+  tower together, each :class:`GenerateRequest` (a chat) on its own, so all of them
+  wait in the same bounded queue as ``/v1/propose`` and ``/v1/reflect``.
 """
 
 from __future__ import annotations
@@ -32,13 +33,16 @@ from services.common.schemas import (
     ChatCompletionRequest,
     ChatImagePart,
     ImagePayload,
+    PerceiveRequest,
+    PerceiveResponse,
+    PieceReading,
     PolicyResponse,
     ProposeRequest,
     ReflectRequest,
 )
 
 from . import prompts
-from .model import ModelLoadError, ScoreRequest, VLMPolicy, candidates_for
+from .model import ModelLoadError, PerceptionUnavailable, ScoreRequest, VLMPolicy, candidates_for
 
 DEFAULT_CHAT_TOKENS = 16
 
@@ -186,19 +190,49 @@ class GenerateRequest:
     max_new_tokens: int
 
 
-def run_batch(policy: VLMPolicy, requests: Sequence[ScoreRequest | GenerateRequest]) -> list[Any]:
+@dataclass
+class ReadRequest:
+    """One ``/v1/perceive`` frame in the batcher's queue (its answer: the tower's
+    reading of every palette colour, ``VLMPolicy.read``)."""
+
+    image: np.ndarray
+
+
+def read_request(req: PerceiveRequest, max_side: int) -> ReadRequest:
+    return ReadRequest(decode_field(req.image, "image", max_side))
+
+
+def perceive_response(reading: dict[str, dict[str, float]], colors: Sequence[str], model_version: str,
+                      latency_s: float) -> PerceiveResponse:
+    return PerceiveResponse(readings={c: PieceReading(**reading[c]) for c in colors}, model_version=model_version,
+                            latency_ms=round(latency_s * 1000.0, 3))
+
+
+BATCHED = (ScoreRequest, ReadRequest, GenerateRequest)
+
+
+def run_batch(policy: VLMPolicy, requests: Sequence[ScoreRequest | ReadRequest | GenerateRequest]) -> list[Any]:
     """What the VLM batcher runs on a batch: every :class:`ScoreRequest` in one
-    ``policy.score`` forward pass (its answer: the ranked candidates), each
-    :class:`GenerateRequest` on its own (its answer: the generated text), answers in
-    the order of ``requests``."""
-    unknown = [type(r).__name__ for r in requests if not isinstance(r, (ScoreRequest, GenerateRequest))]
+    ``policy.score`` forward pass (its answer: the ranked candidates), every
+    :class:`ReadRequest` in one pass of the vision tower (its answer: the reading),
+    each :class:`GenerateRequest` on its own (its answer: the generated text), answers
+    in the order of ``requests``. A checkpoint that cannot read fails its reads only."""
+    unknown = [type(r).__name__ for r in requests if not isinstance(r, BATCHED)]
     if unknown:
-        raise TypeError(f"the VLM batcher runs ScoreRequest and GenerateRequest, got {', '.join(unknown)}")
+        raise TypeError(f"the VLM batcher runs {', '.join(k.__name__ for k in BATCHED)}, got {', '.join(unknown)}")
     answers: list[Any] = [None] * len(requests)
     scored = [i for i, r in enumerate(requests) if isinstance(r, ScoreRequest)]
     if scored:
         for i, ranked in zip(scored, policy.score([requests[i] for i in scored]), strict=True):
             answers[i] = ranked
+    reads = [i for i, r in enumerate(requests) if isinstance(r, ReadRequest)]
+    if reads:
+        try:
+            readings: list[Any] = policy.read([requests[i].image for i in reads])
+        except PerceptionUnavailable as exc:  # the batcher raises an exception answer for its request only
+            readings = [exc] * len(reads)
+        for i, reading in zip(reads, readings, strict=True):
+            answers[i] = reading
     for i, request in enumerate(requests):
         if isinstance(request, GenerateRequest):
             answers[i] = policy.generate(request.prompt, request.images, request.max_new_tokens)
@@ -258,6 +292,11 @@ class LocalPolicy:
     def reflect(self, request: ReflectRequest) -> PolicyResponse:
         return self._answer(reflect_score_request(request, self.max_side), request.top_k)
 
+    def perceive(self, request: PerceiveRequest) -> PerceiveResponse:
+        started = time.perf_counter()
+        reading = self.policy.read([read_request(request, self.max_side).image])[0]
+        return perceive_response(reading, request.colors, self.policy.model_version, time.perf_counter() - started)
+
 
 __all__ = [
     "DEFAULT_CHAT_TOKENS",
@@ -265,14 +304,18 @@ __all__ = [
     "ChatInputError",
     "ChatInputs",
     "GenerateRequest",
+    "PerceptionUnavailable",
     "PromptTooLong",
+    "ReadRequest",
     "chat_inputs",
     "check_actions",
     "count_tokens",
     "decode_field",
     "load_policy",
+    "perceive_response",
     "policy_response",
     "propose_score_request",
+    "read_request",
     "reflect_score_request",
     "run_batch",
     "warm_up_request",

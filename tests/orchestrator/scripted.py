@@ -6,7 +6,15 @@ from __future__ import annotations
 import time
 
 from services.common.actions import legal_actions
-from services.common.schemas import ActionCandidate, PolicyResponse, ProposeRequest, ReflectRequest
+from services.common.schemas import (
+    ActionCandidate,
+    PerceiveRequest,
+    PerceiveResponse,
+    PieceReading,
+    PolicyResponse,
+    ProposeRequest,
+    ReflectRequest,
+)
 
 
 class ScriptedPolicy:
@@ -48,3 +56,24 @@ class SlowSim:
     def step(self, *args, **kwargs):
         time.sleep(self.delay)
         return self.sim.step(*args, **kwargs)
+
+
+class PerceivingPolicy(ScriptedPolicy):
+    """A :class:`ScriptedPolicy` that also perceives: each frame is read as the
+    simulator's truth about the state behind it (``remember(state, image)`` first)."""
+
+    def __init__(self, sim, task, choose, revise=None):
+        super().__init__(choose, revise)
+        self.sim, self.task = sim, task
+        self.states: dict[str, str] = {}
+        self.perceived: list[PerceiveRequest] = []
+
+    def remember(self, state: str, image) -> None:
+        self.states[image.data] = state
+
+    def perceive(self, request: PerceiveRequest) -> PerceiveResponse:
+        self.perceived.append(request)
+        facts = self.sim.expert(self.task, self.states[request.image.data]).piece_facts
+        readings = {c: PieceReading(present=1.0, **{k: float(v) for k, v in facts[c].model_dump().items()})
+                    for c in request.colors}
+        return PerceiveResponse(readings=readings, model_version="scripted", latency_ms=0.0)

@@ -254,6 +254,60 @@ def test_service_still_answers_after_bad_input(http) -> None:
     assert post_ok(http, "/v1/propose", propose_body(2))["action"] in candidates_for(COLORS3)
 
 
+# --------------------------------------------------------------------------- perception
+
+
+SHIPPED = Path(__file__).resolve().parents[2] / "models" / "vlm-default"
+
+
+def test_perceive_with_a_tower_that_reads_no_concepts_is_a_422_that_says_so(http) -> None:
+    resp = http.post("/v1/perceive", json={"image": payload(3), "colors": COLORS3})
+    assert resp.status_code == 422 and "reads no concepts" in resp.json()["error"], resp.text
+    assert post_ok(http, "/v1/propose", propose_body(3))["action"] in candidates_for(COLORS3)  # and it still serves
+
+
+@pytest.mark.parametrize("body,needle", [
+    ({"image": payload(4)}, "colors"),
+    ({"image": payload(4), "colors": ["mauve"]}, "unknown colour"),
+    ({"colors": COLORS3}, "image"),
+], ids=["no colours", "unknown colour", "no image"])
+def test_bad_perceive_is_a_422_that_says_why(http, body, needle) -> None:
+    resp = http.post("/v1/perceive", json=body)
+    assert resp.status_code == 422 and needle in resp.text, resp.text
+
+
+def test_perceive_reads_what_the_simulator_knows_with_the_shipped_model() -> None:
+    from orchestrator.planners.vlm import SITUATION_FACTS
+    from services.common.schemas import PerceiveRequest, TaskSpec
+    from services.sim_worker.simulator import Simulator
+    from services.vlm_server.service import LocalPolicy
+
+    sim = Simulator(cache_size=1)
+    task = TaskSpec(seed=1000005)
+    reset = sim.reset(task, 0)
+    action = sim.expert(task, reset.state).action  # a pick-up: the piece is then held
+    frames = [(reset.state, reset.image)]
+    after = sim.step(task, reset.state, action)
+    frames.append((after.state, after.image))
+    local = LocalPolicy.load(SHIPPED)
+    with serve_app(create_vlm_app(settings_for(SHIPPED))) as url:
+        wait_ready(url)
+        with httpx.Client(base_url=url, timeout=60.0) as client:
+            for state, frame in frames:
+                body = {"image": frame.model_dump(), "colors": reset.colors}
+                served = post_ok(client, "/v1/perceive", body)
+                truth = sim.expert(task, state).piece_facts
+                assert sorted(served["readings"]) == sorted(reset.colors)
+                alone = local.perceive(PerceiveRequest(**body))
+                for color in reset.colors:
+                    read = served["readings"][color]
+                    assert read["present"] > 0.5
+                    assert {f: read[f] > 0.5 for f in SITUATION_FACTS} == truth[color].model_dump(), (color, read)
+                    for fact, value in read.items():  # the server reads as the model in process does
+                        assert abs(value - getattr(alone.readings[color], fact)) < 1e-3
+    sim.close()
+
+
 # --------------------------------------------------------------------------- OpenAI-compatible chat
 
 

@@ -11,10 +11,11 @@ from orchestrator.episode import run_episode
 from orchestrator.planners import create_planner
 from orchestrator.planners.base import Observation, Planner, PlannerDecision, frame_digest
 from orchestrator.planners.mcts import Edge, Node, SearchTree
+from orchestrator.planners.vlm import situation_key
 from services.common.actions import legal_actions
-from services.common.schemas import TaskSpec
+from services.common.schemas import PerceiveRequest, TaskSpec
 from services.sim_worker.simulator import Simulator
-from tests.orchestrator.scripted import ScriptedPolicy
+from tests.orchestrator.scripted import PerceivingPolicy, ScriptedPolicy
 
 TASK = TaskSpec(seed=1000005)
 
@@ -287,3 +288,52 @@ def test_an_episode_tells_the_planner_every_frame_it_has_shown(sim):
     assert [s.executed for s in record.steps] == [False, True, False]
     # a refused action shows no new frame; an executed one adds its frame once
     assert seen == [[frame_digest(reset.image)]] * 2 + [[frame_digest(reset.image), frame_digest(after)]]
+
+
+def test_the_untried_guards_never_repeat_an_action_from_a_situation_it_was_taken_in(sim):
+    reset = sim.reset(TASK, 0)
+    expert = sim.expert(TASK, reset.state).action
+    policy = PerceivingPolicy(sim, TASK, lambda req: expert)  # the reflection keeps the proposal
+    policy.remember(reset.state, reset.image)
+    situation = situation_key(policy.perceive(PerceiveRequest(image=reset.image, colors=reset.colors)))
+    assert situation.count(":") == len(reset.colors)
+    ranked = [expert] + [a for a in legal_actions(reset.colors) if a not in (expert, "done")]
+    # the next best that moves anything (a refused one shows the same frame: the frame guard skips it)
+    new = next(a for a in ranked[1:] if frame_digest(sim.step(TASK, reset.state, a).image) != frame_digest(reset.image))
+    for mode in ("reflect-sim-untried", "propose-untried"):
+        planner = create_planner(mode, policy=policy, sim=sim, horizon=1)
+        obs = observation(sim, reset)
+        obs.visited = [frame_digest(reset.image)]
+        decision = planner.act(obs)  # nothing tried yet: the chosen action stands, the situation is told
+        assert decision.action == expert and decision.situation == situation, mode
+
+        obs.tried = [(situation, expert), ("another situation", new)]
+        decision = planner.act(obs)  # tried from here: the next best, though tried in another situation
+        assert decision.action == new and decision.proposed == expert, mode
+        obs.tried = [("another situation", expert)]
+        assert planner.act(obs).action == expert, mode
+
+
+def test_the_untried_guards_need_a_policy_that_perceives(sim):
+    with pytest.raises(ValueError, match="/v1/perceive"):
+        create_planner("propose-untried", policy=ScriptedPolicy(lambda req: "done"), sim=sim)
+
+
+def test_an_episode_tells_the_planner_what_it_did_in_each_situation_it_read(sim):
+    reset = sim.reset(TASK, 0)
+    expert = sim.expert(TASK, reset.state).action
+    actions = iter([("put down green", "s0"), (expert, "s0"), ("put down green", None), ("put down green", "s1")])
+    seen = []
+
+    class Recorder(Planner):
+        mode = "recorder"
+
+        def act(self, obs):
+            seen.append(list(obs.tried))
+            action, situation = next(actions)
+            return PlannerDecision(action=action, situation=situation)
+
+    record = run_episode(sim, Recorder(), TASK, 0, max_steps=4)
+    assert [s.executed for s in record.steps] == [False, True, False, False]
+    # only executed steps count, and only with a situation read
+    assert seen == [[], [], [("s0", expert)], [("s0", expert)]]
