@@ -6,6 +6,8 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.reflectvlm-installed
 APT_PACKAGES := redis-server libegl1 libgl1-mesa-dri libegl-mesa0 docker-compose
+# Only the tests need these: the viewer's pages are driven in a headless browser.
+TEST_APT_PACKAGES := chromium chromium-driver
 # Headless MuJoCo rendering (EGL; Mesa's software renderer where there is no GPU).
 MUJOCO_GL ?= egl
 export MUJOCO_GL
@@ -35,6 +37,7 @@ $(STAMP): pyproject.toml
 	@touch $@
 
 test: setup
+	@scripts/system_deps.sh $(TEST_APT_PACKAGES)
 	@scripts/ensure_redis.sh
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 

@@ -7,7 +7,8 @@
   ``failed`` with a reason; steps with the executed action, the proposal reflection
   revised, the plan, timings; success; model versions). Any replica answers for any
   episode: records live only in Redis.
-* ``GET /v1/episodes/{id}/filmstrip.png``: the episode drawn from its frames in Redis.
+* ``GET /v1/episodes/{id}/filmstrip.png``: the episode drawn from its frames in Redis;
+  ``GET /v1/episodes/{id}/video.mp4?fps=1``: its video (H.264, one frame per step).
 * ``POST /v1/evaluations`` ``{modes, tasks, limit, seeds, max_steps, concurrency}`` ->
   ``{evaluation_id}``; ``GET /v1/evaluations/{id}`` -> status and summary;
   ``POST /v1/evaluations/{id}/resume`` runs the episodes an ``interrupted`` (or
@@ -41,9 +42,9 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI, Query, Request
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import Counter, Gauge
 from pydantic import Field, ValidationError
@@ -62,6 +63,7 @@ from .planners.vlm import AVOID_REFUSED_HELP, DEFAULT_HORIZON, MAX_REFLECT_ROUND
 from .roles import Roles, RoleSources
 from .settings import OrchestratorSettings, WorkerSettings
 from .store import EpisodeStore, StoreUnavailable, new_id, now
+from .video import DEFAULT_FPS, MAX_FPS, MIN_FPS, NoFramesError, render_video
 
 logger = logging.getLogger("reflectvlm.orchestrator")
 REPLICA = f"{socket.gethostname()}:{os.getpid()}"  # this process; each app adds a token of its own (replica_id)
@@ -580,6 +582,8 @@ class EvaluationRunner:
                                        "progress": False, "stop": stopping}
             if "filmstrips" in inspect.signature(evaluate).parameters:
                 options["filmstrips"] = req.filmstrips
+            if "tasks_label" in inspect.signature(evaluate).parameters:
+                options["tasks_label"] = req.tasks + (f" (first {req.limit})" if req.limit else "")
             summary = evaluate(
                 req.modes, task_seeds, init_seeds,
                 lambda mode: self.services.planner(mode, req.horizon, req.mcts_iterations, sim=self._make_sim(),
@@ -706,6 +710,20 @@ def create_orchestrator_app(
 
         return Response(render_filmstrip(record, frames), media_type="image/png")
 
+    @app.get("/v1/episodes/{episode_id}/video.mp4", tags=["episodes"],
+             responses={200: {"content": {"video/mp4": {}}},
+                        404: {"description": "no such episode, or it has no frames (not started yet, or expired)"}})
+    def get_video(episode_id: str, fps: Annotated[float, Query(ge=MIN_FPS, le=MAX_FPS, description="steps per second")]
+                  = DEFAULT_FPS) -> Response:
+        """The episode as an H.264 MP4, one frame per step: the goal, the observation, the
+        imagined future, and the step's action, refusal and revision as a caption."""
+        record = found(store.get_episode(episode_id), "episode", episode_id)
+        try:
+            video = render_video(record, store.frames(episode_id), fps)
+        except NoFramesError as exc:
+            raise ClientError(404, f"episode {episode_id!r}: {exc}") from exc
+        return Response(video, media_type="video/mp4")
+
     @app.post("/v1/evaluations", response_model=EvaluationCreated, status_code=202, tags=["evaluations"])
     def create_evaluation(req: EvaluationRequest) -> EvaluationCreated:
         """Start a batch evaluation in the background; poll ``GET /v1/evaluations/{id}``."""
@@ -756,6 +774,14 @@ def create_orchestrator_app(
     def get_dagger_run(run_id: str) -> JSONResponse:
         """The run's status, its iterations' finished phases and its table."""
         return JSONResponse(found(dagger_runs.get(run_id), "DAgger run", run_id))
+
+    from .viewer.app import training_runs_under
+    from .viewer.catalog import StoreCatalog
+    from .viewer.pages import viewer_router
+
+    dagger_dir = settings.runs_path() / "dagger"
+    app.include_router(viewer_router(StoreCatalog(store), title="ReflectVLM orchestrator", training=lambda: (
+        training_runs_under(dagger_dir) if dagger_dir.is_dir() else [])))
 
     app.state.store = store
     app.state.services = services

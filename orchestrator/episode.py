@@ -69,6 +69,8 @@ class StepRecord:
     timings: dict[str, float] = field(default_factory=dict)
     imagined: bool = False  # a future image was imagined at this step (frame future_NNN)
     reflections: int = 0  # reflect calls at this step (reflect-* modes; more than 1 with reflect_rounds > 1)
+    candidates: list[dict] = field(default_factory=list)  # the proposal's best actions, {"action", "prob"}
+    reflection_candidates: list[dict] = field(default_factory=list)  # the last reflection's
 
 
 @dataclass
@@ -161,6 +163,7 @@ def run_episode(
                 frames.put(future_frame(index), decision.future_image)
         step.imagined = decision.future_image is not None
         step.reflections = decision.reflections
+        step.candidates, step.reflection_candidates = decision.candidates, decision.reflection_candidates
         record.steps.append(step)
         if on_step is not None:
             on_step(record)

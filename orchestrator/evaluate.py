@@ -10,6 +10,7 @@ holds finished episodes only, summary.json covers them, and a rerun runs the res
 from __future__ import annotations
 
 import json
+import logging
 import statistics
 import threading
 import time
@@ -24,6 +25,9 @@ from services.common.schemas import TaskSpec
 
 from .episode import MAX_STEPS, DirectoryFrames, EpisodeRecord, run_episode
 from .planners.base import Planner
+from .video import DEFAULT_FPS, MAX_FPS, MIN_FPS, NoFramesError, episode_video_frames, write_video
+
+logger = logging.getLogger("reflectvlm.evaluate")
 
 RESULTS = "results.jsonl"
 SUMMARY = "summary.json"
@@ -41,6 +45,42 @@ class EpisodeKey:
     @classmethod
     def of(cls, row: dict) -> EpisodeKey:
         return cls(row["mode"], int(row["task"]["seed"]), int(row["init_seed"]))
+
+
+def episode_name(task_seed: int, init_seed: int) -> str:
+    """``<task>_<init>``: the name of an episode's frames directory, filmstrip and video."""
+    return f"{int(task_seed)}_{int(init_seed)}"
+
+
+def frames_dir(out_dir: Path, mode: str, task_seed: int, init_seed: int) -> Path:
+    """Where an episode's frames are kept (``frames/<mode>/<task>_<init>/``, when kept)."""
+    return Path(out_dir) / FRAMES / mode / episode_name(task_seed, init_seed)
+
+
+def filmstrip_path(out_dir: Path, mode: str, task_seed: int, init_seed: int) -> Path:
+    """``filmstrips/<mode>/<task>_<init>.png`` (written when the frames are kept)."""
+    return Path(out_dir) / FILMSTRIPS / mode / f"{episode_name(task_seed, init_seed)}.png"
+
+
+def video_path(out_dir: Path, mode: str, task_seed: int, init_seed: int) -> Path:
+    """``filmstrips/<mode>/<task>_<init>.mp4`` (written with ``video=True``, or by
+    :func:`write_episode_video`)."""
+    return filmstrip_path(out_dir, mode, task_seed, init_seed).with_suffix(".mp4")
+
+
+def write_episode_video(out_dir: Path, row: dict, fps: float = DEFAULT_FPS) -> Path:
+    """Write (or write again) the video of the episode ``row`` (a line of results.jsonl)
+    of the evaluation in ``out_dir`` from its kept frames; returns its path
+    (:func:`video_path`). :class:`~orchestrator.video.NoFramesError` when its frames
+    were not kept."""
+    key = EpisodeKey.of(row)
+    directory = frames_dir(out_dir, key.mode, key.task_seed, key.init_seed)
+    if not (directory / "goal.png").is_file():
+        raise NoFramesError(f"no frames kept for {key.mode} task {key.task_seed} init seed {key.init_seed}: "
+                            f"expected {directory}/goal.png (an evaluation keeps the frames of its first "
+                            "--filmstrips N tasks only)")
+    return write_video(video_path(out_dir, key.mode, key.task_seed, key.init_seed),
+                       episode_video_frames(row, DirectoryFrames(directory)), fps)
 
 
 class EpisodeCut(Exception):
@@ -101,12 +141,16 @@ def evaluate(
     filmstrips: int = 0,
     stop: threading.Event | None = None,
     stop_grace_s: float = 0.0,
+    video: bool = False,
+    video_fps: float = DEFAULT_FPS,
+    tasks_label: str | None = None,
 ) -> dict:
     """Run every (mode, task, init seed) not already completed in ``out_dir``; write
     each episode to results.jsonl as it ends, then summary.json and results.md.
     The episodes of the first ``filmstrips`` tasks keep their frames
     (``frames/<mode>/<task>_<init>/``) and get a filmstrip
-    (``filmstrips/<mode>/<task>_<init>.png``).
+    (``filmstrips/<mode>/<task>_<init>.png``); with ``video`` also a video beside it
+    (``<task>_<init>.mp4``, ``video_fps`` steps a second; :mod:`orchestrator.video`).
 
     Once ``stop`` is set no episode starts; the running ones may finish for
     ``stop_grace_s``, then are cut at their next step boundary, and so are episodes that
@@ -114,6 +158,8 @@ def evaluate(
     KeyboardInterrupt here cuts at once, writes the summary and is raised again. The
     summary says ``stopped`` and how many episodes are ``episodes_unrun`` (a rerun
     into ``out_dir`` runs them)."""
+    if video and not MIN_FPS <= video_fps <= MAX_FPS:
+        raise ValueError(f"video_fps must be in [{MIN_FPS:g}, {MAX_FPS:g}] steps a second, got {video_fps}")
     out_dir.mkdir(parents=True, exist_ok=True)
     drop_torn_line(out_dir)
     done = {k for k, row in load_results(out_dir).items() if row.get("status") == "completed"}
@@ -124,6 +170,9 @@ def evaluate(
         for seed in task_seeds
         if EpisodeKey(mode, seed, init) not in done
     ]
+    plan = run_plan(modes, task_seeds, init_seeds, max_steps, tasks_label)
+    write_run_plan(out_dir, plan)
+    ended = "failed"  # unless the loop below ends, or is stopped
     stop = stop if stop is not None else threading.Event()
     cut = threading.Event()  # set: running episodes end at their next step, unwritten
     write_lock = threading.Lock()
@@ -145,8 +194,8 @@ def evaluate(
         if stop.is_set():
             return None
         task = TaskSpec(seed=key.task_seed)
-        name = f"{key.task_seed}_{key.init_seed}"
-        frames = DirectoryFrames(out_dir / FRAMES / key.mode / name) if key.task_seed in filmed else None
+        frames = (DirectoryFrames(frames_dir(out_dir, key.mode, key.task_seed, key.init_seed))
+                  if key.task_seed in filmed else None)
         try:
             clients = worker_clients()
             planner = clients.planners.get(key.mode) or clients.planners.setdefault(key.mode, make_planner(key.mode))
@@ -163,9 +212,15 @@ def evaluate(
         if frames is not None and row["status"] == "completed":
             from .filmstrip import render_filmstrip
 
-            strip = out_dir / FILMSTRIPS / key.mode / f"{name}.png"
+            strip = filmstrip_path(out_dir, key.mode, key.task_seed, key.init_seed)
             strip.parent.mkdir(parents=True, exist_ok=True)
             strip.write_bytes(render_filmstrip(row, frames))
+            if video:
+                try:
+                    write_episode_video(out_dir, row, video_fps)
+                except Exception as exc:  # a video that cannot be made costs the video, not the result
+                    logger.warning("no video of %s task %s init seed %s: %s: %s", key.mode, key.task_seed,
+                                   key.init_seed, type(exc).__name__, exc)
         with write_lock, open(out_dir / RESULTS, "a") as f:
             f.write(json.dumps(row) + "\n")
             f.flush()
@@ -200,7 +255,13 @@ def evaluate(
                 stopped_at = time.monotonic() if stopped_at is None else stopped_at
                 if time.monotonic() - stopped_at >= stop_grace_s:
                     cut.set()
-    except BaseException:  # KeyboardInterrupt (a second Ctrl-C): cut now, keep and summarize what finished
+        ended = "completed"
+    except KeyboardInterrupt:  # a second Ctrl-C: cut now, keep and summarize what finished
+        stop.set()
+        cut.set()
+        ended = "interrupted"
+        raise
+    except BaseException:
         stop.set()
         cut.set()
         raise
@@ -209,7 +270,40 @@ def evaluate(
         bar.close()
         summary = _write_summary(out_dir, modes, task_seeds, init_seeds, max_steps, started, written[0],
                                  len(todo) - written[0])
+        if ended == "completed" and summary["stopped"]:
+            ended = "interrupted"
+        write_run_plan(out_dir, {**plan, "status": ended, "finished_at": time.time()})
     return summary
+
+
+RUN_PLAN = "run.json"
+
+
+def run_plan(modes: Sequence[str], task_seeds: Sequence[int], init_seeds: Sequence[int], max_steps: int,
+             tasks_label: str | None = None) -> dict:
+    """What an evaluation sets out to run, and who runs it (``run.json``: the viewer shows
+    its progress and tells a running evaluation from one whose process died)."""
+    import os
+    import socket
+
+    return {
+        "status": "running",
+        "modes": list(modes),
+        "tasks": tasks_label or f"{len(task_seeds)} tasks",
+        "task_seeds": [int(s) for s in task_seeds],
+        "init_seeds": [int(s) for s in init_seeds],
+        "max_steps": max_steps,
+        "episodes_total": len(modes) * len(task_seeds) * len(init_seeds),
+        "started_at": time.time(),
+        "pid": os.getpid(),
+        "host": socket.gethostname(),
+    }
+
+
+def write_run_plan(out_dir: Path, plan: dict) -> None:
+    tmp = out_dir / f".{RUN_PLAN}.tmp"
+    tmp.write_text(json.dumps(plan, indent=1) + "\n")
+    tmp.replace(out_dir / RUN_PLAN)
 
 
 def _write_summary(out_dir: Path, modes: Sequence[str], task_seeds: Sequence[int], init_seeds: Sequence[int],

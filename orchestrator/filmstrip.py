@@ -5,10 +5,10 @@ A header line (mode, task seed, init seed, success, steps), then a grid of cells
 
 * the goal image, with a green border;
 * one cell per step: the observation before that step, with the action executed
-  written under it (in orange, marked "not executed" with the reason, when the
-  simulator refused it or the planner produced no legal action), the original
-  proposal in grey and struck through when reflection revised it
-  (``step["proposed"]``), and the future imagined at that step (``future_NNN``)
+  written under it (in orange, marked "not executed" with "refused: <reason>", when
+  the simulator refused it or the planner produced no legal action), the original
+  proposal in grey and struck through ("revised from: ...") when reflection revised
+  it (``step["proposed"]``), and the future imagined at that step (``future_NNN``)
   next to the observation with a red border;
 * a last cell with the observation after the last step (``final``, or ``latest``
   while the episode is still running).
@@ -16,6 +16,11 @@ A header line (mode, task seed, init seed, success, steps), then a grid of cells
 A frame that is missing (or cannot be decoded) is drawn as a grey placeholder, so
 a filmstrip of a partial or pruned run still renders. Pure PIL with its default
 font; the same record and frames always give the same PNG bytes.
+
+The captions (:func:`header`, :func:`step_labels`, :func:`final_label`) and the
+drawing of one image slot and one caption line (:func:`draw_slot`,
+:func:`draw_label`, :func:`load_frame`) are shared with the episode video
+(:mod:`orchestrator.video`).
 """
 
 from __future__ import annotations
@@ -51,7 +56,9 @@ _ELLIPSIS = "..."
 
 
 @dataclass(frozen=True)
-class _Label:
+class Label:
+    """One caption line: its text, colour, and where a strike-through starts."""
+
     text: str
     color: tuple[int, int, int] = TEXT
     struck_from: str | None = None  # strike through the text after this prefix
@@ -62,7 +69,7 @@ class _Cell:
     image: str  # frame name
     border: tuple[int, int, int] | None
     future: str | None  # frame name of the imagined future, drawn with a red border
-    labels: tuple[_Label, ...]
+    labels: tuple[Label, ...]
 
 
 def render_filmstrip(record: Mapping[str, Any], frames: FrameSource | None, columns: int = 8, *,
@@ -86,24 +93,26 @@ def render_filmstrip(record: Mapping[str, Any], frames: FrameSource | None, colu
     height = header_h + rows * (cell_h + PAD)
     canvas = Image.new("RGB", (width, height), BACKGROUND)
     draw = ImageDraw.Draw(canvas)
-    draw.text((PAD, PAD), _fit(_header(record), width - 2 * PAD, font), fill=TEXT, font=font)
+    draw.text((PAD, PAD), fit(header(record), width - 2 * PAD, font), fill=TEXT, font=font)
     cache: dict[str, Image.Image | None] = {}
     for i, cell in enumerate(cells):
         x = PAD + (i % columns) * (cell_w + PAD)
         y = header_h + (i // columns) * (cell_h + PAD)
-        _draw_slot(canvas, draw, font, x, y, thumb, _frame(frames, cell.image, cache), cell.border)
+        draw_slot(canvas, draw, font, x, y, thumb, load_frame(frames, cell.image, cache), cell.border)
         if cell.future is not None:
-            _draw_slot(canvas, draw, font, x + slot + GAP, y, thumb, _frame(frames, cell.future, cache),
-                       FUTURE_BORDER)
+            draw_slot(canvas, draw, font, x + slot + GAP, y, thumb, load_frame(frames, cell.future, cache),
+                      FUTURE_BORDER)
         for line, label in enumerate(cell.labels[:LABEL_LINES]):
-            _draw_label(draw, font, x, y + slot + 2 + line * LINE_H, cell_w, label)
+            draw_label(draw, font, x, y + slot + 2 + line * LINE_H, cell_w, label)
     return image_to_png_bytes(np.asarray(canvas, dtype=np.uint8))
 
 
 # --------------------------------------------------------------------------- content
 
 
-def _header(record: Mapping[str, Any]) -> str:
+def header(record: Mapping[str, Any]) -> str:
+    """The one-line summary of the episode: mode, seeds, success, steps (and status
+    when it did not complete)."""
     task = record.get("task") or {}
     seed = task.get("seed", "?") if isinstance(task, Mapping) else "?"
     steps = record.get("steps") or []
@@ -120,37 +129,58 @@ def _header(record: Mapping[str, Any]) -> str:
     return " | ".join(parts)
 
 
-def _cells(record: Mapping[str, Any]) -> list[_Cell]:
-    cells = [_Cell("goal", GOAL_BORDER, None, (_Label("goal"),))]
-    steps = list(record.get("steps") or [])
-    next_index = 0
-    for position, step in enumerate(steps):
-        index = int(step.get("index", position))
-        action = str(step.get("action", ""))
-        executed = bool(step.get("executed", True))
-        labels = [_Label(f"{index}: {action}" + ("" if executed else " (not executed)"),
-                         TEXT if executed else NOT_EXECUTED_TEXT)]
-        proposed = step.get("proposed")
-        if proposed:
-            prefix = "proposed: "
-            labels.append(_Label(prefix + str(proposed), PROPOSED_TEXT, struck_from=prefix))
-        if not executed and step.get("reason"):
-            labels.append(_Label(f"why: {step['reason']}", NOT_EXECUTED_TEXT))
-        future = future_frame(index) if step.get("imagined") else None
-        cells.append(_Cell(obs_frame(index), None, future, tuple(labels)))
-        next_index = index + 1
+def step_index(step: Mapping[str, Any], position: int) -> int:
+    """The step's index (its frames are ``obs_<index>`` and ``future_<index>``)."""
+    return int(step.get("index", position))
+
+
+def step_labels(step: Mapping[str, Any], position: int, prefix: str = "") -> tuple[Label, ...]:
+    """The caption of one step (at most :data:`LABEL_LINES` lines): ``<prefix><index>:
+    <action>`` (orange and "(not executed)" when it did not execute), ``revised from:
+    <proposal>`` struck through when reflection changed the proposal, ``refused:
+    <reason>`` when it did not execute."""
+    action = str(step.get("action", ""))
+    executed = bool(step.get("executed", True))
+    labels = [Label(f"{prefix}{step_index(step, position)}: {action}" + ("" if executed else " (not executed)"),
+                    TEXT if executed else NOT_EXECUTED_TEXT)]
+    proposed = step.get("proposed")
+    if proposed:
+        revised = "revised from: "
+        labels.append(Label(revised + str(proposed), PROPOSED_TEXT, struck_from=revised))
+    if not executed and step.get("reason"):
+        labels.append(Label(f"refused: {step['reason']}", NOT_EXECUTED_TEXT))
+    return tuple(labels)
+
+
+def final_label(record: Mapping[str, Any]) -> Label:
+    """The caption of the observation after the last step: ``latest`` while running,
+    else ``final: success`` or ``final: not solved``."""
     if record.get("status", "completed") == "running":
-        last = "latest"
-    else:
-        last = "final: " + ("success" if record.get("success") else "not solved")
-    cells.append(_Cell(obs_frame(next_index), None, None, (_Label(last),)))
+        return Label("latest")
+    return Label("final: " + ("success" if record.get("success") else "not solved"))
+
+
+def final_index(record: Mapping[str, Any]) -> int:
+    """The index of the observation after the last step (``obs_<index>``)."""
+    steps = list(record.get("steps") or [])
+    return step_index(steps[-1], len(steps) - 1) + 1 if steps else 0
+
+
+def _cells(record: Mapping[str, Any]) -> list[_Cell]:
+    cells = [_Cell("goal", GOAL_BORDER, None, (Label("goal"),))]
+    for position, step in enumerate(record.get("steps") or []):
+        index = step_index(step, position)
+        future = future_frame(index) if step.get("imagined") else None
+        cells.append(_Cell(obs_frame(index), None, future, step_labels(step, position)))
+    cells.append(_Cell(obs_frame(final_index(record)), None, None, (final_label(record),)))
     return cells
 
 
 # --------------------------------------------------------------------------- drawing
 
 
-def _frame(frames: FrameSource | None, name: str, cache: dict[str, Image.Image | None]) -> Image.Image | None:
+def load_frame(frames: FrameSource | None, name: str,
+               cache: dict[str, Image.Image | None]) -> Image.Image | None:
     """The frame as an RGB image, or ``None`` when it is missing or unreadable."""
     if name not in cache:
         image = None
@@ -165,12 +195,16 @@ def _frame(frames: FrameSource | None, name: str, cache: dict[str, Image.Image |
     return cache[name]
 
 
-def _draw_slot(canvas: Image.Image, draw: ImageDraw.ImageDraw, font: ImageFont.ImageFont, x: int, y: int,
-               thumb: int, image: Image.Image | None, border: tuple[int, int, int] | None) -> None:
+def draw_slot(canvas: Image.Image, draw: ImageDraw.ImageDraw, font: ImageFont.ImageFont, x: int, y: int,
+              thumb: int, image: Image.Image | None, border: tuple[int, int, int] | None, *,
+              placeholder: str = "missing", placeholder_fill: tuple[int, int, int] = PLACEHOLDER) -> None:
+    """``image`` fitted into a ``thumb`` square at ``(x + BORDER, y + BORDER)`` (when
+    ``None``, a ``placeholder_fill`` square saying ``placeholder``), framed in
+    ``border`` when given."""
     ix, iy = x + BORDER, y + BORDER
     if image is None:
-        draw.rectangle((ix, iy, ix + thumb - 1, iy + thumb - 1), fill=PLACEHOLDER)
-        text = "missing"
+        draw.rectangle((ix, iy, ix + thumb - 1, iy + thumb - 1), fill=placeholder_fill)
+        text = placeholder
         tw = draw.textlength(text, font=font)
         draw.text((ix + (thumb - tw) / 2, iy + (thumb - LINE_H) / 2), text, fill=PLACEHOLDER_TEXT, font=font)
     else:
@@ -181,9 +215,10 @@ def _draw_slot(canvas: Image.Image, draw: ImageDraw.ImageDraw, font: ImageFont.I
         draw.rectangle((x, y, x + side - 1, y + side - 1), outline=border, width=BORDER)
 
 
-def _draw_label(draw: ImageDraw.ImageDraw, font: ImageFont.ImageFont, x: int, y: int, width: int,
-                label: _Label) -> None:
-    text = _fit(label.text, width, font)
+def draw_label(draw: ImageDraw.ImageDraw, font: ImageFont.ImageFont, x: int, y: int, width: int,
+               label: Label) -> None:
+    """One caption line at ``(x, y)``, cut to ``width`` pixels."""
+    text = fit(label.text, width, font)
     draw.text((x, y), text, fill=label.color, font=font)
     if label.struck_from is not None and text.startswith(label.struck_from):
         start = x + draw.textlength(label.struck_from, font=font)
@@ -193,7 +228,7 @@ def _draw_label(draw: ImageDraw.ImageDraw, font: ImageFont.ImageFont, x: int, y:
         draw.line((start, mid, end, mid), fill=label.color, width=1)
 
 
-def _fit(text: str, width: float, font: ImageFont.ImageFont) -> str:
+def fit(text: str, width: float, font: ImageFont.ImageFont) -> str:
     """``text`` on one line, cut with an ellipsis to fit ``width`` pixels."""
     text = " ".join(text.split())
     if font.getlength(text) <= width:
@@ -208,4 +243,19 @@ def _fit(text: str, width: float, font: ImageFont.ImageFont) -> str:
     return text[:lo].rstrip() + _ELLIPSIS
 
 
-__all__ = ["FUTURE_BORDER", "GOAL_BORDER", "THUMB", "render_filmstrip"]
+__all__ = [
+    "FUTURE_BORDER",
+    "GOAL_BORDER",
+    "THUMB",
+    "Label",
+    "draw_label",
+    "draw_slot",
+    "final_index",
+    "final_label",
+    "fit",
+    "header",
+    "load_frame",
+    "render_filmstrip",
+    "step_index",
+    "step_labels",
+]

@@ -280,6 +280,29 @@ class EpisodeStore:
         self._call("dropping a stale running entry", self.redis.transaction, drop_stale, self.running_key)
         return None
 
+    def records(self, kind: str) -> list[dict]:
+        """Every stored record of ``kind`` (``episode`` or ``evaluation``), in no order (the
+        episode viewer lists them)."""
+        prefix = self.record_key(kind, "")
+        found = self._call(f"listing {kind} records",
+                           lambda: list(self.redis.scan_iter(match=f"{prefix}*", count=500)))
+        keys = [k.decode() if isinstance(k, bytes) else k for k in found]
+        keys = [k for k in keys if ":" not in k[len(prefix):]]  # not an episode's frames hash
+        docs: list[dict] = []
+        for start in range(0, len(keys), 500):
+            for raw in self._call(f"reading {kind} records", self.redis.mget, keys[start:start + 500]):
+                if raw is None:
+                    continue  # expired between the listing and the read
+                try:
+                    docs.append(json.loads(raw))
+                except (json.JSONDecodeError, TypeError):
+                    logger.warning("a %s record in Redis is not JSON; skipped", kind)
+        return docs
+
+    def frame_png(self, episode_id: str, name: str) -> bytes | None:
+        """One frame of an episode as the PNG bytes stored."""
+        return self._call("reading a frame", self.redis.hget, self.frames_key(episode_id), name)
+
     # --- housekeeping -------------------------------------------------------
 
     def keys(self) -> list[str]:

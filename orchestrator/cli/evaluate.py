@@ -12,6 +12,7 @@ from pathlib import Path
 
 from ..episode import MAX_STEPS
 from ..planners.vlm import AVOID_REFUSED_HELP, DEFAULT_HORIZON
+from ..video import DEFAULT_FPS, MAX_FPS, MIN_FPS
 from .common import StopOnSignals, same_command, service_call_options
 
 
@@ -34,6 +35,11 @@ def _eval(args: argparse.Namespace) -> int:
     init_seeds = list(EVAL_INIT_SEEDS[: args.seeds])
     if not 1 <= args.reflect_rounds <= MAX_REFLECT_ROUNDS:
         raise SystemExit(f"--reflect-rounds must be 1..{MAX_REFLECT_ROUNDS}, got {args.reflect_rounds}")
+    if args.video and args.filmstrips < 1:
+        raise SystemExit(f"--video makes videos of the episodes whose frames are kept: give --filmstrips N with "
+                         f"N >= 1 (the first N tasks), got --filmstrips {args.filmstrips}")
+    if not MIN_FPS <= args.video_fps <= MAX_FPS:
+        raise SystemExit(f"--video-fps must be in [{MIN_FPS:g}, {MAX_FPS:g}] steps a second, got {args.video_fps}")
     needs = set().union(*(PLANNERS[m].needs for m in modes))
     out = Path(args.out)
     started = []  # the local services this command starts where no URL is given and --in-process is not
@@ -83,7 +89,9 @@ def _eval(args: argparse.Namespace) -> int:
             try:
                 summary = evaluate(modes, seeds, init_seeds, make_planner, roles.sim, out,
                                    concurrency=args.concurrency, max_steps=args.max_steps, progress=not args.quiet,
-                                   filmstrips=args.filmstrips, stop=stop, stop_grace_s=args.stop_grace)
+                                   filmstrips=args.filmstrips, stop=stop, stop_grace_s=args.stop_grace,
+                                   video=args.video, video_fps=args.video_fps,
+                                   tasks_label=args.tasks + (f" (first {args.limit})" if args.limit else ""))
             except KeyboardInterrupt:  # a second Ctrl-C: the running episodes were cut; summary.json is written
                 signals.signum = signals.signum or signal.SIGINT
                 summary = json.loads((out / "summary.json").read_text())
@@ -148,6 +156,11 @@ def add_commands(sub) -> None:
     ev.add_argument("--mcts-iterations", type=int, default=50)
     ev.add_argument("--torch-threads", type=int, default=1, help="torch threads of the VLM (in process or started)")
     ev.add_argument("--filmstrips", type=int, default=3, help="keep frames and draw filmstrips for the first N tasks")
+    ev.add_argument("--video", action="store_true",
+                    help="also write an H.264 video of each episode whose frames are kept, beside its filmstrip "
+                         "(filmstrips/<mode>/<task>_<init>.mp4): goal, observation, imagined future, caption")
+    ev.add_argument("--video-fps", type=float, default=DEFAULT_FPS,
+                    help=f"steps per second of the --video videos (default {DEFAULT_FPS:g}: each step held 1 s)")
     ev.add_argument("--max-steps", type=int, default=MAX_STEPS)
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     ev.add_argument("--stop-grace", type=float, default=30.0,

@@ -54,6 +54,24 @@ def _up(args: argparse.Namespace) -> int:
     return run_up(stack)
 
 
+def _view(args: argparse.Namespace) -> int:
+    import sys
+
+    import uvicorn
+
+    from ..viewer.app import create_viewer_app
+    from ..viewer.catalog import NotARunDirectory
+
+    try:
+        app = create_viewer_app(Path(args.run_dir))
+    except NotARunDirectory as exc:
+        print(f"reflectvlm view: {exc}", file=sys.stderr)
+        return 2
+    print(f"viewing {args.run_dir} at http://{args.host}:{args.port}/ui (Ctrl-C stops)", flush=True)
+    uvicorn.run(app, host=args.host, port=args.port, log_level="warning")
+    return 0
+
+
 def add_commands(sub) -> None:
     serve = sub.add_parser("serve", help="run one service")
     serve.add_argument("service", choices=SERVICES)
@@ -78,3 +96,10 @@ def add_commands(sub) -> None:
     up.add_argument("--log-dir", help="where each child's log goes (default: runs/up/logs in the repository)")
     up.add_argument("--timeout", type=float, default=180.0, help="seconds to wait for every /readyz")
     up.set_defaults(func=_up)
+
+    view = sub.add_parser("view", help="the episode viewer's pages over run directories (reflectvlm eval --out DIR), "
+                                       "no other service needed")
+    view.add_argument("run_dir", help="a run directory, or a folder holding run directories")
+    view.add_argument("--host", default="127.0.0.1", help="address to bind")
+    view.add_argument("--port", type=int, default=8010, help="port")
+    view.set_defaults(func=_view)

@@ -1,5 +1,6 @@
 """The training commands: the VLM (``train-vlm``, ``eval-vlm``, the readers' ``pretrain-*``,
-``graft-perception``, ``probe-vlm``) and the dynamics model (``train-dynamics``, ``eval-dynamics``)."""
+``graft-perception``, ``probe-vlm``), the dynamics model (``train-dynamics``, ``eval-dynamics``)
+and the curves of any of them (``plot-training``)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import threading
 from collections.abc import Callable
 from pathlib import Path
 
+from services.common.training_log import METRICS_FILE, REPORTERS
 from services.sim_worker.assembly.tasksets import HELD_OUT_FROM
 
 from .common import StopOnSignals, same_command
@@ -83,7 +85,7 @@ def _train_vlm(args: argparse.Namespace) -> int:
                              concept_noise=args.concept_noise,
                              tower_lr=args.tower_lr, kinds=[k.strip() for k in args.kinds.split(",") if k.strip()])
         record, code = _stoppable("train-vlm", args.out, lambda stop: train(config, progress=not args.quiet,
-                                                                           stop=stop))
+                                                                           stop=stop, report_to=args.report_to))
     except ValueError as exc:
         raise SystemExit(f"train-vlm: {exc}") from exc
     if record is not None:
@@ -122,7 +124,7 @@ def _pretrain_vision(args: argparse.Namespace) -> int:
                                 held_out_from=args.held_out_from, held_out_states=args.states, seed=args.seed)
     try:
         record = pretrain_checkpoint(settings, args.out, args.init, _spec(args.spec), progress=not args.quiet,
-                                     grow=args.grow)
+                                     grow=args.grow, report_to=args.report_to)
     except ValueError as exc:
         raise SystemExit(str(exc)) from exc
     print(json.dumps({k: v for k, v in record.items() if k not in ("settings", "libraries", "machine")}, indent=2))
@@ -143,8 +145,8 @@ def _pretrain_goal_reader(args: argparse.Namespace, settings_type, pretrain, err
 def _run_reader_pretraining(args: argparse.Namespace, settings, pretrain, error_prefix: str) -> int:
     """Train a reader into ``args.out`` from ``args.init``; print its record but the history."""
     try:
-        record, code = _stoppable(args.command, args.out, lambda stop: pretrain(settings, args.out, args.init,
-                                                                                progress=not args.quiet, stop=stop))
+        record, code = _stoppable(args.command, args.out, lambda stop: pretrain(
+            settings, args.out, args.init, progress=not args.quiet, stop=stop, report_to=args.report_to))
     except ValueError as exc:
         raise SystemExit(f"{error_prefix}{exc}") from exc
     if record is not None:
@@ -189,6 +191,27 @@ def _pretrain_upright(args: argparse.Namespace) -> int:
     return _run_reader_pretraining(args, settings, pretrain_upright_checkpoint, "pretrain-upright: ")
 
 
+def _report_to_argument(parser: argparse.ArgumentParser) -> None:
+    """--report-to: where the curves go beside OUT/metrics.jsonl (services.common.training_log.REPORTERS)."""
+    parser.add_argument("--report-to", action="append", choices=tuple(REPORTERS), default=[],
+                        help=f"also write the training curves to this (repeatable; tensorboard: OUT/tensorboard); "
+                             f"OUT/{METRICS_FILE} is always written")
+
+
+def _plot_training(args: argparse.Namespace) -> int:
+    from ..training_curves import plot_training
+
+    try:
+        png = plot_training(args.run)
+    except (FileNotFoundError, NotADirectoryError) as exc:
+        raise SystemExit(f"plot-training: {exc}") from exc
+    out = Path(args.out) if args.out else Path(args.run) / "training.png"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_bytes(png)
+    print(f"wrote {out}")
+    return 0
+
+
 def _goal_reader_arguments(parser: argparse.ArgumentParser, init_help: str, epochs: int, batch_help: str) -> None:
     """The options of the commands that train a reader on rendered goals."""
     parser.add_argument("--goals", action="append", required=True, help="render-goals dir(s) of training boards")
@@ -204,6 +227,7 @@ def _goal_reader_arguments(parser: argparse.ArgumentParser, init_help: str, epoc
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--quiet", action="store_true")
+    _report_to_argument(parser)
 
 
 def _collected_reader_arguments(parser: argparse.ArgumentParser, init_help: str, states: int, states_help: str,
@@ -305,7 +329,7 @@ def _train_dynamics(args: argparse.Namespace) -> int:
             image_guidance_scale=args.image_guidance_scale, checkpoint_every=args.checkpoint_every,
         )
         record, code = _stoppable("train-dynamics", args.out, lambda stop: train(config, progress=not args.quiet,
-                                                                                stop=stop))
+                                                                                stop=stop, report_to=args.report_to))
     except (ValueError, FileNotFoundError) as exc:
         raise SystemExit(str(exc)) from exc
     if record is not None:
@@ -384,6 +408,7 @@ def add_commands(sub) -> None:
                     help="with --teacher-concepts: the chance of each reader mistake mixed into the true concepts")
     tr.add_argument("--tower-lr", type=float, help="the vision tower's own learning rate (default: --lr)")
     tr.add_argument("--quiet", action="store_true")
+    _report_to_argument(tr)
     tr.set_defaults(func=_train_vlm)
 
     pt = sub.add_parser("pretrain-vision", help="pre-train a colour-slot vision tower on the perception labels "
@@ -405,6 +430,7 @@ def add_commands(sub) -> None:
     pt.add_argument("--seed", type=int, default=0)
     pt.add_argument("--threads", type=int, default=2)
     pt.add_argument("--quiet", action="store_true")
+    _report_to_argument(pt)
     pt.set_defaults(func=_pretrain_vision)
 
     ph = sub.add_parser("pretrain-heights", help="train a colour-slot tower's height reader (each colour's top in "
@@ -435,6 +461,7 @@ def add_commands(sub) -> None:
     pu.add_argument("--channels", type=int, default=24, help="the reader's width")
     pu.add_argument("--crop", type=int, default=48, help="side of the crop around a piece, pixels")
     pu.add_argument("--quiet", action="store_true")
+    _report_to_argument(pu)
     pu.set_defaults(func=_pretrain_upright)
 
     gp = sub.add_parser("graft-perception", help="a board-concepts checkpoint from the language model and concept "
@@ -505,6 +532,7 @@ def add_commands(sub) -> None:
     td.add_argument("--checkpoint-every", type=int, default=200,
                     help="steps between resume points in OUT/resume (a rerun with the same arguments continues)")
     td.add_argument("--quiet", action="store_true")
+    _report_to_argument(td)
     td.set_defaults(func=_train_dynamics)
 
     ed = sub.add_parser("eval-dynamics", help="PSNR/SSIM of imagined vs simulated next frames on held-out boards")
@@ -522,3 +550,10 @@ def add_commands(sub) -> None:
     ed.add_argument("--threads", type=int, default=2)
     ed.add_argument("--quiet", action="store_true")
     ed.set_defaults(func=_eval_dynamics)
+
+    pl = sub.add_parser("plot-training", help=f"training curves (loss raw and smoothed, learning rate, held-out "
+                        f"metrics) of a training output directory or of a DAgger run's iterations, from their "
+                        f"{METRICS_FILE}, as a PNG")
+    pl.add_argument("run", help=f"a training output directory (with {METRICS_FILE}) or a DAgger run directory")
+    pl.add_argument("--out", help="the PNG to write (default: RUN/training.png)")
+    pl.set_defaults(func=_plot_training)

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from services.common.schemas import MAX_IMAGE_SIDE, MIN_IMAGE_SIDE
 from services.common.settings import VLMServerSettings
+from services.common.training_log import REPORTERS
 from services.sim_worker.assembly.tasksets import EVAL_INIT_SEEDS, HELD_OUT_FROM, TRAIN_SEEDS, is_held_out, task_set
 
 from ..episode import MAX_STEPS
@@ -63,6 +64,10 @@ class DaggerConfig(Options):
                                   "beside all DAgger samples (0: all)", ge=0, note="0: all")
     checkpoint_every: int = option(200, "--checkpoint-every", "training steps between resume points", ge=0,
                                    note="0: none", resumable=True)
+    report_to: tuple[str, ...] = option((), "--report-to", "also write each iteration's training curves to this "
+                                        "(repeatable; tensorboard: iter_K/checkpoint/tensorboard); "
+                                        "iter_K/checkpoint/metrics.jsonl is always written",
+                                        choices=tuple(REPORTERS), resumable=True, omit_default=True)
     held_out_from: int = option(HELD_OUT_FROM, "--held-out-from", "task seeds >= this are held out of training",
                                 ge=1, le=TRAIN_SEEDS.stop)
     eval_examples: int = option(500, "--eval-examples", "held-out propose states scored after training", ge=0)

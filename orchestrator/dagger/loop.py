@@ -53,7 +53,7 @@ Run directory::
     NAME/expert_data/<i>/llava.json        (--no-reflect-data: propose-only copies of --data)
     NAME/iter_k/rollouts/t<task>_s<init>/  (one complete directory per job, see orchestrator.dagger.rollouts)
     NAME/iter_k/dataset/llava.json         (the iteration's samples)
-    NAME/iter_k/checkpoint/                (save_pretrained + training_record.json)
+    NAME/iter_k/checkpoint/                (save_pretrained + training_record.json, metrics.jsonl: the curves)
     NAME/iter_k/eval/                      (results.jsonl, summary.json, results.md)
     NAME/iter_k/summary.json
     NAME/iter_0/eval/  NAME/iter_0/summary.json   (dagger-eval --iteration 0: the --init policy)
@@ -458,7 +458,7 @@ class _Phases:
                                  max_examples=c.max_examples, checkpoint_every=c.checkpoint_every,
                                  replay_data=list(aggregated["expert_data"]), replay_examples=c.expert_examples)
             try:
-                train(config, progress=self.progress, stop=self.stop)
+                train(config, progress=self.progress, stop=self.stop, report_to=c.report_to)
             except TrainingStopped as stopped:
                 raise DaggerStopped(k, "train", f"at step {stopped.step} of {stopped.total}, resume point in "
                                     f"{stopped.resume}") from None

@@ -60,6 +60,10 @@ class PlannerDecision:
     invalid: str | None = None  # the planner produced no legal action (e.g. an unparsable answer): why
     reflections: int = 0  # reflect calls made for this decision
     situation: str | None = None  # the current state as the planner read it (a key), when it reads one
+    # the proposal's best actions with their chances, best first ({"action", "prob"}), and
+    # the last reflection's, for whoever looks at the step (the episode viewer)
+    candidates: list[dict] = field(default_factory=list)
+    reflection_candidates: list[dict] = field(default_factory=list)
 
 
 class Planner(ABC):

@@ -11,6 +11,7 @@ image with the plan, and execute the reflected action.
 
 from __future__ import annotations
 
+import math
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Collection
@@ -54,6 +55,20 @@ def best_unrefused(answer: PolicyResponse, refused: Collection[str]) -> str:
     return next((c.action for c in answer.candidates if c.action not in refused), answer.action)
 
 
+TOP_CANDIDATES = 3  # candidates a step record keeps, with their chances
+
+
+def top_candidates(answer: PolicyResponse, k: int = TOP_CANDIDATES) -> list[dict]:
+    """The answer's ``k`` best actions with their chances among the answer's candidates
+    (every legal action unless the request asked for ``top_k``), rounded for the record."""
+    if not answer.candidates:
+        return []
+    best = max(c.logprob for c in answer.candidates)
+    total = sum(math.exp(c.logprob - best) for c in answer.candidates)
+    return [{"action": c.action, "prob": round(math.exp(c.logprob - best) / total, 4)}
+            for c in answer.candidates[:k]]
+
+
 def ranked_firsts(answer: PolicyResponse, refused: Collection[str], k: int) -> list[str]:
     """The proposal's k best actions not refused at this state, best first (the first is
     what ``propose --avoid-refused`` executes)."""
@@ -92,7 +107,7 @@ class ProposePlanner(Planner):
         started = time.perf_counter()
         answer, action = self.propose(obs)
         return PlannerDecision(action=action, timings={"vlm": time.perf_counter() - started},
-                               model_versions={"vlm": answer.model_version})
+                               model_versions={"vlm": answer.model_version}, candidates=top_candidates(answer))
 
 
 @dataclass
@@ -163,7 +178,8 @@ class ReflectivePlanner(Planner):
         timer = Timer()
         versions: dict[str, str] = {}
         situation = self.read_situation(obs, timer)
-        plan, future = self.imagine_plan(obs, None, timer, versions)
+        proposals: list[PolicyResponse] = []
+        plan, future = self.imagine_plan(obs, None, timer, versions, proposals)
         proposal = plan[0]
         reflected = {proposal}  # the first actions of every plan judged so far, this plan's included
         reflections = 0
@@ -189,6 +205,8 @@ class ReflectivePlanner(Planner):
             model_versions=versions,
             reflections=reflections,
             situation=situation,
+            candidates=top_candidates(proposals[0]) if proposals else [],
+            reflection_candidates=top_candidates(answer),
         )
 
     def read_situation(self, obs: Observation, timer: Timer) -> str | None:
@@ -202,11 +220,12 @@ class ReflectivePlanner(Planner):
         ``reflected`` (a variant may look further)."""
         return reflected
 
-    def imagine_plan(self, obs: Observation, first: str | None, timer: Timer, versions: dict[str, str]
-                     ) -> tuple[list[str], ImagePayload]:
+    def imagine_plan(self, obs: Observation, first: str | None, timer: Timer, versions: dict[str, str],
+                     proposals: list[PolicyResponse] | None = None) -> tuple[list[str], ImagePayload]:
         """Up to H actions from the current image, each proposed on the image the last
         one leads to (``first``, when given, is the plan's first action instead of a
-        proposal), and the image at the plan's end."""
+        proposal), and the image at the plan's end. Each proposal's answer is appended to
+        ``proposals`` when given."""
         started = time.perf_counter()
         now = self.imagination.start(obs)
         timer.add(self.imagination.component, started)
@@ -219,6 +238,8 @@ class ReflectivePlanner(Planner):
                 answer = self.policy.propose(propose_request(obs, now.image, obs.history + plan))
                 timer.add("vlm", started)
                 versions["vlm"] = answer.model_version
+                if proposals is not None:
+                    proposals.append(answer)
                 action = self._choice(answer, now.refused)
             plan.append(action)
             if action == DONE:
@@ -307,7 +328,7 @@ class ProposeUnvisitedPlanner(ProposePlanner):
                                  tried_here(obs, situation))
         return PlannerDecision(action=action, proposed=proposal if action != proposal else None,
                                timings=timer.seconds, model_versions={"vlm": answer.model_version},
-                               situation=situation)
+                               situation=situation, candidates=top_candidates(answer))
 
     def read_situation(self, obs: Observation, timer: Timer) -> str | None:
         return None
@@ -410,7 +431,7 @@ class PlanComparingPlanner(ReflectivePlanner):
         versions.update(self.imagination.model_versions())
         return PlannerDecision(action=action, proposed=firsts[0] if action != firsts[0] else None, plan=plan,
                                future_image=future, timings=timer.seconds, model_versions=versions,
-                               reflections=len(judged))
+                               reflections=len(judged), candidates=top_candidates(answer))
 
 
 class SimPlansPlanner(PlanComparingPlanner):

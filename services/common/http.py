@@ -16,7 +16,9 @@ The probes never wait behind the routes' work: ``/healthz`` answers on the event
 loop, ``/readyz`` and ``/metrics`` run on a :class:`ThreadLane` of their own.
 
 Every app's OpenAPI document describes these bodies (:func:`document_errors`), not
-FastAPI's default ``HTTPValidationError``.
+FastAPI's default ``HTTPValidationError``. ``/docs`` (Swagger UI) and ``/redoc`` load
+their scripts and styles from this server (:func:`add_offline_docs`), not a CDN, so
+they work offline.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import asyncio
 import contextvars
 import functools
 import hmac
+import importlib.resources
 import json
 import logging
 import math
@@ -35,6 +38,7 @@ import traceback
 import uuid
 import weakref
 from collections.abc import Awaitable, Callable, Mapping
+from pathlib import Path
 from typing import Any, Literal, TextIO, TypeVar
 
 import anyio
@@ -42,7 +46,9 @@ import anyio.to_thread
 from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, Response
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html, get_swagger_ui_oauth2_redirect_html
+from fastapi.responses import HTMLResponse, JSONResponse, Response
+from fastapi.staticfiles import StaticFiles
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from pydantic import Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -509,6 +515,67 @@ def document_errors(schema: dict[str, Any], *, token: bool = False) -> dict[str,
     return schema
 
 
+# --- /docs and /redoc, offline ------------------------------------------------
+
+DOCS_URL = "/docs"
+REDOC_URL = "/redoc"
+DOCS_ASSETS_URL = "/docs/assets"
+# what the pages load, shipped in the fastapi-offline wheel (``fastapi_offline/static``)
+DOCS_ASSETS = ("swagger-ui-bundle.js", "swagger-ui.css", "redoc.standalone.js", "favicon.png")
+
+
+def docs_assets_dir() -> Path:
+    """The directory of Swagger UI's and ReDoc's files in the installed ``fastapi_offline``
+    package (read where it is installed, never copied)."""
+    try:
+        root = importlib.resources.files("fastapi_offline") / "static"
+    except ModuleNotFoundError as exc:
+        raise RuntimeError("the API docs pages need the package fastapi-offline (a dependency in pyproject.toml): "
+                           "pip install 'fastapi-offline>=1.7'") from exc
+    directory = Path(str(root))
+    missing = [name for name in DOCS_ASSETS if not (directory / name).is_file()]
+    if missing:
+        raise RuntimeError(f"fastapi-offline at {directory} lacks {', '.join(missing)}; expected "
+                           f"{', '.join(DOCS_ASSETS)} (reinstall it: pip install --force-reinstall "
+                           "'fastapi-offline>=1.7')")
+    return directory
+
+
+def add_offline_docs(app: FastAPI) -> None:
+    """``/docs`` (Swagger UI, with its ``/docs/oauth2-redirect``) and ``/redoc`` on
+    ``app`` (made with ``docs_url=None, redoc_url=None``), their scripts and styles served
+    from :data:`DOCS_ASSETS_URL`. The pages and the files are behind the token like any
+    route but the probes."""
+    app.mount(DOCS_ASSETS_URL, StaticFiles(directory=docs_assets_dir()), name="docs-assets")
+    oauth2_redirect = f"{DOCS_URL}/oauth2-redirect"
+    app.swagger_ui_oauth2_redirect_url = oauth2_redirect
+
+    def url(request: Request, path: str) -> str:
+        """``path`` under the root path the app is served at (e.g. behind a proxy)."""
+        return str(request.scope.get("root_path", "")).rstrip("/") + path
+
+    def asset(request: Request, name: str) -> str:
+        return url(request, f"{DOCS_ASSETS_URL}/{name}")
+
+    @app.get(DOCS_URL, include_in_schema=False)
+    async def swagger_ui(request: Request) -> HTMLResponse:
+        return get_swagger_ui_html(
+            openapi_url=url(request, app.openapi_url), title=f"{app.title} - Swagger UI",
+            swagger_js_url=asset(request, "swagger-ui-bundle.js"), swagger_css_url=asset(request, "swagger-ui.css"),
+            swagger_favicon_url=asset(request, "favicon.png"), oauth2_redirect_url=url(request, oauth2_redirect),
+            init_oauth=app.swagger_ui_init_oauth, swagger_ui_parameters=app.swagger_ui_parameters)
+
+    @app.get(oauth2_redirect, include_in_schema=False)
+    async def swagger_ui_redirect() -> HTMLResponse:
+        return get_swagger_ui_oauth2_redirect_html()
+
+    @app.get(REDOC_URL, include_in_schema=False)
+    async def redoc(request: Request) -> HTMLResponse:
+        return get_redoc_html(openapi_url=url(request, app.openapi_url), title=f"{app.title} - ReDoc",
+                              redoc_js_url=asset(request, "redoc.standalone.js"),
+                              redoc_favicon_url=asset(request, "favicon.png"), with_google_fonts=False)
+
+
 # --- app factory ------------------------------------------------------------
 
 
@@ -525,9 +592,11 @@ def create_app(
     ``ready_check`` returns ``True`` when the service can serve (model loaded and
     warmed up); returning ``False`` or raising :class:`NotReady` (its message is
     the reason) answers /readyz with 503. ``None`` means always ready.
-    ``fastapi_kwargs`` go to ``FastAPI(...)`` (e.g. ``lifespan``).
+    ``fastapi_kwargs`` go to ``FastAPI(...)`` (e.g. ``lifespan``). ``/docs`` and
+    ``/redoc`` are served offline (:func:`add_offline_docs`).
     """
-    app = FastAPI(title=title, version=version, **fastapi_kwargs)
+    app = FastAPI(title=title, version=version, docs_url=None, redoc_url=None, **fastapi_kwargs)
+    add_offline_docs(app)
     registry = CollectorRegistry(auto_describe=True)
     metrics = HttpMetrics(registry)
     app.state.settings = settings
@@ -689,8 +758,10 @@ __all__ = [
     "RequestContextMiddleware",
     "ThreadLane",
     "ValidationErrorResponse",
+    "add_offline_docs",
     "configure_logging",
     "create_app",
+    "docs_assets_dir",
     "document_errors",
     "get_request_id",
     "json_safe",

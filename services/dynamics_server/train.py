@@ -52,6 +52,7 @@ from services.common.resume import (
     restore_optimizer,
     write_resume_point,
 )
+from services.common.training_log import ROWS_KEY, TrainingLog
 
 from .data import HELD_OUT_FROM, FrameStore, Transition, load_transitions, split_by_board
 from .model import DynamicsModel, SamplingConfig, TinyDynamicsSpec
@@ -369,11 +370,17 @@ def build_start(config: DynamicsTrainConfig) -> DynamicsModel:
                                image_guidance_scale=config.image_guidance_scale)
 
 
-def train(config: DynamicsTrainConfig, progress: bool = True, stop: threading.Event | None = None) -> dict:
+def train(config: DynamicsTrainConfig, progress: bool = True, stop: threading.Event | None = None,
+          report_to: Sequence[str] = ()) -> dict:
     """Train the phases not done yet (resuming the one a resume point is in), save the
     pipeline and its ``training_record.json``; returns the record. Once ``stop`` is set
     the current optimizer step finishes, a resume point is written and
-    :class:`~services.common.resume.TrainingStopped` raised."""
+    :class:`~services.common.resume.TrainingStopped` raised. Every step's loss and
+    learning rate, each phase's held-out loss before and after, and the imagined
+    held-out frames' scores go to ``OUT/metrics.jsonl`` and the reporters of
+    ``report_to`` (:mod:`services.common.training_log`); steps count on across the
+    phases (``phase_step`` within one)."""
+    log = TrainingLog(config.out, "dynamics", report_to)
     torch.set_num_threads(config.threads)
     torch.set_flush_denormal(True)  # denormal activations made elementwise ops ~3x slower on CPU
     torch.manual_seed(config.seed)
@@ -398,12 +405,16 @@ def train(config: DynamicsTrainConfig, progress: bool = True, stop: threading.Ev
     done: dict[str, dict] = dict(meta.get("done", {})) if meta else {}
     elapsed = float(meta.get("elapsed_s", 0.0)) if meta else 0.0
     session_started = time.time()
+    starts = np.cumsum([0] + [config.steps(p) for p in config.phases()]).tolist()  # of each phase, in all steps
+    offsets, all_steps = dict(zip(config.phases(), starts, strict=False)), starts[-1]
+    log.open(int(meta.get(ROWS_KEY, 0)) if meta else 0, all_steps, asdict(config))
 
     for name in config.phases():
         if name in done:
             continue
         phase = phases[name]
         total = config.steps(name)
+        offset = offsets[name]
         _set_training(pipe, phase)
         optimizer = torch.optim.AdamW(phase.params, lr=phase.lr, weight_decay=config.weight_decay)
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(total, config.warmup))
@@ -412,9 +423,11 @@ def train(config: DynamicsTrainConfig, progress: bool = True, stop: threading.Ev
             _restore_optimizer(optimizer, scheduler, meta, opt_tensors)
             first, losses, before = int(meta["step"]), list(meta["losses"]), meta.get("held_out_before")
         if stop is not None and stop.is_set():  # between phases: the point there is (if any) stays
+            log.close()
             raise TrainingStopped(first, total, resume, phase=name)
         if before is None and held_batches is not None:
             before = held_out_loss(phase, config.eval_batches)
+            log.eval(offset, {"held_out_loss": before}, phase=name, phase_step=0)
         phase_started = time.time()
         bar = tqdm(range(first, total), desc=f"train-dynamics {name}", unit="step", disable=not progress,
                    initial=first, total=total)
@@ -422,10 +435,12 @@ def train(config: DynamicsTrainConfig, progress: bool = True, stop: threading.Ev
             loss = phase.loss(step, train_batches.generator(name, step), False)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(phase.params, 1.0)
+            lr = optimizer.param_groups[0]["lr"]
             optimizer.step()
             scheduler.step()
             optimizer.zero_grad(set_to_none=True)
             losses.append(float(loss.detach()))
+            log.step(offset + step + 1, losses[-1], lr, phase=name, phase_step=step + 1)
             if step % 10 == 0:
                 bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}", lr=f"{scheduler.get_last_lr()[0]:.2e}")
             stopping = stop is not None and stop.is_set()
@@ -433,9 +448,10 @@ def train(config: DynamicsTrainConfig, progress: bool = True, stop: threading.Ev
                             and step + 1 < total):
                 _save_progress(resume, config, pipe, name, step + 1, optimizer, scheduler,
                                {"losses": losses, "held_out_before": before, "done": done,
-                                "elapsed_s": elapsed + time.time() - session_started})
+                                "elapsed_s": elapsed + time.time() - session_started, ROWS_KEY: log.rows})
             if stopping:
                 bar.close()
+                log.close()
                 _set_training(pipe, None)
                 raise TrainingStopped(step + 1, total, resume, phase=name)
         bar.close()
@@ -451,13 +467,16 @@ def train(config: DynamicsTrainConfig, progress: bool = True, stop: threading.Ev
             "seconds": round(time.time() - phase_started, 1),
             "trained": sorted({type(m).__name__ for m in phase.modules}),
         }
+        if summary["held_out_after"] is not None:
+            log.eval(offset + total, {"held_out_loss": summary["held_out_after"]}, phase=name, phase_step=total)
         if name == "vae":
             pipe.vae.register_to_config(scaling_factor=latent_scale(model, train_batches))
             summary["scaling_factor"] = float(pipe.vae.config.scaling_factor)
             summary["note"] = VAE_NOTE
         done[name] = summary
         _save_progress(resume, config, pipe, "done", 0, None, None,
-                       {"losses": [], "done": done, "elapsed_s": elapsed + time.time() - session_started})
+                       {"losses": [], "done": done, "elapsed_s": elapsed + time.time() - session_started,
+                        ROWS_KEY: log.rows})
     train_seconds = elapsed + time.time() - session_started
 
     out.mkdir(parents=True, exist_ok=True)
@@ -475,6 +494,8 @@ def train(config: DynamicsTrainConfig, progress: bool = True, stop: threading.Ev
         from .evaluate import evaluate_transitions
 
         imagined = evaluate_transitions(saved, held_out[: config.eval_states], progress=progress)
+        log.eval(all_steps, {"imagined": imagined["imagined"], "nothing_changes": imagined["baseline_nothing_changes"]})
+    log.close()
     record = {
         "config": asdict(config),
         "data": {"train_transitions": len(train_set), "held_out_transitions": len(held_out),

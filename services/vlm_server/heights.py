@@ -38,6 +38,7 @@ from services.common.resume import (
     restore_optimizer,
     write_resume_point,
 )
+from services.common.training_log import ROWS_KEY, TrainingLog
 from services.sim_worker.assembly.tasksets import HELD_OUT_FROM, is_held_out
 from services.sim_worker.goal_renders import load_goal_shards
 
@@ -176,11 +177,11 @@ def predict_cases(reader: nn.Module, inputs, cases: int, batch: int = 256) -> to
 
 
 def train_height_reader(tower: ColorSlotVisionModel, processor, settings: HeightPretraining,
-                        resume: Path | None = None, progress: bool = True, stop: threading.Event | None = None
-                        ) -> dict:
+                        resume: Path | None = None, progress: bool = True, stop: threading.Event | None = None,
+                        log: TrainingLog | None = None) -> dict:
     """Train ``tower.height_reader`` in place; held-out order after every epoch. With
     ``resume``, a point is written after every epoch and a run started again goes on
-    from the last one."""
+    from the last one. ``log``: the curves (:func:`train_reader_epochs`)."""
     if not tower.config.height_channels:
         raise ValueError("this tower has no height reader (height_channels 0): grow it into board-heights first")
     started = time.time()
@@ -194,7 +195,7 @@ def train_height_reader(tower: ColorSlotVisionModel, processor, settings: Height
         reader, settings, len(train.tops), resume, progress, "heights",
         lambda rows, flip: nn.functional.smooth_l1_loss(reader(train.inputs(rows, flip)) / TOP_SCALE,
                                                         train.tops[rows] / TOP_SCALE),
-        lambda: order_scores(predict_cases(reader, scored.inputs, len(scored.tops)), scored), stop)
+        lambda: order_scores(predict_cases(reader, scored.inputs, len(scored.tops)), scored), stop, log)
     reader.eval()
     return {"train_goals": len(train.seeds), "train_cases": len(train.tops), "held_out_goals": len(scored.seeds),
             "history": history, "final": history[-1] if history else None,
@@ -202,7 +203,8 @@ def train_height_reader(tower: ColorSlotVisionModel, processor, settings: Height
 
 
 def train_reader_epochs(reader: nn.Module, settings, cases: int, resume: Path | None, progress: bool, name: str,
-                        batch_loss, held_out_scores, stop: threading.Event | None = None) -> tuple[list[dict], float]:
+                        batch_loss, held_out_scores, stop: threading.Event | None = None,
+                        log: TrainingLog | None = None) -> tuple[list[dict], float]:
     """The readers' shared loop: AdamW at a constant ``settings.lr`` over ``cases``
     training cases in seeded random batches of ``settings.batch_size`` (each batch
     mirrored or not at random), ``batch_loss(rows, flip)`` per batch,
@@ -210,7 +212,9 @@ def train_reader_epochs(reader: nn.Module, settings, cases: int, resume: Path | 
     its optimizer) is written after every epoch and a run started again goes on from
     the last one. Once ``stop`` is set the current step finishes, a point is written
     (mid-epoch: the batches done of it) and :class:`TrainingStopped` raised. Leaves the
-    reader in eval mode; returns (history, seconds)."""
+    reader in eval mode; returns (history, seconds). ``log`` (opened here, where the
+    run starts) gets every step's loss and each epoch's held-out scores; steps count on
+    across the epochs."""
     optimizer = torch.optim.AdamW(reader.parameters(), settings.lr, weight_decay=1e-2)
     first, history, elapsed = 0, [], 0.0
     first_batch, first_losses = 0, []  # a point written mid-epoch: the batches done of epoch ``first``
@@ -223,16 +227,23 @@ def train_reader_epochs(reader: nn.Module, settings, cases: int, resume: Path | 
         first_batch, first_losses = int(meta.get("batch", 0)), list(meta.get("losses", []))
     per_epoch = math.ceil(cases / settings.batch_size)
     total = per_epoch * settings.epochs
+    log = log or TrainingLog(None, name)
+    log.open(int(point[0].get(ROWS_KEY, 0)) if point is not None else 0, total, asdict(settings))
 
     def save(epoch: int, batch: int = 0, losses: Sequence[float] = ()) -> None:
         moments, groups = optimizer_tensors(optimizer)
         tensors = {f"reader.{k}": v.detach().contiguous() for k, v in reader.state_dict().items()}
         write_resume_point(resume, {**tensors, **moments},
                            {"fingerprint": settings.fingerprint(), "epoch": epoch, "batch": batch,
-                            "losses": list(losses), "history": history, "elapsed_s": elapsed, "param_groups": groups})
+                            "losses": list(losses), "history": history, "elapsed_s": elapsed, "param_groups": groups,
+                            ROWS_KEY: log.rows})
+
+    def stopped(step: int) -> TrainingStopped:
+        log.close()
+        return TrainingStopped(step, total, resume)
 
     if stop is not None and stop.is_set():
-        raise TrainingStopped(first * per_epoch + first_batch, total, resume)
+        raise stopped(first * per_epoch + first_batch)
     for epoch in range(first, settings.epochs):
         epoch_started = time.time()
         epoch_seed = settings.seed * 1000 + epoch  # the same batches after a resume
@@ -249,31 +260,36 @@ def train_reader_epochs(reader: nn.Module, settings, cases: int, resume: Path | 
             loss.backward()
             optimizer.step()
             losses.append(loss.item())
+            log.step(epoch * per_epoch + batch + 1, losses[-1], settings.lr, epoch=epoch + 1)
             if stop is not None and stop.is_set():
                 elapsed += time.time() - epoch_started
                 if resume is not None:
                     save(epoch, batch + 1, losses)
                 reader.eval()
-                raise TrainingStopped(epoch * per_epoch + batch + 1, total, resume)
+                raise stopped(epoch * per_epoch + batch + 1)
         elapsed += time.time() - epoch_started
-        record = {"epoch": epoch + 1, "train_loss": round(float(np.mean(losses)), 5), **held_out_scores(),
+        scores = held_out_scores()
+        record = {"epoch": epoch + 1, "train_loss": round(float(np.mean(losses)), 5), **scores,
                   "elapsed_s": round(elapsed, 1)}
         history.append(record)
+        log.eval((epoch + 1) * per_epoch, scores, epoch=epoch + 1)
         if progress:
             print(f"{name} epoch {epoch + 1}: {json.dumps(record)}", flush=True)
         if resume is not None:
             save(epoch + 1)
     reader.eval()
+    log.close()
     return history, elapsed
 
 
 def pretrain_heights_checkpoint(settings: HeightPretraining, out: str | Path, init: str, progress: bool = True,
-                                stop: threading.Event | None = None) -> dict:
+                                stop: threading.Event | None = None, report_to: Sequence[str] = ()) -> dict:
     """Load ``init`` (a colour-slot VLM checkpoint; a tower without a height reader is
     grown into ``board-heights``, its reader started afresh), train the reader, save
     the checkpoint to ``out`` with ``heights_record.json`` beside it. Resumable: each
     epoch's point is kept under ``out/resume`` (the reader and its optimizer, under a
-    megabyte), so a stopped run, or a finished one given more ``epochs``, goes on."""
+    megabyte), so a stopped run, or a finished one given more ``epochs``, goes on; the
+    curves go to ``out/metrics.jsonl`` and the reporters of ``report_to``."""
     from services.common.provenance import provenance
 
     from .model import TinyLlavaSpec, VLMPolicy, grow_vision_tower
@@ -294,7 +310,8 @@ def pretrain_heights_checkpoint(settings: HeightPretraining, out: str | Path, in
         tower.height_reader.restart()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    report = train_height_reader(tower, processor, settings, out / "resume", progress, stop)
+    report = train_height_reader(tower, processor, settings, out / "resume", progress, stop,
+                                 TrainingLog(out, "heights", report_to))
     tower.clear_token_cache()
     VLMPolicy(model.eval(), processor, "pretraining").save(out)
     record = {"settings": {**asdict(settings), "init": init, "grown": grown}, **report, **provenance(),

@@ -20,7 +20,7 @@ import json
 import random
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from functools import lru_cache
 from pathlib import Path
 
@@ -29,6 +29,7 @@ import torch
 from torch import nn
 
 from services.common.actions import COLORS
+from services.common.training_log import TrainingLog
 from services.sim_worker.assembly.expert import PIECE_STATUSES
 from services.sim_worker.assembly.generator import generate_board
 from services.sim_worker.assembly.tasksets import HELD_OUT_FROM, is_held_out
@@ -356,12 +357,14 @@ class TowerPretraining:
     seed: int = 0
 
 
-def pretrain_tower(model, processor, settings: TowerPretraining, progress: bool = True) -> dict:
+def pretrain_tower(model, processor, settings: TowerPretraining, progress: bool = True,
+                   log: TrainingLog | None = None) -> dict:
     """Train ``model``'s colour-slot tower in place on every labelled state's facts
     (current frame), must-precede pairs and goal tops (goal frame); returns the
     held-out accuracies by fact (``upright`` scored on pieces off their goal, where it
     decides reorient), of must-precede, and of the order the predicted tops give the
-    related pairs (``height_order``)."""
+    related pairs (``height_order``). ``log`` gets every step's loss and learning rate,
+    and the held-out accuracies at the end."""
     from tqdm import tqdm
 
     from .train import FrameCache
@@ -384,22 +387,27 @@ def pretrain_tower(model, processor, settings: TowerPretraining, progress: bool 
         return out[: len(batch)], out[len(batch):]
 
     rng = random.Random(settings.seed)
+    log = (log or TrainingLog(None, "vision")).open(total_steps=settings.steps, config=asdict(settings))
     tower.train()
     losses = []
     bar = tqdm(range(settings.steps), desc="vision", disable=not progress)
-    for _ in bar:
+    for step in bar:
         batch = rng.sample(states, min(settings.batch_size, len(states)))
         goal, current = tokens(batch)
         loss = heads.loss(goal, current, [s[1] for s in batch])
         optimizer.zero_grad()
         loss.backward()
+        lr = optimizer.param_groups[0]["lr"]
         optimizer.step()
         schedule.step()
         losses.append(loss.item())
+        log.step(step + 1, losses[-1], lr)
         bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
     tower.eval()
     with torch.no_grad():
         report = _score_heads(heads, [tokens(scored[i:i + 64]) for i in range(0, len(scored), 64)], scored)
+    log.eval(settings.steps, report)
+    log.close()
     final = float(np.mean(losses[-50:])) if losses else None
     return {"steps": settings.steps, "train_states": len(states), "final_loss": final,
             **report}
@@ -433,11 +441,13 @@ def _score_heads(heads: PerceptionHeads, tokens: list, states: list) -> dict:
 
 
 def pretrain_checkpoint(settings: TowerPretraining, out: str | Path, init: str | None = None,
-                        spec: dict | None = None, progress: bool = True, grow: bool = False) -> dict:
+                        spec: dict | None = None, progress: bool = True, grow: bool = False,
+                        report_to: Sequence[str] = ()) -> dict:
     """Build (or load ``init``; with ``spec["vision"]`` its tower is replaced by a fresh
     one of that kind, or with ``grow`` grown into it keeping its weights,
     :func:`model.grow_vision_tower`), pre-train the tower, save a plain VLM checkpoint
-    to ``out`` (the start of ``train-vlm --init``) with ``vision_record.json`` beside it."""
+    to ``out`` (the start of ``train-vlm --init``) with ``vision_record.json`` beside it;
+    the curves go to ``out/metrics.jsonl`` and the reporters of ``report_to``."""
     import time
 
     from services.common.provenance import provenance
@@ -452,6 +462,7 @@ def pretrain_checkpoint(settings: TowerPretraining, out: str | Path, init: str |
         replace_vision_tower,
     )
 
+    log = TrainingLog(out, "vision", report_to)
     torch.manual_seed(settings.seed)
     spec = dict(spec or {})
     if grow and not (init and "vision" in spec):
@@ -468,7 +479,7 @@ def pretrain_checkpoint(settings: TowerPretraining, out: str | Path, init: str |
         tokenizer = build_tokenizer()
         processor, model = build_processor(tokenizer, tiny), build_tiny_model(tiny, tokenizer, seed=settings.seed)
     started = time.time()
-    report = pretrain_tower(model, processor, settings, progress)
+    report = pretrain_tower(model, processor, settings, progress, log)
     out = Path(out)
     VLMPolicy(model.eval(), processor, "pretraining").save(out)
     record = {"settings": {**settings.__dict__, "init": init, "spec": spec, "grow": grow}, **report,

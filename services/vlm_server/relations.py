@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -26,6 +27,7 @@ import torch
 from torch import nn
 
 from services.common.actions import COLORS
+from services.common.training_log import TrainingLog
 
 from .heights import GoalCases, HeightPretraining, goal_cases, predict_cases, train_reader_epochs
 from .perception import must_precede
@@ -86,7 +88,8 @@ def relation_scores(logits: torch.Tensor, data: PairCases) -> dict:
 
 
 def train_pair_reader(tower: ColorSlotVisionModel, processor, settings: RelationPretraining,
-                      resume: Path | None = None, progress: bool = True, stop: threading.Event | None = None) -> dict:
+                      resume: Path | None = None, progress: bool = True, stop: threading.Event | None = None,
+                      log: TrainingLog | None = None) -> dict:
     """Train ``tower.pair_reader`` in place; held-out scores after every epoch. With
     ``resume``, a point is written after every epoch and a run started again goes on
     from the last one."""
@@ -106,17 +109,19 @@ def train_pair_reader(tower: ColorSlotVisionModel, processor, settings: Relation
         reader, settings, len(train.precedes), resume, progress, "relations",
         lambda rows, flip: nn.functional.binary_cross_entropy_with_logits(reader(train.inputs(rows, flip)),
                                                                           train.precedes[rows]),
-        lambda: relation_scores(predict_cases(reader, scored.inputs, len(scored.precedes)), scored), stop)
+        lambda: relation_scores(predict_cases(reader, scored.inputs, len(scored.precedes)), scored), stop, log)
     return {"train_goals": len(train.goals.seeds), "train_pairs": len(train.precedes),
             "held_out_goals": len(scored.goals.seeds), "history": history,
             "final": history[-1] if history else None, "train_seconds": round(elapsed, 1)}
 
 
 def pretrain_relations_checkpoint(settings: RelationPretraining, out: str | Path, init: str,
-                                  progress: bool = True, stop: threading.Event | None = None) -> dict:
+                                  progress: bool = True, stop: threading.Event | None = None,
+                                  report_to: Sequence[str] = ()) -> dict:
     """Load ``init`` (a board-concepts checkpoint), train its pair reader, save the
     checkpoint to ``out`` with ``relations_record.json`` beside it. Resumable: each
-    epoch's point is kept under ``out/resume``."""
+    epoch's point is kept under ``out/resume``; the curves go to ``out/metrics.jsonl``
+    and the reporters of ``report_to``."""
     from services.common.provenance import provenance
 
     from .model import VLMPolicy
@@ -129,7 +134,8 @@ def pretrain_relations_checkpoint(settings: RelationPretraining, out: str | Path
                          + ("" if not isinstance(tower, ColorSlotVisionModel) else " without concepts"))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    report = train_pair_reader(tower, processor, settings, out / "resume", progress, stop)
+    report = train_pair_reader(tower, processor, settings, out / "resume", progress, stop,
+                               TrainingLog(out, "relations", report_to))
     tower.clear_token_cache()
     VLMPolicy(model.eval(), processor, "pretraining").save(out)
     record = {"settings": {**asdict(settings), "init": init}, **report, **provenance(),

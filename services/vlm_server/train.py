@@ -38,6 +38,7 @@ from services.common.resume import (
     restore_optimizer,
     write_resume_point,
 )
+from services.common.training_log import ROWS_KEY, TrainingLog
 from services.sim_worker.assembly.tasksets import HELD_OUT_FROM, is_held_out
 
 from .model import (
@@ -310,12 +311,17 @@ def build_model(config: TrainConfig):
     return model, processor
 
 
-def train(config: TrainConfig, progress: bool = True, stop: threading.Event | None = None) -> dict:
+def train(config: TrainConfig, progress: bool = True, stop: threading.Event | None = None,
+          report_to: Sequence[str] = ()) -> dict:
     """Train, save the checkpoint and its ``training_record.json``; returns the record.
     Resume points go to ``OUT/resume`` every ``checkpoint_every`` steps, and a rerun
     with the same configuration continues from the last one, on the same data order.
     Once ``stop`` is set the current optimizer step finishes, a resume point is
-    written and :class:`~services.common.resume.TrainingStopped` raised."""
+    written and :class:`~services.common.resume.TrainingStopped` raised. Every step's
+    loss and learning rates (``lm``, ``tower``) and the held-out metrics at the end go
+    to ``OUT/metrics.jsonl`` and the reporters of ``report_to``
+    (:mod:`services.common.training_log`)."""
+    log = TrainingLog(config.out, "vlm", report_to)
     torch.set_num_threads(config.threads)
     torch.set_flush_denormal(True)  # denormal activations made elementwise ops ~3x slower on CPU
     torch.manual_seed(config.seed)
@@ -352,6 +358,7 @@ def train(config: TrainConfig, progress: bool = True, stop: threading.Event | No
     groups = [{"params": [p for p in params if id(p) not in tower_ids]},
               {"params": [p for p in params if id(p) in tower_ids],
                "lr": config.tower_lr if config.tower_lr is not None else config.lr}]
+    group_names = [name for name, g in zip(("lm", "tower"), groups, strict=True) if g["params"]]
     groups = [g for g in groups if g["params"]]
     optimizer = torch.optim.AdamW(groups, lr=config.lr, weight_decay=config.weight_decay)
     steps_per_epoch = math.ceil(len(train_set) / config.batch_size)
@@ -368,13 +375,15 @@ def train(config: TrainConfig, progress: bool = True, stop: threading.Event | No
     resume = out / RESUME_DIR
     heads = nn.ModuleDict({name: module for name, module in (
         ("tower", perception[0] if perception is not None else None), ("readout", readout)) if module is not None})
-    first_step, losses, elapsed = _load_progress(resume, config, model, optimizer, scheduler, heads)
+    first_step, losses, elapsed, rows = _load_progress(resume, config, model, optimizer, scheduler, heads)
+    log.open(rows, total, asdict(config))
     batches = _batches(train_set, config.batch_size, config.seed)
     frames = FrameCache(processor)
     for _ in range(first_step):  # replay the data order up to the resume point
         next(batches)
     session_started = time.time()
     if stop is not None and stop.is_set():  # before the first step: the point there is (if any) stays
+        log.close()
         raise TrainingStopped(first_step, total, resume)
     bar = tqdm(range(first_step, total), desc="train-vlm", unit="step", disable=not progress,
                initial=first_step, total=total)
@@ -398,18 +407,21 @@ def train(config: TrainConfig, progress: bool = True, stop: threading.Event | No
                 loss = loss + config.perception_weight * extra
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
+        lrs = {name: g["lr"] for name, g in zip(group_names, optimizer.param_groups, strict=True)}
         optimizer.step()
         scheduler.step()
         optimizer.zero_grad(set_to_none=True)
         losses.append(float(loss.detach()))
+        log.step(step + 1, losses[-1], lrs)
         if step % 10 == 0:
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}", lr=f"{scheduler.get_last_lr()[0]:.2e}")
         stopping = stop is not None and stop.is_set()
         if stopping or (config.checkpoint_every and (step + 1) % config.checkpoint_every == 0 and step + 1 < total):
             _save_progress(resume, config, model, optimizer, scheduler, step + 1, losses,
-                           elapsed + time.time() - session_started, heads)
+                           elapsed + time.time() - session_started, heads, log.rows)
         if stopping:
             bar.close()
+            log.close()
             if perception is not None:
                 perception[1].close()
             raise TrainingStopped(step + 1, total, resume)
@@ -428,6 +440,8 @@ def train(config: TrainConfig, progress: bool = True, stop: threading.Event | No
         VLMPolicy(model.eval(), processor, "training").save(out)
     policy = VLMPolicy.load(out)  # score what was saved (fp16 weights)
     metrics = evaluate_accuracy(policy, [e for e in held_out if e.kind == "propose"][: config.eval_examples])
+    log.eval(total, metrics)
+    log.close()
     record = {
         "config": asdict(config),
         "data": {"train_examples": len(train_set), "held_out_examples": len(held_out),
@@ -517,31 +531,33 @@ def _perception_loss(heads, capture, batch: list[Example], labels: list):
 
 
 def _save_progress(resume: Path, config: TrainConfig, model, optimizer, scheduler, step: int,
-                   losses: list[float], elapsed: float, heads=None) -> None:
-    """Weights and optimizer moments as safetensors, the rest as JSON."""
+                   losses: list[float], elapsed: float, heads=None, metrics_rows: int = 0) -> None:
+    """Weights and optimizer moments as safetensors, the rest as JSON (with the rows
+    of ``OUT/metrics.jsonl`` written so far)."""
     tensors = {f"model.{k}": v.detach().contiguous() for k, v in model.state_dict().items()}
     if heads is not None:
         tensors.update({f"perception.{k}": v.detach().contiguous() for k, v in heads.state_dict().items()})
     moments, param_groups = optimizer_tensors(optimizer)
     write_resume_point(resume, {**tensors, **moments},
                        {"fingerprint": config.fingerprint(), "step": step, "losses": losses, "elapsed_s": elapsed,
-                        "param_groups": param_groups, "scheduler": scheduler.state_dict()})
+                        "param_groups": param_groups, "scheduler": scheduler.state_dict(), ROWS_KEY: metrics_rows})
 
 
 def _load_progress(resume: Path, config: TrainConfig, model, optimizer, scheduler, heads=None
-                   ) -> tuple[int, list[float], float]:
-    """(first step, losses so far, seconds trained so far); (0, [], 0) when there is
-    no resume point. A point written for another configuration is refused."""
+                   ) -> tuple[int, list[float], float, int]:
+    """(first step, losses so far, seconds trained so far, rows of ``OUT/metrics.jsonl``
+    before the point); (0, [], 0, 0) when there is no resume point. A point written for
+    another configuration is refused."""
     point = read_resume_point(resume, config.fingerprint())
     if point is None:
-        return 0, [], 0.0
+        return 0, [], 0.0, 0
     meta, tensors = point
     model.load_state_dict({k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")})
     if heads is not None:
         heads.load_state_dict({k[len("perception."):]: v for k, v in tensors.items() if k.startswith("perception.")})
     restore_optimizer(optimizer, tensors, meta["param_groups"])
     scheduler.load_state_dict(meta["scheduler"])
-    return int(meta["step"]), list(meta["losses"]), float(meta["elapsed_s"])
+    return int(meta["step"]), list(meta["losses"]), float(meta["elapsed_s"]), int(meta.get(ROWS_KEY, 0))
 
 
 def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: int = 8,

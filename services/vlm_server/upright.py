@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -26,6 +27,7 @@ import torch
 from torch import nn
 
 from services.common.actions import COLORS
+from services.common.training_log import TrainingLog
 from services.sim_worker.assembly.tasksets import HELD_OUT_FROM
 
 from .heights import predict_cases, reader_fingerprint, train_reader_epochs
@@ -106,8 +108,8 @@ def upright_scores(logits: torch.Tensor, data: UprightCases) -> dict:
 
 
 def train_upright_reader(tower: ColorSlotVisionModel, processor, settings: UprightPretraining,
-                         resume: Path | None = None, progress: bool = True, stop: threading.Event | None = None
-                         ) -> dict:
+                         resume: Path | None = None, progress: bool = True, stop: threading.Event | None = None,
+                         log: TrainingLog | None = None) -> dict:
     """Train ``tower.upright_reader`` in place; held-out scores after every epoch. With
     ``resume``, a point is written after every epoch and a run started again goes on
     from the last one."""
@@ -124,18 +126,20 @@ def train_upright_reader(tower: ColorSlotVisionModel, processor, settings: Uprig
         reader, settings, len(train.upright), resume, progress, "upright",
         lambda rows, flip: nn.functional.binary_cross_entropy_with_logits(reader(train.inputs(rows, flip)),
                                                                           train.upright[rows]),
-        lambda: upright_scores(predict_cases(reader, scored.inputs, len(scored.upright)), scored), stop)
+        lambda: upright_scores(predict_cases(reader, scored.inputs, len(scored.upright)), scored), stop, log)
     return {"train_states": len(fitted), "train_pieces": len(train.upright), "held_out_states": len(scored_states),
             "held_out_pieces": len(scored.upright), "history": history,
             "final": history[-1] if history else None, "train_seconds": round(elapsed, 1)}
 
 
 def pretrain_upright_checkpoint(settings: UprightPretraining, out: str | Path, init: str,
-                                progress: bool = True, stop: threading.Event | None = None) -> dict:
+                                progress: bool = True, stop: threading.Event | None = None,
+                                report_to: Sequence[str] = ()) -> dict:
     """Load ``init`` (a board-concepts checkpoint; one without an upright reader gets a
     fresh one), train the reader, save the checkpoint to ``out`` with
     ``upright_record.json`` beside it. Resumable: each epoch's point is kept under
-    ``out/resume``."""
+    ``out/resume``; the curves go to ``out/metrics.jsonl`` and the reporters of
+    ``report_to``."""
     from services.common.provenance import provenance
 
     from .model import VLMPolicy
@@ -152,7 +156,8 @@ def pretrain_upright_checkpoint(settings: UprightPretraining, out: str | Path, i
         tower.add_upright_reader(settings.channels, settings.crop)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    report = train_upright_reader(tower.eval(), processor, settings, out / "resume", progress, stop)
+    report = train_upright_reader(tower.eval(), processor, settings, out / "resume", progress, stop,
+                                  TrainingLog(out, "upright", report_to))
     tower.clear_token_cache()
     VLMPolicy(model.eval(), processor, "pretraining").save(out)
     record = {"settings": {**asdict(settings), "init": init, "grown": grown}, **report, **provenance(),

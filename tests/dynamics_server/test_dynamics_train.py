@@ -12,6 +12,7 @@ import pytest
 
 from orchestrator.cli import main
 from services.common.resume import TrainingStopped
+from services.common.training_log import read_metrics
 from services.dynamics_server import train as train_module
 from services.dynamics_server.data import load_transitions, split_by_board
 from services.dynamics_server.model import DynamicsModel
@@ -50,6 +51,21 @@ def test_training_lowers_the_losses_and_writes_a_record(transitions_dir, tmp_pat
     assert saved["model_version"] == record["model_version"] and saved["config"]["phase"] == "both"
     assert saved["libraries"]["diffusers"] and saved["machine"]["torch_cpu_capability"]
     assert not (tmp_path / "model" / "resume").exists()
+    # the curves: steps count on across the phases, each phase's held-out loss before and after it
+    rows = read_metrics(tmp_path / "model" / "metrics.jsonl")
+    assert rows[0]["event"] == "start" and rows[0]["trainer"] == "dynamics" and rows[0]["total_steps"] == 70
+    steps = [r for r in rows if "loss" in r]
+    assert [r["step"] for r in steps] == list(range(1, 71))
+    assert [(r["phase"], r["phase_step"]) for r in steps[29:31]] == [("vae", 30), ("unet", 1)]
+    assert [r["lr"] for r in steps if r["phase"] == "unet"][-1] < 2e-3  # cosine: the last step's below the peak
+    for name, phase in phases.items():
+        held = [r for r in rows if r.get("phase") == name and "eval" in r]
+        assert [r["eval"]["held_out_loss"] for r in held] == pytest.approx(
+            [phase["held_out_before"], phase["held_out_after"]]), name
+        assert np.mean([r["loss"] for r in steps if r["phase"] == name][-50:]) == pytest.approx(phase["final_loss"])
+    (imagined,) = [r for r in rows if "imagined" in r.get("eval", {})]
+    assert imagined["step"] == 70 and imagined["eval"]["imagined"]["psnr"] == pytest.approx(
+        record["held_out_imagined"]["imagined"]["psnr"])
     model = DynamicsModel.load(tmp_path / "model")
     assert model.pipeline.vae.config.scaling_factor == pytest.approx(phases["vae"]["scaling_factor"])
     assert model.imagine([scene(5, 5)], ["pick up red"], 2)[0].shape == (48, 48, 3)
@@ -91,6 +107,16 @@ def test_an_interrupted_run_resumes_to_the_same_weights(transitions_dir, tmp_pat
     assert (progress["phase"], progress["step"]) == ("unet", 13) and not (out / "training_record.json").exists()
     record = train(config(transitions_dir, out, **small), progress=False)
     assert record["phases"]["unet"]["steps"] == 16
+    # crashed after UNet step 12 (its row dropped: after the point at 10), stopped after 13: every step once,
+    # with the uninterrupted run's losses; each phase's held-out loss before and after once
+    resumed, straight = (read_metrics(path / "metrics.jsonl") for path in (out, reference))
+    assert [r["step"] for r in resumed if "loss" in r] == [r["step"] for r in straight if "loss" in r] == list(
+        range(1, 29))
+    assert [r["loss"] for r in resumed if "loss" in r] == pytest.approx([r["loss"] for r in straight if "loss" in r],
+                                                                         rel=1e-4)
+    assert [(r["phase"], r["phase_step"]) for r in resumed if "eval" in r] == [
+        ("vae", 0), ("vae", 8), ("unet", 0), ("unet", 16), ("decoder", 0), ("decoder", 4)]
+    assert [r["from_step"] for r in resumed if r.get("event") == "resume"] == [8 + 10, 8 + 13]
 
     image = scene(8, 20)
     a = DynamicsModel.load(reference).imagine([image], ["pick up red"], 2, seed=5)[0]

@@ -99,6 +99,28 @@ def test_expert_episode_record_and_filmstrip(api, prefix, tmp_path) -> None:
     assert again["steps"] == record["steps"]
 
 
+def test_episode_video_is_an_h264_mp4_of_its_frames_in_redis(api, prefix, tmp_path) -> None:
+    import imageio.v2 as imageio
+
+    episode_id = start_episode(api, mode="expert")
+    record = wait_done(api, "episodes", episode_id)
+    resp = httpx.get(f"{api}/v1/episodes/{episode_id}/video.mp4", params={"fps": 2}, timeout=60)
+    assert resp.status_code == 200 and resp.headers["content-type"] == "video/mp4", resp.text
+    path = tmp_path / "episode.mp4"
+    path.write_bytes(resp.content)
+    reader = imageio.get_reader(path, format="FFMPEG")
+    frames, meta = [f for f in reader], reader.get_meta_data()
+    reader.close()
+    assert len(frames) == record["num_steps"] + 1 and meta["codec"] == "h264" and meta["fps"] == 2.0
+    assert frames[0].shape[0] % 16 == 0 and frames[0].shape[1] % 16 == 0
+
+    EpisodeStore(REDIS_URL, prefix=prefix).save_episode("noframes", {**record, "episode_id": "noframes"})
+    resp = httpx.get(f"{api}/v1/episodes/noframes/video.mp4")
+    assert resp.status_code == 404 and "no frames" in resp.json()["error"], resp.text
+    resp = httpx.get(f"{api}/v1/episodes/{episode_id}/video.mp4", params={"fps": 0})
+    assert resp.status_code == 422 and resp.json()["detail"][0]["field"] == "query.fps", resp.text
+
+
 def test_random_episode_stops_at_max_steps(api) -> None:
     episode_id = start_episode(api, mode="random", max_steps=3, seed=3)  # seed 3 says "done" only at step 12
     record = wait_done(api, "episodes", episode_id)
@@ -122,7 +144,7 @@ def test_progress_is_stored_while_running(api) -> None:
 
 
 def test_unknown_ids_are_404(api) -> None:
-    for path in ("episodes/nope", "episodes/nope/filmstrip.png", "evaluations/nope"):
+    for path in ("episodes/nope", "episodes/nope/filmstrip.png", "episodes/nope/video.mp4", "evaluations/nope"):
         resp = httpx.get(f"{api}/v1/{path}")
         assert resp.status_code == 404 and "nope" in resp.json()["error"], (path, resp.text)
 

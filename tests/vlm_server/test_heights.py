@@ -6,6 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from services.common.training_log import TrainingLog, read_metrics
 from services.sim_worker.goal_renders import render_goal_shards
 from services.vlm_server.heights import HeightPretraining, goal_cases, pretrain_heights_checkpoint, train_height_reader
 from services.vlm_server.model import TinyLlavaSpec, VLMPolicy, build_processor, build_tiny_model, build_tokenizer
@@ -35,6 +36,13 @@ def test_the_reader_learns_from_goals_and_the_checkpoint_reads_tops(goals, tmp_p
     assert 0 <= final["order_on_related_pairs"] <= 1 and final["related_pairs"] > 0
     assert final["cases"] + final["hidden_colours"] == sum(len(goal_tops(s)) for s in range(900, 903))
     assert (tmp_path / "heights" / "heights_record.json").exists()
+    rows = read_metrics(tmp_path / "heights" / "metrics.jsonl")  # every step, each epoch's held-out order
+    per_epoch = -(-record["train_cases"] // 8)
+    assert [r["step"] for r in rows if "loss" in r] == list(range(1, 4 * per_epoch + 1))
+    assert {r["lr"] for r in rows if "loss" in r} == {3e-3}
+    held = [r for r in rows if "eval" in r]
+    assert [(r["step"], r["epoch"]) for r in held] == [(per_epoch * e, e) for e in (1, 2, 3, 4)]
+    assert [r["eval"]["order_on_related_pairs"] for r in held] == [h["order_on_related_pairs"] for h in history]
     policy = VLMPolicy.load(tmp_path / "heights")
     tower = policy.model.model.vision_tower
     assert tower.config.height_channels > 0
@@ -92,13 +100,14 @@ def test_a_stop_mid_epoch_writes_a_point_there_and_the_resumed_run_ends_as_one_n
     x, y = torch.randn(50, 4, generator=cases), torch.randn(50, 1, generator=cases)
     settings = HeightPretraining(["unused"], ["unused"], epochs=3, batch_size=8)  # 7 batches an epoch
 
-    def run(resume, stop=None):
+    def run(out, stop=None):
         torch.manual_seed(0)
         reader = torch.nn.Linear(4, 1)
         history, _ = train_reader_epochs(
-            reader, settings, 50, resume, False, "test",
+            reader, settings, 50, out / "resume", False, "test",
             lambda rows, flip: torch.nn.functional.mse_loss(reader(-x[rows] if flip else x[rows]), y[rows]),
-            lambda: {"held_out": round(torch.nn.functional.mse_loss(reader(x), y).item(), 6)}, stop)
+            lambda: {"held_out": round(torch.nn.functional.mse_loss(reader(x), y).item(), 6)}, stop,
+            TrainingLog(out, "test"))
         return reader.state_dict(), [{k: v for k, v in r.items() if k != "elapsed_s"} for r in history]
 
     expected, expected_history = run(tmp_path / "straight")
@@ -107,3 +116,10 @@ def test_a_stop_mid_epoch_writes_a_point_there_and_the_resumed_run_ends_as_one_n
     assert (stopped.value.step, stopped.value.total) == (7 + 3, 21)
     weights, history = run(tmp_path / "stopped")
     assert history == expected_history and all(torch.equal(expected[k], v) for k, v in weights.items())
+    # the curves of the stopped and resumed run: every step once, with the losses of the run never stopped
+    straight, resumed = (read_metrics(tmp_path / name / "metrics.jsonl") for name in ("straight", "stopped"))
+    assert [r["step"] for r in resumed if "loss" in r] == list(range(1, 22))
+    assert [r["loss"] for r in resumed if "loss" in r] == pytest.approx([r["loss"] for r in straight if "loss" in r])
+    assert [(r["step"], r["eval"]) for r in resumed if "eval" in r] == [
+        (7 * h["epoch"], {"held_out": h["held_out"]}) for h in expected_history]
+    assert [r["from_step"] for r in resumed if r.get("event") == "resume"] == [10]

@@ -6,10 +6,12 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 from services.common.actions import COLORS
+from services.common.training_log import read_metrics
 from services.sim_worker.assembly.generator import generate_board
 from services.vlm_server.perception import FACTS, PerceptionHeads, goal_tops, must_precede, state_labels
 
@@ -125,6 +127,12 @@ def test_tower_pretraining_trains_the_tower_and_writes_a_checkpoint(tmp_path):
     assert record["precedes"]["cases"] == held_out_states * n_colors * (n_colors - 1)
     assert 0 <= record["upright_off_goal"]["accuracy"] <= 1 and record["steps"] == 4
     assert 0 < record["height_order"]["cases"] <= record["precedes"]["cases"]
+    rows = read_metrics(tmp_path / "out" / "metrics.jsonl")  # every step's loss and learning rate, then held out
+    steps = [r for r in rows if "loss" in r]
+    assert [r["step"] for r in steps] == [1, 2, 3, 4] and steps[0]["lr"] == pytest.approx(2e-3 / 50)  # warm-up
+    assert np.mean([r["loss"] for r in steps]) == pytest.approx(record["final_loss"])
+    (held,) = [r for r in rows if "eval" in r]
+    assert held["step"] == 4 and held["eval"]["at_goal"]["accuracy"] == record["at_goal"]["accuracy"]
     saved = json.loads((tmp_path / "out" / "vision_record.json").read_text())
     assert saved["settings"]["spec"] == spec and "git_commit" in saved
     # the saved tower is the trained one: a fresh build of the same spec differs from it

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from services.common.actions import COLORS
+from services.common.training_log import read_metrics
 from services.sim_worker.goal_renders import load_goal_shards, render_goal_shards
 from services.vlm_server.heights import goal_cases
 from services.vlm_server.model import TinyLlavaSpec, VLMPolicy, build_processor, build_tiny_model, build_tokenizer
@@ -56,6 +57,10 @@ def test_the_reader_trains_resumes_and_the_checkpoint_reads_relations_on_goal_fr
     record = pretrain_relations_checkpoint(settings, tmp_path / "relations", str(goals / "concepts"), progress=False)
     assert record["train_goals"] == 8 and len(record["history"]) == 1
     assert 0 <= record["final"]["accuracy"] <= 1 and record["final"]["pairs"] > 0
+    rows = read_metrics(tmp_path / "relations" / "metrics.jsonl")
+    assert rows[0]["trainer"] == "relations" and [r["step"] for r in rows if "loss" in r] == list(
+        range(1, -(-record["train_pairs"] // 16) + 1))
+    assert [r["eval"]["accuracy"] for r in rows if "eval" in r] == [record["final"]["accuracy"]]
     policy = VLMPolicy.load(tmp_path / "relations")
     tower = policy.model.model.vision_tower.eval()
     again = train_pair_reader(tower, policy.processor, settings, tmp_path / "relations" / "resume", progress=False)

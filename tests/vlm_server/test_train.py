@@ -4,6 +4,7 @@ and serve with identical scores, accuracy against the expert's acceptable set.""
 from __future__ import annotations
 
 import json
+import math
 import re
 import time
 from collections import Counter
@@ -17,6 +18,7 @@ from PIL import Image
 
 from services.common.images import encode_image
 from services.common.settings import VLMServerSettings
+from services.common.training_log import read_metrics
 from services.vlm_server import prompts
 from services.vlm_server.app import create_vlm_app
 from services.vlm_server.model import ScoreRequest, VLMPolicy, candidates_for
@@ -108,6 +110,59 @@ def test_record_and_checkpoint(trained):
     assert saved["libraries"]["torch"] == torch.__version__
     assert saved["machine"]["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
     assert "git_commit" in saved
+
+
+def cosine_after_warmup(step: int, total: int, warmup: float = 0.03) -> float:
+    """train()'s learning-rate factor at optimizer step ``step`` (0-based)."""
+    ramp = max(1, int(warmup * total))
+    return (step + 1) / ramp if step < ramp else 0.5 * (1 + math.cos(math.pi * (step - ramp) / max(1, total - ramp)))
+
+
+def test_every_step_writes_its_loss_and_learning_rates_and_the_end_its_held_out_metrics(trained):
+    _, out, record = trained
+    rows = read_metrics(out / "metrics.jsonl")
+    assert rows[0]["event"] == "start" and rows[0]["trainer"] == "vlm" and rows[0]["total_steps"] == record["steps"]
+    assert rows[0]["config"] == record["config"]
+    steps = [r for r in rows if "loss" in r]
+    total = record["steps"]
+    assert [r["step"] for r in steps] == list(range(1, total + 1))
+    assert np.mean([r["loss"] for r in steps]) == pytest.approx(record["final_loss"], rel=1e-6)  # its last <= 50
+    for row in steps:
+        expected = 1e-3 * cosine_after_warmup(row["step"] - 1, total)
+        assert row["lr"] == pytest.approx({"lm": expected, "tower": expected}), row
+    (final,) = [r for r in rows if "eval" in r]
+    assert final["step"] == total and final["eval"]["accuracy"] == pytest.approx(record["held_out"]["accuracy"])
+    assert final["eval"]["states"] == record["held_out"]["states"] == 6
+    assert not (out / "resume").exists() and (out / "metrics.jsonl").exists()  # the curves outlive the run
+
+
+def test_train_vlm_reports_to_tensorboard_and_refuses_an_unknown_reporter(trained, tmp_path, capsys):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from orchestrator.cli import main
+
+    data, _, _ = trained
+    out = tmp_path / "tb"
+    spec = [x for k, v in SPEC.items() for x in ("--spec", f"{k}={v}")]
+    assert main(["train-vlm", "--data", str(data), "--out", str(out), "--epochs", "2", "--batch-size", "4",
+                 "--lr", "1e-3", "--tower-lr", "5e-4", "--eval-states", "2", "--threads", "1", "--quiet", *spec,
+                 "--report-to", "tensorboard"]) == 0
+    rows = [r for r in read_metrics(out / "metrics.jsonl") if "loss" in r]
+    events = EventAccumulator(str(out / "tensorboard"))
+    events.Reload()
+    loss = events.Scalars("loss")
+    assert [e.step for e in loss] == [r["step"] for r in rows] == [1, 2, 3, 4]
+    assert [e.value for e in loss] == pytest.approx([r["loss"] for r in rows], rel=1e-6)
+    factors = [cosine_after_warmup(s, 4) for s in range(4)]
+    assert [e.value for e in events.Scalars("lr/lm")] == pytest.approx([1e-3 * f for f in factors])
+    assert [e.value for e in events.Scalars("lr/tower")] == pytest.approx([5e-4 * f for f in factors])
+    (accuracy,) = events.Scalars("eval/accuracy")
+    record = json.loads((out / "training_record.json").read_text())
+    assert accuracy.step == 4 and accuracy.value == pytest.approx(record["held_out"]["accuracy"])
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        main(["train-vlm", "--data", str(data), "--out", str(out), "--report-to", "wandb"])
+    assert re.search(r"--report-to: invalid choice: 'wandb' \(choose from '?tensorboard'?\)", capsys.readouterr().err)
 
 
 def test_reload_and_reload_through_the_server_give_identical_scores(trained):
@@ -262,6 +317,12 @@ def test_an_interrupted_run_resumes_to_the_same_weights(trained, tmp_path, monke
     differ = {k: float(((straight[k].float() - resumed[k].float()).abs()
                         - 2e-3 * straight[k].float().abs()).max()) for k in straight}
     assert max(differ.values()) < 1e-5, {k: v for k, v in differ.items() if v >= 1e-5}
+    # the curves: step 7, written after the point at 6 before the crash, once; each step's loss the straight run's
+    straight_steps, resumed_rows = (read_metrics(tmp_path / name / "metrics.jsonl") for name in ("straight", "resumed"))
+    straight_steps, resumed_steps = ([r for r in rows if "loss" in r] for rows in (straight_steps, resumed_rows))
+    assert [r["step"] for r in resumed_steps] == [r["step"] for r in straight_steps] == list(range(1, 13))
+    assert [r["loss"] for r in resumed_steps] == pytest.approx([r["loss"] for r in straight_steps], rel=1e-4)
+    assert [r["from_step"] for r in resumed_rows if r.get("event") == "resume"] == [6]
 
     with pytest.raises(ValueError, match="another training configuration"):
         (tmp_path / "other").mkdir()

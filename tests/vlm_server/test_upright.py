@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from services.common.actions import COLORS
+from services.common.training_log import read_metrics
 from services.vlm_server.model import TinyLlavaSpec, VLMPolicy, build_processor, build_tiny_model, build_tokenizer
 from services.vlm_server.upright import UprightPretraining, train_upright_reader
 from services.vlm_server.vision import CONCEPT_FACTS, CONCEPTS, NUM_CLASSES
@@ -54,8 +55,13 @@ def test_the_reader_trains_resumes_and_reads_upright_of_the_pieces_off_the_goal(
     out = tmp_path / "upright"
     assert main(["pretrain-upright", "--data", data, "--held-out-data", data, "--held-out-from", "4", "--init", init,
                  "--out", str(out), "--states", "30", "--held-out-states", "10", "--epochs", "1", "--batch-size",
-                 "16", "--channels", "8", "--crop", "32", "--threads", "1", "--quiet"]) == 0
+                 "16", "--channels", "8", "--crop", "32", "--threads", "1", "--quiet",
+                 "--report-to", "tensorboard"]) == 0
     record = json.loads((out / "upright_record.json").read_text())
+    rows = read_metrics(out / "metrics.jsonl")
+    assert [r["step"] for r in rows if "loss" in r] == list(range(1, -(-record["train_pieces"] // 16) + 1))
+    assert [r["eval"]["accuracy"] for r in rows if "eval" in r] == [record["final"]["accuracy"]]
+    assert list((out / "tensorboard").glob("events.out.tfevents.*"))
     assert record["settings"]["grown"] and record["train_pieces"] > 0 and len(record["history"]) == 1
     final = record["final"]
     assert final["upright"]["cases"] + final["lying"]["cases"] == final["pieces"] == record["held_out_pieces"]

@@ -51,7 +51,7 @@ def test_the_loop_trains_evaluates_and_resumes_after_a_crash_without_enqueueing_
     settings = settings_for(tok, heartbeat_ttl_s=5)
     config = small_config(tmp_path / "runs" / f"loop-{tok}", checkpoint,
                           eval_modes=("propose", "reflect-sim", "reflect-diffusion"),
-                          dynamics_checkpoint=str(dynamics_checkpoint), tower_lr=2e-4)
+                          dynamics_checkpoint=str(dynamics_checkpoint), tower_lr=2e-4, report_to=("tensorboard",))
 
     def crash(iteration, phase):
         if phase == "enqueue":
@@ -89,6 +89,13 @@ def test_the_loop_trains_evaluates_and_resumes_after_a_crash_without_enqueueing_
     from services.vlm_server.model import VLMPolicy
 
     assert VLMPolicy.load(run / "iter_1" / "checkpoint").model_version.startswith("checkpoint@")
+    from orchestrator.training_curves import find_metrics
+    from services.common.training_log import read_metrics
+
+    (label, metrics), = find_metrics(run)  # the iteration's curves, in its checkpoint directory
+    steps = [r["step"] for r in read_metrics(metrics) if "loss" in r]
+    assert label == "iter 1" and steps == list(range(1, record["steps"] + 1))
+    assert list((run / "iter_1" / "checkpoint" / "tensorboard").glob("events.out.tfevents.*"))
     evaluation = json.loads((run / "iter_1" / "eval" / "summary.json").read_text())
     assert set(evaluation["modes"]) == {"propose", "reflect-sim", "reflect-diffusion"}
     assert all(m["failed"] == 0 for m in evaluation["modes"].values()), evaluation["modes"]

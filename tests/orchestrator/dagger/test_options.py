@@ -85,6 +85,7 @@ def every_option_argv(tmp_path) -> list[str]:
             "--image-size", "64", "--no-reflect-data", "--lora", "--lora-rank", "4", "--epochs", "2.5",
             "--batch-size", "4", "--lr", "0.001", "--tower-lr", "0", "--readout-weight", "0.5",
             "--train-threads", "2", "--max-examples", "9", "--expert-examples", "3", "--checkpoint-every", "50",
+            "--report-to", "tensorboard",
             "--held-out-from", "800", "--eval-examples", "4", "--eval-tasks", "1", "--eval-seeds", "2",
             "--eval-modes", "propose,reflect-sim", "--eval-modes", "reflect-diffusion", "--eval-max-steps", "2",
             "--eval-concurrency", "2", "--vlm-url", "http://127.0.0.1:1", "--sim-url", "http://127.0.0.1:2",
@@ -106,6 +107,12 @@ def test_a_config_from_the_command_line_makes_a_command_line_that_gives_it_again
     default = DaggerConfig.from_args(parser.parse_args(least))
     assert default.command() == shlex.join(["reflectvlm", "dagger", *least])  # only what differs from the defaults
     assert "reflect_rounds" not in default.to_json()  # a record without it is the default's: old runs resume
+    assert "report_to" not in default.to_json() and config.report_to == ("tensorboard",)
+    assert "report_to" in DaggerConfig.resumable_changes()  # a resumed run may report elsewhere
+    with pytest.raises(SystemExit):  # argparse: invalid choice, the valid ones named
+        parser.parse_args([*least, "--report-to", "wandb"])
+    with pytest.raises(ValueError, match=r"report_to must be one of tensorboard, got wandb"):
+        dataclasses.replace(default, report_to=("wandb",))
 
     eval_parser = subparser("dagger-eval")
     spec = EvalSpec.from_args(eval_parser.parse_args(

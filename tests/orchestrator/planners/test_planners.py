@@ -11,9 +11,9 @@ from orchestrator.episode import run_episode
 from orchestrator.planners import create_planner
 from orchestrator.planners.base import Observation, Planner, PlannerDecision, frame_digest
 from orchestrator.planners.mcts import Edge, Node, SearchTree
-from orchestrator.planners.vlm import situation_key
+from orchestrator.planners.vlm import situation_key, top_candidates
 from services.common.actions import legal_actions
-from services.common.schemas import PerceiveRequest, TaskSpec
+from services.common.schemas import ActionCandidate, PerceiveRequest, PolicyResponse, TaskSpec
 from services.sim_worker.simulator import Simulator
 from tests.orchestrator.scripted import PerceivingPolicy, ScriptedPolicy
 
@@ -337,3 +337,26 @@ def test_an_episode_tells_the_planner_what_it_did_in_each_situation_it_read(sim)
     assert [s.executed for s in record.steps] == [False, True, False, False]
     # only executed steps count, and only with a situation read
     assert seen == [[], [], [("s0", expert)], [("s0", expert)]]
+
+
+def test_top_candidates_are_the_answers_best_with_their_chances_among_its_candidates():
+    import math
+
+    answer = PolicyResponse(action="pick up red", model_version="m", latency_ms=1.0, candidates=[
+        ActionCandidate(action=a, logprob=math.log(p)) for a, p in
+        (("pick up red", 0.5), ("pick up blue", 0.25), ("insert red", 0.125), ("done", 0.125))])
+    top = top_candidates(answer, k=3)
+    assert [c["action"] for c in top] == ["pick up red", "pick up blue", "insert red"]
+    assert [c["prob"] for c in top] == pytest.approx([0.5, 0.25, 0.125], abs=1e-4)
+    assert top_candidates(PolicyResponse(action="done", model_version="m", latency_ms=1.0, candidates=[])) == []
+
+
+@pytest.mark.parametrize("mode", ["propose", "reflect-sim"])
+def test_a_step_record_keeps_the_proposals_and_the_reflections_best_candidates(sim, mode):
+    policy = ScriptedPolicy(lambda req: f"pick up {req.colors[0]}")
+    record = run_episode(sim, create_planner(mode, policy=policy, sim=sim, horizon=2), TaskSpec(seed=3), 0,
+                         max_steps=2)
+    step = record.steps[0]
+    assert step.candidates and step.candidates[0]["action"] == f"pick up {record.colors[0]}"
+    assert 0 < sum(c["prob"] for c in step.candidates) <= 1 + 1e-3
+    assert bool(step.reflection_candidates) == (mode == "reflect-sim")
