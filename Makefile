@@ -6,8 +6,9 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.reflectvlm-installed
 APT_PACKAGES := redis-server libegl1 libgl1-mesa-dri libegl-mesa0 docker-compose
-# Only the tests need these: the viewer's pages are driven in a headless browser.
-TEST_APT_PACKAGES := chromium chromium-driver
+# Only the tests need these: the viewer's pages are driven in a headless browser, and the
+# Kubernetes manifests are rendered with kubectl (Debian's, where no other kubectl is installed).
+TEST_APT_PACKAGES := chromium chromium-driver $(if $(shell command -v kubectl),,kubernetes-client)
 # Headless MuJoCo rendering (EGL; Mesa's software renderer where there is no GPU).
 MUJOCO_GL ?= egl
 export MUJOCO_GL

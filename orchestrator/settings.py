@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
@@ -265,6 +265,10 @@ class WorkerSettings(ServiceCallSettings):
         return env
 
 
+# How the zero-shot planner constrains the answer (vLLM's field names; "none": free text)
+ChoiceField = Literal["none", "guided_choice", "structured_outputs"]
+
+
 class ZeroShotSettings(BaseSettings):
     """The zero-shot VLM endpoint (``REFLECTVLM_ZERO_SHOT_*``)."""
 
@@ -282,6 +286,12 @@ class ZeroShotSettings(BaseSettings):
     temperature: float = Field(0.0, ge=0, le=2, description="sampling temperature (the paper: 0)")
     retries: int = Field(4, ge=0, le=20, description="retries after a connection error, 429 or 503")
     backoff_s: float = Field(0.5, ge=0, le=60, description="first retry delay in seconds (doubles each retry)")
+    choice_field: ChoiceField = Field(
+        "none",
+        description="send the board's legal actions as a constrained choice list, so the endpoint answers one: "
+        "guided_choice (vLLM before 0.12, our vlm_server), structured_outputs ({\"choice\": [...]}, vLLM 0.12 "
+        "and later, our vlm_server); none: free text, read leniently (the paper's baseline; OpenAI's API)",
+    )
 
     @field_validator("api_key", mode="before")
     @classmethod

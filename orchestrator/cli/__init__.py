@@ -1,4 +1,4 @@
-"""``reflectvlm``: serve a service, run a batch evaluation, collect data, train, run DAgger.
+"""``reflectvlm``: serve a service, run a batch evaluation, collect and export data, train, run DAgger.
 Thin: each subcommand group's module parses, then calls."""
 
 from __future__ import annotations

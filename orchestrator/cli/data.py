@@ -1,5 +1,6 @@
 """The data commands: ``collect`` (expert rollouts into LLaVA examples), ``render-goals``,
-``collect-transitions`` (the dynamics model's data)."""
+``collect-transitions`` (the dynamics model's data), ``export-lerobot`` (collected data as a
+LeRobot dataset)."""
 
 from __future__ import annotations
 
@@ -120,6 +121,24 @@ def _collect_transitions(args: argparse.Namespace) -> int:
     return signals.exit_code or (1 if run["failures"] else 0)
 
 
+def _export_lerobot(args: argparse.Namespace) -> int:
+    from ..data.lerobot import LeRobotExport, export_lerobot
+
+    try:
+        request = LeRobotExport(data_dir=Path(args.data), out_dir=Path(args.out), overwrite=args.overwrite,
+                                data_file_mb=args.data_file_mb, chunk_size=args.chunk_size)
+        summary = export_lerobot(request, progress=not args.quiet)
+    except (ValueError, FileNotFoundError) as exc:
+        raise SystemExit(f"export-lerobot: {exc}") from exc
+    print(f"exported {summary['episodes']} episodes ({summary['episodes_successful']} successful), "
+          f"{summary['frames']} frames, {summary['tasks']} tasks from the {summary['kind']} {args.data}")
+    print(f"wrote a LeRobot {summary['codebase_version']} dataset at {args.out} "
+          f"({len(summary['data_files'])} data file(s))")
+    print(f"push it with: huggingface-cli upload <user>/<name> {args.out} --repo-type dataset  (`hf upload` with "
+          f"huggingface_hub 1.0 or later), then tag it {summary['codebase_version']} (docs/vlm.md, the LeRobot export)")
+    return 0
+
+
 def add_commands(sub) -> None:
     co = sub.add_parser("collect", help="roll out the expert and build the LLaVA training set")
     co.add_argument("--tasks", default="train", help="task set: train, eval<N>, seeds:<a>-<b>")
@@ -168,3 +187,14 @@ def add_commands(sub) -> None:
     ct.add_argument("--sim-url", action="append", help="sim worker URL(s); default: a simulator in each worker")
     ct.add_argument("--quiet", action="store_true", help="no progress bar")
     ct.set_defaults(func=_collect_transitions)
+
+    lr = sub.add_parser("export-lerobot", help="write collected expert or DAgger data as a LeRobot dataset "
+                        "(codebase v3.0: meta/, data/ parquet with the frames embedded)")
+    lr.add_argument("data", help="a collect output, a DAgger job, or a DAgger run, iteration or rollouts directory")
+    lr.add_argument("--out", required=True, help="the dataset's directory (new or empty)")
+    lr.add_argument("--overwrite", action="store_true", help="replace a LeRobot dataset already at --out")
+    lr.add_argument("--data-file-mb", type=float, default=100.0,
+                    help="a data parquet file takes episodes until the next would pass this size")
+    lr.add_argument("--chunk-size", type=int, default=1000, help="data files per chunk directory")
+    lr.add_argument("--quiet", action="store_true", help="no progress bar")
+    lr.set_defaults(func=_export_lerobot)

@@ -6,7 +6,11 @@ resized to 336x336, temperature 0.
 
 The answer is free text, so it is read leniently (:func:`parse_answer`); an answer
 with no legal action for this board is a spent step (``PlannerDecision.invalid``),
-as the paper counts it. Only ``httpx`` is needed at run time.
+as the paper counts it. With ``choice_field`` set (``REFLECTVLM_ZERO_SHOT_CHOICE_FIELD``)
+the request also carries the board's legal actions as a constrained choice list
+(vLLM's ``guided_choice`` or ``structured_outputs.choice``, both of which our
+vlm_server answers by scoring), so a server that honours it answers a legal action.
+Only ``httpx`` is needed at run time.
 """
 
 from __future__ import annotations
@@ -154,12 +158,18 @@ class ZeroShotPlanner(Planner):
         side = self.settings.image_side
         images = [resize_image(obs.goal_image, side), resize_image(obs.image, side)]
         content = chat_content(zero_shot_prompt(obs.history, obs.colors), images)
-        return {
+        body: dict[str, Any] = {
             "model": self.settings.model,
             "messages": [{"role": "user", "content": content}],
             "temperature": self.settings.temperature,
             "max_tokens": self.settings.max_tokens,
         }
+        choices = legal_actions(obs.colors)
+        if self.settings.choice_field == "guided_choice":
+            body["guided_choice"] = choices
+        elif self.settings.choice_field == "structured_outputs":
+            body["structured_outputs"] = {"choice": choices}
+        return body
 
     def act(self, obs: Observation) -> PlannerDecision:
         started = time.perf_counter()

@@ -286,6 +286,10 @@ MAX_REFLECT_PLAN = 10
 MAX_TOP_K = 64
 MAX_CHAT_TOKENS = 512
 MAX_CHAT_MESSAGES = 64
+MAX_GUIDED_CHOICES = 64  # every choice is scored in one pass (a board has at most 33 legal actions)
+MAX_GUIDED_CHOICE_CHARS = MAX_ACTION_CHARS
+MAX_GUIDED_TOTAL_CHARS = 2048  # all choices together: their tokens are one sequence in that pass
+UNSUPPORTED_GUIDES = ("guided_json", "guided_regex", "guided_grammar")  # vLLM's other guided-decoding fields
 
 
 def check_colors(value: Any) -> list[str]:
@@ -436,31 +440,59 @@ class ChatMessage(BaseModel):
     content: str | list[ChatContentPart] | None = None
 
 
+class ChatStreamOptions(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+
+    include_usage: bool = Field(False, description="send a last chunk with the usage (and choices: [])")
+
+
+GUIDED_CHOICE_SCHEMA = {"type": "array", "items": {"type": "string", "minLength": 1, "pattern": r"\S",
+                                                   "maxLength": MAX_GUIDED_CHOICE_CHARS},
+                        "minItems": 1, "maxItems": MAX_GUIDED_CHOICES, "uniqueItems": True}
+
+
 class ChatCompletionRequest(BaseModel):
-    """``POST /v1/chat/completions``: greedy decoding; ``temperature`` is accepted and ignored."""
+    """``POST /v1/chat/completions``: greedy decoding; ``temperature`` is accepted and ignored.
+    With ``guided_choice`` (or ``structured_outputs.choice``) the answer is exactly one
+    of the choices: each is scored under the model as the legal actions are, the best
+    one answered. ``stream=true`` answers server-sent events of chat.completion.chunk."""
 
     model_config = ConfigDict(extra="ignore", allow_inf_nan=False)
 
     model: str = Field(description="any name; the answer names the model actually served")
     messages: list[ChatMessage] = Field(min_length=1, max_length=MAX_CHAT_MESSAGES)
-    max_tokens: int | None = Field(None, ge=1, le=MAX_CHAT_TOKENS, description="new tokens at most (default 16)")
+    max_tokens: int | None = Field(
+        None, ge=1, le=MAX_CHAT_TOKENS, description="new tokens at most (default 16; a guided choice is never cut)")
     max_completion_tokens: int | None = Field(None, ge=1, le=MAX_CHAT_TOKENS, description="alias of max_tokens")
     temperature: float | None = Field(None, ge=0, le=2, description="accepted and ignored (decoding is greedy)")
     n: int = Field(1, description="only 1 is supported")
-    stream: bool = Field(False, description="streaming is not supported")
+    stream: bool = Field(False, description="answer server-sent events (chat.completion.chunk, then [DONE])")
+    stream_options: ChatStreamOptions | None = Field(None, description="with stream: include_usage")
+    # checked by the server (services.vlm_server.service.chat_choices), so that a bad list is
+    # a 422 whose "error" says what was expected and what came, as OpenAI clients show it
+    guided_choice: Any = Field(
+        None, description=f"vLLM's extra field: the answer is exactly one of these (1 to {MAX_GUIDED_CHOICES} "
+        f"distinct strings, each at most {MAX_GUIDED_CHOICE_CHARS} characters, {MAX_GUIDED_TOTAL_CHARS} in all), "
+        "chosen by the model's scores",
+        json_schema_extra=GUIDED_CHOICE_SCHEMA)
+    structured_outputs: dict[str, Any] | None = Field(
+        None, description="vLLM's newer form: {\"choice\": [...]} is guided_choice; nothing else is supported")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_other_guides(cls, value: Any) -> Any:
+        if isinstance(value, dict):
+            given = [k for k in UNSUPPORTED_GUIDES if value.get(k) is not None]
+            if given:
+                raise ValueError(f"{', '.join(given)} is not supported: the only constrained decoding here is "
+                                 "guided_choice (a list of strings)")
+        return value
 
     @field_validator("n")
     @classmethod
     def _one_choice(cls, value: int) -> int:
         if value != 1:
             raise ValueError(f"only n=1 is supported, got n={value}")
-        return value
-
-    @field_validator("stream")
-    @classmethod
-    def _no_stream(cls, value: bool) -> bool:
-        if value:
-            raise ValueError("streaming is not supported: send stream=false (or leave it out)")
         return value
 
 
@@ -490,6 +522,30 @@ class ChatCompletionResponse(ResponseModel):
     usage: ChatUsage
 
 
+class ChatDelta(ResponseModel):
+    role: Literal["assistant"] | None = None
+    content: str | None = None
+
+
+class ChatChunkChoice(ResponseModel):
+    index: int = 0
+    delta: ChatDelta
+    finish_reason: str | None = None
+
+
+class ChatCompletionChunk(ResponseModel):
+    """One server-sent event of a streamed chat (``data: {...}``; the stream ends with
+    ``data: [DONE]``): the role first, then the content in pieces, then ``finish_reason``,
+    then (``stream_options.include_usage``) the usage with ``choices: []``."""
+
+    id: str
+    object: Literal["chat.completion.chunk"] = "chat.completion.chunk"
+    created: int
+    model: str
+    choices: list[ChatChunkChoice]
+    usage: ChatUsage | None = None
+
+
 class ModelCard(ResponseModel):
     id: str
     object: Literal["model"] = "model"
@@ -517,19 +573,26 @@ class ReloadResponse(ResponseModel):
 
 __all__ += [
     "MAX_CHAT_TOKENS",
+    "MAX_GUIDED_CHOICES",
+    "MAX_GUIDED_CHOICE_CHARS",
+    "MAX_GUIDED_TOTAL_CHARS",
     "MAX_HISTORY_ACTIONS",
     "MAX_REFLECT_PLAN",
     "MAX_TOP_K",
     "ActionCandidate",
     "BoardColors",
     "ChatChoice",
+    "ChatChunkChoice",
+    "ChatCompletionChunk",
     "ChatCompletionRequest",
     "ChatCompletionResponse",
     "ChatContentPart",
+    "ChatDelta",
     "ChatImagePart",
     "ChatImageURL",
     "ChatMessage",
     "ChatResponseMessage",
+    "ChatStreamOptions",
     "ChatTextPart",
     "ChatUsage",
     "ModelCard",

@@ -6,7 +6,10 @@ models and call :mod:`.service` and the batcher (:mod:`services.common.model_app
   full queue is a 503 with ``Retry-After``).
 * ``POST /v1/chat/completions``, ``GET /v1/models``: an OpenAI-compatible subset. A
   chat waits in the same bounded queue as the score requests (full: 503 +
-  ``Retry-After``); a prompt over ``max_prompt_chars`` is a 413.
+  ``Retry-After``); a prompt over ``max_prompt_chars`` is a 413. ``guided_choice``
+  (vLLM's extra field) makes it a score request over those choices; ``stream=true``
+  sends the answer as server-sent events (:func:`sse_events`), every error before
+  the first event being an ordinary JSON error.
 * ``POST /admin/reload``: load another checkpoint and swap it in; on failure the old
   one keeps serving.
 
@@ -17,20 +20,19 @@ once and ``/readyz`` is 503 (with the reason) until the model is loaded and warm
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import time
-import uuid
+from collections.abc import AsyncIterator, Iterable
 
 from fastapi import FastAPI, Request
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, StreamingResponse
+from pydantic import BaseModel
 
 from services.common.model_app import INVALID, UNAVAILABLE, ModelApp
 from services.common.schemas import (
-    ChatChoice,
     ChatCompletionRequest,
     ChatCompletionResponse,
-    ChatResponseMessage,
-    ChatUsage,
     ErrorResponse,
     ModelCard,
     ModelList,
@@ -48,8 +50,11 @@ from .service import (
     ChatInputError,
     GenerateRequest,
     PromptTooLong,
+    answer_pieces,
+    chat_chunks,
     chat_inputs,
-    count_tokens,
+    chat_response,
+    chat_score_request,
     load_policy,
     perceive_response,
     policy_response,
@@ -62,7 +67,26 @@ from .service import (
 
 OWNER = "reflectvlm"
 TOO_LONG = {413: {"model": ErrorResponse, "description": "the prompt is longer than the server's limit"}}
+SSE_SCHEMA = {"type": "string", "description": "'data: <chat.completion.chunk JSON>' events, then 'data: [DONE]'"}
+STREAM = {200: {"content": {"text/event-stream": {"schema": SSE_SCHEMA}},
+                "description": "a completion; with stream=true, server-sent events: chat.completion.chunk "
+                               "objects, then [DONE]"}}
+SSE_HEADERS = {"Cache-Control": "no-cache", "X-Accel-Buffering": "no"}  # no proxy buffering of the events
 logger = logging.getLogger("reflectvlm.vlm")
+
+
+async def sse_events(chunks: Iterable[BaseModel]) -> AsyncIterator[str]:
+    """``chunks`` as server-sent events, ended by ``data: [DONE]``. An error while
+    streaming (the status line is gone) is one last ``data: {"error": ...}`` event
+    before ``[DONE]``, so a client sees why rather than a cut connection."""
+    try:
+        for chunk in chunks:
+            yield f"data: {chunk.model_dump_json()}\n\n"
+    except Exception as exc:
+        logger.error("chat stream failed after it started", exc_info=True)
+        error = {"message": f"the stream failed: {type(exc).__name__}: {exc}", "type": "internal_error"}
+        yield f"data: {json.dumps({'error': error})}\n\n"
+    yield "data: [DONE]\n\n"
 
 
 def create_vlm_app(settings: VLMServerSettings | None = None, policy: VLMPolicy | None = None) -> FastAPI:
@@ -128,25 +152,31 @@ def create_vlm_app(settings: VLMServerSettings | None = None, policy: VLMPolicy 
         return perceive_response(result.value, req.colors, result.model_version, time.perf_counter() - started)
 
     @app.post("/v1/chat/completions", response_model=ChatCompletionResponse, tags=["openai"],
-              responses={**INVALID, **TOO_LONG, **UNAVAILABLE})
-    async def chat_completions(req: ChatCompletionRequest) -> ChatCompletionResponse:
-        """OpenAI-compatible chat (greedy, no streaming, one choice). Images come as
-        ``image_url`` data URLs; the text of the user messages is the prompt. Chats
-        wait in the same bounded queue as propose and reflect."""
+              responses={**STREAM, **INVALID, **TOO_LONG, **UNAVAILABLE})
+    async def chat_completions(req: ChatCompletionRequest):
+        """OpenAI-compatible chat (greedy, one choice). Images come as ``image_url``
+        data URLs; the text of the user messages is the prompt. With ``guided_choice``
+        the answer is the best of those choices, scored as ``/v1/propose`` scores the
+        legal actions. ``stream=true``: server-sent ``chat.completion.chunk`` events
+        (role, the answer token by token, ``finish_reason``, the usage with
+        ``stream_options.include_usage``), then ``data: [DONE]``. Chats wait in the
+        same bounded queue as propose and reflect."""
         current = serving()
         inputs = await asyncio.to_thread(chat_inputs, req, settings.image_max_side, settings.max_prompt_chars)
-        result = await server.submit(GenerateRequest(inputs.prompt, inputs.images, inputs.max_new_tokens))
-        content = result.value
-        prompt_tokens, completion_tokens = await asyncio.to_thread(
-            lambda: (count_tokens(current, inputs.prompt), count_tokens(current, content) if content else 0))
-        return ChatCompletionResponse(
-            id=f"chatcmpl-{uuid.uuid4().hex}",
-            created=int(time.time()),
-            model=result.model_version,
-            choices=[ChatChoice(index=0, message=ChatResponseMessage(content=content), finish_reason="stop")],
-            usage=ChatUsage(prompt_tokens=prompt_tokens, completion_tokens=completion_tokens,
-                            total_tokens=prompt_tokens + completion_tokens),
-        )
+        if inputs.choices is None:
+            result = await server.submit(GenerateRequest(inputs.prompt, inputs.images, inputs.max_new_tokens))
+            content = result.value
+        else:
+            result = await server.submit(chat_score_request(inputs))
+            content = result.ranked[0][0]
+        reply, pieces = await asyncio.to_thread(
+            lambda: (chat_response(current, inputs.prompt, content, result.model_version),
+                     answer_pieces(current, content) if req.stream else []))
+        if not req.stream:
+            return reply
+        include_usage = bool(req.stream_options and req.stream_options.include_usage)
+        return StreamingResponse(sse_events(chat_chunks(reply, pieces, include_usage)),
+                                 media_type="text/event-stream", headers=SSE_HEADERS)
 
     @app.get("/v1/models", response_model=ModelList, tags=["openai"], responses=UNAVAILABLE)
     def models() -> ModelList:

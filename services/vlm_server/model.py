@@ -460,9 +460,10 @@ class VLMPolicy:
             return self._score(list(requests))
 
     def _score(self, requests: list[ScoreRequest]) -> list[list[tuple[str, float]]]:
+        images = [[_to_pil(im) for im in r.images] for r in requests]
         inputs = self.processor(
             text=[r.prompt for r in requests],
-            images=[[_to_pil(im) for im in r.images] for r in requests],
+            images=images if any(images) else None,  # a batch of text-only prompts (a guided chat) has none
             return_tensors="pt",
             padding=True,
             padding_side="left",

@@ -8,7 +8,10 @@ and back. No HTTP here: errors are :class:`ActionError` / :class:`ImageError` /
   prompt, every legal action as a candidate.
 * :func:`chat_inputs` turns OpenAI chat messages into one prompt with an image
   token where each image was (refusing one over the prompt limit before any image
-  is decoded).
+  is decoded); :func:`chat_score_request` makes a chat with a ``guided_choice`` list
+  a :class:`ScoreRequest` (its choices scored as the legal actions are);
+  :func:`chat_response` / :func:`chat_chunks` give the answer as one completion or
+  as the chunks of a stream, :func:`answer_pieces` cutting its text at token starts.
 * :func:`run_batch` is what the batcher runs: the score requests of a batch in one
   forward pass, the :class:`ReadRequest` frames of ``/v1/perceive`` through the vision
   tower together, each :class:`GenerateRequest` (a chat) on its own, so all of them
@@ -18,6 +21,7 @@ and back. No HTTP here: errors are :class:`ActionError` / :class:`ImageError` /
 from __future__ import annotations
 
 import time
+import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,9 +33,19 @@ import torch
 from services.common.actions import ActionError, normalize_action
 from services.common.images import ImageError, data_url_to_payload, decode_image
 from services.common.schemas import (
+    MAX_GUIDED_CHOICE_CHARS,
+    MAX_GUIDED_CHOICES,
+    MAX_GUIDED_TOTAL_CHARS,
     ActionCandidate,
+    ChatChoice,
+    ChatChunkChoice,
+    ChatCompletionChunk,
     ChatCompletionRequest,
+    ChatCompletionResponse,
+    ChatDelta,
     ChatImagePart,
+    ChatResponseMessage,
+    ChatUsage,
     ImagePayload,
     PerceiveRequest,
     PerceiveResponse,
@@ -130,6 +144,7 @@ class ChatInputs:
     prompt: str
     images: list[np.ndarray]
     max_new_tokens: int
+    choices: list[str] | None = None  # guided_choice: the answer is the best of these
 
 
 def chat_inputs(req: ChatCompletionRequest, max_side: int, max_prompt_chars: int | None = None) -> ChatInputs:
@@ -137,7 +152,9 @@ def chat_inputs(req: ChatCompletionRequest, max_side: int, max_prompt_chars: int
     each image part is (parts joined by a space, messages by a newline). Only
     ``data:image/png;base64`` URLs are accepted: nothing is fetched. A prompt whose
     text (image tokens not counted) is longer than ``max_prompt_chars`` is a
-    :class:`PromptTooLong`, raised before any image is decoded."""
+    :class:`PromptTooLong`, raised before any image is decoded. The ``guided_choice``
+    list is checked first (:func:`chat_choices`)."""
+    choices = chat_choices(req)
     messages, image_urls = [], []
     for m_index, message in enumerate(req.messages):
         if message.role != "user" or message.content is None:
@@ -178,7 +195,7 @@ def chat_inputs(req: ChatCompletionRequest, max_side: int, max_prompt_chars: int
             raise ImageError(f"{where}: {exc}") from exc
         images.append(decode_field(payload, f"{where}.image_url", max_side))
     max_tokens = req.max_completion_tokens or req.max_tokens or DEFAULT_CHAT_TOKENS
-    return ChatInputs(prompt, images, max_tokens)
+    return ChatInputs(prompt, images, max_tokens, choices)
 
 
 @dataclass
@@ -188,6 +205,116 @@ class GenerateRequest:
     prompt: str
     images: list[np.ndarray]
     max_new_tokens: int
+
+
+GUIDED_CHOICE_EXPECTED = (f"expected a list of 1 to {MAX_GUIDED_CHOICES} distinct strings, each with some text and "
+                          f"at most {MAX_GUIDED_CHOICE_CHARS} characters, {MAX_GUIDED_TOTAL_CHARS} in all, "
+                          "e.g. [\"pick up red\", \"insert blue\"]")
+
+
+def check_guided_choice(value: Any, name: str = "guided_choice") -> list[str]:
+    """A constrained choice list (vLLM's ``guided_choice``), kept exactly as given;
+    anything else is a :class:`ChatInputError` saying what was expected and what came."""
+    def refuse(where: str, got: str) -> ChatInputError:
+        return ChatInputError(f"{where}: {GUIDED_CHOICE_EXPECTED}; got {got}")
+
+    if not isinstance(value, list):
+        got = "a string (put it in a list)" if isinstance(value, str) else f"{type(value).__name__} {value!r:.80}"
+        raise refuse(name, got)
+    if not value:
+        raise refuse(name, "an empty list")
+    if len(value) > MAX_GUIDED_CHOICES:
+        raise refuse(name, f"{len(value)} choices")
+    for i, choice in enumerate(value):
+        if not isinstance(choice, str):
+            raise refuse(f"{name}[{i}]", f"{type(choice).__name__} {choice!r:.80}")
+        if not choice.strip():
+            raise refuse(f"{name}[{i}]", f"{choice!r} (no text)")
+        if len(choice) > MAX_GUIDED_CHOICE_CHARS:
+            raise refuse(f"{name}[{i}]", f"{len(choice)} characters")
+    total = sum(len(choice) for choice in value)
+    if total > MAX_GUIDED_TOTAL_CHARS:
+        raise refuse(name, f"{total} characters in all")
+    dupes = sorted({c for c in value if value.count(c) > 1})
+    if dupes:
+        raise refuse(name, f"{', '.join(repr(c)[:80] for c in dupes[:5])} more than once")
+    return list(value)
+
+
+def chat_choices(req: ChatCompletionRequest) -> list[str] | None:
+    """The chat's constrained choice list: ``guided_choice`` or vLLM's newer
+    ``structured_outputs.choice`` (checked by :func:`check_guided_choice`); ``None``
+    when neither is given (free greedy generation)."""
+    guided = None if req.guided_choice is None else check_guided_choice(req.guided_choice)
+    structured = req.structured_outputs or {}
+    other = sorted(k for k, v in structured.items() if k != "choice" and v is not None)
+    if other:
+        raise ChatInputError(f"structured_outputs: only 'choice' (a list of strings) is supported, got "
+                             f"{', '.join(repr(k) for k in other)}")
+    choice = structured.get("choice")
+    alternative = None if choice is None else check_guided_choice(choice, "structured_outputs.choice")
+    if guided is not None and alternative is not None and guided != alternative:
+        raise ChatInputError("guided_choice and structured_outputs.choice differ: send one of them")
+    return guided if guided is not None else alternative
+
+
+def chat_score_request(inputs: ChatInputs) -> ScoreRequest:
+    """A chat whose answer must be one of its ``choices`` (``guided_choice``): the same
+    constrained scoring as ``/v1/propose``, the chat's prompt and images, the choices
+    as the candidates (the answer: the best one, whole; ``max_tokens`` does not cut it)."""
+    if not inputs.choices:
+        raise ValueError("a chat score request needs the chat's choices (guided_choice)")
+    return ScoreRequest(inputs.prompt, inputs.images, list(inputs.choices))
+
+
+def chat_response(policy: VLMPolicy, prompt: str, content: str, model_version: str) -> ChatCompletionResponse:
+    """The chat completion answering ``content`` to ``prompt`` (tokens counted under ``policy``)."""
+    prompt_tokens = count_tokens(policy, prompt)
+    completion_tokens = count_tokens(policy, content) if content else 0
+    return ChatCompletionResponse(
+        id=f"chatcmpl-{uuid.uuid4().hex}",
+        created=int(time.time()),
+        model=model_version,
+        choices=[ChatChoice(index=0, message=ChatResponseMessage(content=content), finish_reason="stop")],
+        usage=ChatUsage(prompt_tokens=prompt_tokens, completion_tokens=completion_tokens,
+                        total_tokens=prompt_tokens + completion_tokens),
+    )
+
+
+def answer_pieces(policy: VLMPolicy, text: str) -> list[str]:
+    """``text`` cut where its tokens start (under the policy's tokenizer), so a stream
+    sends it token by token; the pieces always join to ``text``. A tokenizer that
+    gives no offsets sends it whole."""
+    if not text:
+        return []
+    try:
+        offsets = policy.tokenizer(text, add_special_tokens=False, return_offsets_mapping=True)["offset_mapping"]
+    except (NotImplementedError, KeyError, TypeError, ValueError):  # a slow tokenizer has no offsets
+        return [text]
+    starts = [int(start) for start, _ in offsets[1:]]  # text before the second token goes with the first
+    cuts = sorted({0, len(text), *(start for start in starts if 0 < start < len(text))})
+    return [text[a:b] for a, b in zip(cuts, cuts[1:], strict=False)]
+
+
+def chat_chunks(response: ChatCompletionResponse, pieces: Sequence[str],
+                include_usage: bool = False) -> list[ChatCompletionChunk]:
+    """``response`` as the chunks of a stream (OpenAI's chat.completion.chunk): the
+    role, one chunk per piece of the content, ``finish_reason``, and with
+    ``include_usage`` a last chunk with the usage and no choices."""
+    choice = response.choices[0]
+
+    def chunk(delta: ChatDelta | None, finish_reason: str | None = None) -> ChatCompletionChunk:
+        choices = [] if delta is None else [ChatChunkChoice(index=choice.index, delta=delta,
+                                                            finish_reason=finish_reason)]
+        return ChatCompletionChunk(id=response.id, created=response.created, model=response.model, choices=choices,
+                                   usage=response.usage if delta is None else None)
+
+    chunks = [chunk(ChatDelta(role="assistant", content=""))]
+    chunks += [chunk(ChatDelta(content=piece)) for piece in pieces]
+    chunks.append(chunk(ChatDelta(), choice.finish_reason))
+    if include_usage:
+        chunks.append(chunk(None))
+    return chunks
 
 
 @dataclass
@@ -307,8 +434,14 @@ __all__ = [
     "PerceptionUnavailable",
     "PromptTooLong",
     "ReadRequest",
+    "answer_pieces",
+    "chat_choices",
+    "chat_chunks",
     "chat_inputs",
+    "chat_response",
+    "chat_score_request",
     "check_actions",
+    "check_guided_choice",
     "count_tokens",
     "decode_field",
     "load_policy",

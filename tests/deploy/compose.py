@@ -127,6 +127,12 @@ def parse_port(spec: Any) -> Port:
     return Port(None, None, int(parts[0]))
 
 
+# Settings that wire the services together or say where to listen: written out in the
+# compose file and the Kubernetes manifests (never from the shell or a ConfigMap).
+WIRING_FIELDS = {"host", "port", "redis_url", "sim_urls", "vlm_url", "dynamics_url"}
+# Wiring that may also stay empty/overridable (an optional service)
+OPTIONAL_WIRING = {"REFLECTVLM_WORKER_VLM_URL", "REFLECTVLM_ORCH_ZERO_SHOT_URL"}
+
 # What each kind of process reads besides its own settings class, and why.
 EXTRA_SETTINGS: dict[str, tuple[type[BaseSettings], ...]] = {
     # POST /v1/dagger/runs starts `reflectvlm dagger`, which enqueues with WorkerSettings

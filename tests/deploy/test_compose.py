@@ -23,7 +23,9 @@ from tests.deploy.compose import (  # noqa: E402
     COMPOSE_FILE,
     DEPLOYMENT_DOC,
     GPU_FILE,
+    OPTIONAL_WIRING,
     REPO,
+    WIRING_FIELDS,
     interpolate,
     load_raw,
     references,
@@ -35,11 +37,6 @@ from tests.deploy.compose import (  # noqa: E402
 SERVICES = services()
 APP_SERVICES = [name for name, s in SERVICES.items() if s.is_app]  # `reflectvlm ...` containers
 HTTP_SERVICES = [name for name, s in SERVICES.items() if s.cli_service is not None]  # `reflectvlm serve ...`
-# Settings that wire the services together or say where to listen: fixed in the
-# compose file (not from the shell), checked against the compose services below.
-WIRING_FIELDS = {"host", "port", "redis_url", "sim_urls", "vlm_url", "dynamics_url"}
-# Wiring that may also stay empty/overridable (an optional service)
-OPTIONAL_WIRING = {"REFLECTVLM_WORKER_VLM_URL", "REFLECTVLM_ORCH_ZERO_SHOT_URL"}
 
 
 def _settings_class(svc):

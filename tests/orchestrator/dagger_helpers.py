@@ -37,6 +37,24 @@ def tiny_checkpoint(path: Path) -> Path:
     return save_tiny_vlm(path)
 
 
+def expert_rollout(out_dir: Path, task_seed: int, init_seed: int = 0, iteration: int = 1, checkpoint: str = "none",
+                   run: str = "expert", max_steps: int = 3) -> Path:
+    """One DAgger job with p = 0 (the expert acts; no policy needed) run in process into
+    ``out_dir``; its directory (collect's layout plus the job's files)."""
+    from orchestrator.dagger.jobs import RolloutJob
+    from orchestrator.dagger.rollouts import execute_rollout, job_path
+    from services.sim_worker.simulator import Simulator
+
+    job = RolloutJob(run=run, iteration=iteration, task_seed=task_seed, init_seed=init_seed, checkpoint=checkpoint,
+                     out_dir=str(out_dir), p=0.0, horizon=2, max_steps=max_steps, image_size=64)
+    sim = Simulator(cache_size=1)
+    try:
+        execute_rollout(job, sim, None)
+    finally:
+        sim.close()
+    return job_path(job)
+
+
 def token() -> str:
     return f"t{uuid.uuid4().hex[:8]}"
 

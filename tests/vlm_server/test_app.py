@@ -3,14 +3,17 @@ serving an untrained tiny checkpoint (constrained decoding still gives legal act
 
 Covers propose/reflect (legal, sorted, top_k, equal to a direct ``policy.score``),
 every kind of bad input (a 4xx that says what was expected), the OpenAI-compatible
-chat and models routes through the official ``openai`` client, checkpoint reload,
+chat and models routes through the official ``openai`` client (streamed, and with a
+``guided_choice`` list scored as the legal actions are), checkpoint reload,
 batching of concurrent requests into fewer forward passes, the bounded queue (503 +
 Retry-After), readiness with a missing checkpoint, and the metrics.
 """
 
 from __future__ import annotations
 
+import asyncio
 import base64
+import json
 import re
 import threading
 import time
@@ -423,10 +426,156 @@ def test_chat_goes_through_the_queue_and_its_limit(checkpoints, policy) -> None:
             assert post_ok(http, "/v1/chat/completions", chat)["choices"]
 
 
-def test_chat_rejects_streaming(http) -> None:
-    resp = http.post("/v1/chat/completions",
-                     json={"model": "m", "stream": True, "messages": [{"role": "user", "content": "hi"}]})
-    assert resp.status_code == 422 and "streaming is not supported" in resp.text
+def openai_client(base_url: str):
+    openai = pytest.importorskip("openai")
+    return openai, openai.OpenAI(base_url=f"{base_url}/v1", api_key="unused", max_retries=0, timeout=60)
+
+
+def image_chat(seed: int = 21) -> list[dict]:
+    """A user message: text, an image, text (its prompt: :func:`image_chat_prompt`)."""
+    url = payload_to_data_url(encode_image(image(seed)))
+    return [{"role": "user", "content": [
+        {"type": "text", "text": "The image of the current state is:"},
+        {"type": "image_url", "image_url": {"url": url}},
+        {"type": "text", "text": "What action should be taken next?"},
+    ]}]
+
+
+def image_chat_prompt() -> str:
+    return f"The image of the current state is: {prompts.IMAGE_TOKEN} What action should be taken next?"
+
+
+def streamed(client, **kw) -> tuple[str, list]:
+    """The joined content of a streamed chat and its chunks."""
+    chunks = list(client.chat.completions.create(stream=True, **kw))
+    return "".join(c.choices[0].delta.content or "" for c in chunks if c.choices), chunks
+
+
+def test_streamed_chat_joins_to_the_plain_answer(base_url, policy) -> None:
+    _, client = openai_client(base_url)
+    kw = {"model": "m", "max_tokens": 5, "messages": image_chat()}
+    plain = client.chat.completions.create(**kw)
+    content, chunks = streamed(client, stream_options={"include_usage": True}, **kw)
+    assert content == plain.choices[0].message.content == policy.generate(image_chat_prompt(), [image(21)], 5)
+    assert all(c.object == "chat.completion.chunk" and c.model == policy.model_version for c in chunks)
+    assert len({c.id for c in chunks}) == 1 and chunks[0].id.startswith("chatcmpl-")
+    first, *pieces, last, usage = chunks
+    assert first.choices[0].delta.role == "assistant" and first.choices[0].delta.content == ""
+    assert len(pieces) == plain.usage.completion_tokens > 1  # token by token
+    assert all(p.choices[0].finish_reason is None and p.choices[0].delta.content for p in pieces)
+    assert last.choices[0].finish_reason == "stop" and not last.choices[0].delta.content
+    assert usage.choices == [] and usage.usage.model_dump() == plain.usage.model_dump()
+    assert all(c.usage is None for c in chunks[:-1])
+    _, without_usage = streamed(client, **kw)
+    assert without_usage[-1].choices[0].finish_reason == "stop"  # no usage chunk unless asked
+
+
+def test_streamed_chat_is_server_sent_events_ending_with_done(http) -> None:
+    body = {"model": "m", "max_tokens": 3, "stream": True, "messages": [{"role": "user", "content": "pick up red"}]}
+    with http.stream("POST", "/v1/chat/completions", json=body) as resp:
+        assert resp.status_code == 200 and resp.headers["content-type"].startswith("text/event-stream")
+        text = "".join(resp.iter_text())
+    events = [e for e in text.split("\n\n") if e]
+    assert all(e.startswith("data: ") for e in events) and events[-1] == "data: [DONE]"
+    chunks = [json.loads(e.removeprefix("data: ")) for e in events[:-1]]
+    assert [c["choices"][0]["finish_reason"] for c in chunks][-1] == "stop"
+
+
+def test_guided_choice_answers_the_best_scored_choice(base_url, policy) -> None:
+    _, client = openai_client(base_url)
+    choices = ["pick up red", "insert blue", "reorient green", "a choice of unknown words"]
+    expected = policy.score([ScoreRequest(image_chat_prompt(), [image(21)], choices)])[0]
+    kw = {"model": "m", "max_tokens": 1, "messages": image_chat()}  # max_tokens never cuts a choice
+    reply = client.chat.completions.create(extra_body={"guided_choice": choices}, **kw)
+    assert reply.choices[0].message.content == expected[0][0] and reply.choices[0].finish_reason == "stop"
+    assert reply.usage.completion_tokens == len(policy.tokenizer(expected[0][0], add_special_tokens=False)["input_ids"])
+    content, chunks = streamed(client, extra_body={"guided_choice": choices}, **kw)
+    assert content == expected[0][0] and chunks[-1].choices[0].finish_reason == "stop"
+    newer = client.chat.completions.create(extra_body={"structured_outputs": {"choice": choices}}, **kw)
+    assert newer.choices[0].message.content == expected[0][0]  # vLLM's newer spelling
+
+
+def test_guided_choice_over_the_legal_actions_is_what_propose_scores(http, policy) -> None:
+    """The same prompt through the chat with guided_choice and through /v1/propose
+    answers the same action: one scorer."""
+    body = propose_body(3)
+    text = prompts.propose_prompt(body["history"], body["colors"]).split(prompts.IMAGE_TOKEN)
+    urls = [payload_to_data_url(encode_image(decode_image(body[k]))) for k in ("goal_image", "image")]
+    parts = [{"type": "text", "text": text[0]}, {"type": "image_url", "image_url": {"url": urls[0]}},
+             {"type": "text", "text": text[1]}, {"type": "image_url", "image_url": {"url": urls[1]}},
+             {"type": "text", "text": text[2]}]
+    legal = candidates_for(body["colors"])
+    chat = post_ok(http, "/v1/chat/completions", {"model": "m", "guided_choice": legal,
+                                                  "messages": [{"role": "user", "content": parts}]})
+    assert chat["choices"][0]["message"]["content"] == post_ok(http, "/v1/propose", body)["action"]
+
+
+def test_guided_choice_without_images(http, policy) -> None:
+    choices = ["done", "pick up red"]
+    out = post_ok(http, "/v1/chat/completions", {"model": "m", "guided_choice": choices,
+                                                 "messages": [{"role": "user", "content": "what next ?"}]})
+    assert out["choices"][0]["message"]["content"] == policy.score([ScoreRequest("what next ?", [], choices)])[0][0][0]
+
+
+@pytest.mark.parametrize(
+    "extra,needle",
+    [
+        ({"guided_choice": []}, "guided_choice: expected a list of 1 to 64 distinct strings"),
+        ({"guided_choice": []}, "got an empty list"),
+        ({"guided_choice": "pick up red"}, "got a string (put it in a list)"),
+        ({"guided_choice": ["pick up red", 3]}, "guided_choice[1]: expected"),
+        ({"guided_choice": ["pick up red", "  "]}, "guided_choice[1]: expected"),
+        ({"guided_choice": ["x" * 201]}, "got 201 characters"),
+        ({"guided_choice": [f"choice {i}" for i in range(65)]}, "got 65 choices"),
+        ({"guided_choice": [f"{i:02d}" + "x" * 198 for i in range(11)]}, "got 2200 characters in all"),
+        ({"guided_choice": ["done", "done"]}, "'done' more than once"),
+        ({"structured_outputs": {"choice": []}}, "structured_outputs.choice: expected a list"),
+        ({"structured_outputs": {"regex": "a+"}}, "only 'choice'"),
+        ({"guided_choice": ["done"], "structured_outputs": {"choice": ["insert red"]}}, "differ"),
+    ],
+)
+@pytest.mark.parametrize("stream", [False, True])
+def test_bad_guided_choice_is_a_422_that_says_why(base_url, extra, needle, stream) -> None:
+    openai, client = openai_client(base_url)
+    with pytest.raises(openai.UnprocessableEntityError) as info:  # before any event: a JSON error
+        client.chat.completions.create(model="m", messages=[{"role": "user", "content": "hi"}], stream=stream,
+                                       extra_body=extra)
+    assert needle in str(info.value.body), info.value.body  # the client hands over our {"error": message}
+
+
+def test_other_guided_decoding_is_refused(http) -> None:
+    resp = http.post("/v1/chat/completions", json={"model": "m", "guided_regex": "a+",
+                                                   "messages": [{"role": "user", "content": "hi"}]})
+    assert resp.status_code == 422 and "guided_regex is not supported" in resp.text, resp.text
+
+
+def test_a_stream_that_fails_midway_ends_with_an_error_event_and_done() -> None:
+    from services.common.schemas import ChatChunkChoice, ChatCompletionChunk, ChatDelta
+    from services.vlm_server.app import sse_events
+
+    def chunks():
+        yield ChatCompletionChunk(id="c", created=0, model="m",
+                                  choices=[ChatChunkChoice(delta=ChatDelta(role="assistant", content=""))])
+        raise RuntimeError("the model went away")
+
+    async def collect() -> list[str]:
+        return [event async for event in sse_events(chunks())]
+
+    events = asyncio.run(collect())
+    assert len(events) == 3 and all(e.startswith("data: ") and e.endswith("\n\n") for e in events)
+    assert json.loads(events[0][6:])["choices"][0]["delta"]["role"] == "assistant"
+    assert "the model went away" in json.loads(events[1][6:])["error"]["message"]
+    assert events[2] == "data: [DONE]\n\n"
+
+
+@pytest.mark.parametrize("text", ["by by by", "pick up red , done", "unknown words here", "x", "  spaced  out  "])
+def test_answer_pieces_join_to_the_answer(policy, text) -> None:
+    from services.vlm_server.service import answer_pieces
+
+    pieces = answer_pieces(policy, text)
+    assert "".join(pieces) == text and all(pieces)
+    assert len(pieces) == len(policy.tokenizer(text, add_special_tokens=False)["input_ids"])
+    assert answer_pieces(policy, "") == []
 
 
 # --------------------------------------------------------------------------- metrics

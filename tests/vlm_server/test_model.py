@@ -93,6 +93,25 @@ def test_scores_do_not_depend_on_the_batch_or_the_cached_prefix(policy):
         assert dict(a) == pytest.approx(dict(b), abs=1e-4)
 
 
+@torch.inference_mode()
+def test_a_prompt_without_images_scores_alone_and_beside_ones_with_images(policy):
+    """A chat with a guided_choice list and no image is a score request without
+    images: alone, and batched with propose requests, it scores as one forward pass
+    per candidate does."""
+    tok = policy.tokenizer
+    text_only = ScoreRequest("what action should be taken next ?", [], ["pick up red", "insert blue", "done"])
+    want = {}
+    for text in text_only.candidates:
+        prompt = tok(text_only.prompt, return_tensors="pt")["input_ids"]
+        cand = tok(text, add_special_tokens=False)["input_ids"] + [tok.eos_token_id]
+        logprobs = torch.log_softmax(policy.model(input_ids=torch.cat([prompt, torch.tensor([cand])], 1))
+                                     .logits[0].float(), -1)
+        want[text] = float(sum(logprobs[prompt.shape[1] - 1 + k, t] for k, t in enumerate(cand)))
+    alone = policy.score([text_only])[0]
+    mixed = policy.score([requests()[0], text_only])[1]
+    assert dict(alone) == pytest.approx(want, abs=1e-4) and dict(mixed) == pytest.approx(want, abs=1e-4)
+
+
 def test_candidate_trie_shares_prefixes_and_feeds_all_but_the_last_token():
     trie = CandidateTrie.build([[5, 6, 7, 1], [5, 6, 8, 1], [9, 7, 1], [3, 1]])
     assert trie.tokens == [5, 6, 7, 8, 9, 7, 3]

@@ -21,6 +21,7 @@ from tests.helpers import free_port
 from tests.orchestrator.dagger_helpers import (
     REDIS_DB_URL,
     REPO,
+    expert_rollout,
     needs_redis,
     settings_for,
 )
@@ -281,18 +282,7 @@ def test_two_lora_iterations_without_reflect_data(tmp_path, checkpoint, tok):
 
 def make_expert_data(tmp_path, checkpoint):
     """A one-episode expert dataset in collect's layout (a job directory is one)."""
-    from orchestrator.dagger.jobs import RolloutJob
-    from orchestrator.dagger.rollouts import execute_rollout, job_path
-    from services.sim_worker.simulator import Simulator
-
-    job = RolloutJob(run="expert", iteration=1, task_seed=4, init_seed=0, checkpoint=str(checkpoint),
-                     out_dir=str(tmp_path / "expert"), p=0.0, horizon=2, max_steps=3, image_size=64)
-    sim = Simulator(cache_size=1)
-    try:
-        execute_rollout(job, sim, None)
-    finally:
-        sim.close()
-    return job_path(job)
+    return expert_rollout(tmp_path / "expert", 4, checkpoint=str(checkpoint))
 
 
 def test_refused_percent_and_a_table_of_it_read_from_each_iterations_results(tmp_path):

@@ -127,6 +127,13 @@ def test_settings_from_the_environment(monkeypatch) -> None:
     monkeypatch.setenv("REFLECTVLM_ZERO_SHOT_IMAGE_SIDE", "0")
     with pytest.raises(SettingsError, match="REFLECTVLM_ZERO_SHOT_IMAGE_SIDE"):
         load_settings(ZeroShotSettings)
+    monkeypatch.setenv("REFLECTVLM_ZERO_SHOT_IMAGE_SIDE", "336")
+    assert defaults.choice_field == "none"
+    monkeypatch.setenv("REFLECTVLM_ZERO_SHOT_CHOICE_FIELD", "structured_outputs")
+    assert load_settings(ZeroShotSettings).choice_field == "structured_outputs"
+    monkeypatch.setenv("REFLECTVLM_ZERO_SHOT_CHOICE_FIELD", "guided")
+    with pytest.raises(SettingsError, match="REFLECTVLM_ZERO_SHOT_CHOICE_FIELD.*guided_choice"):
+        load_settings(ZeroShotSettings)
 
 
 # --------------------------------------------------------------------------- against a recording endpoint
@@ -173,6 +180,7 @@ def test_request_shape_and_a_legal_answer(live_server) -> None:
     body = request["body"]
     assert request["auth"] == "Bearer sk-x"
     assert body["model"] == "reflectvlm" and body["temperature"] == 0 and body["max_tokens"] == 16
+    assert "guided_choice" not in body and "structured_outputs" not in body  # free text by default
     (message,) = body["messages"]
     parts = message["content"]
     assert message["role"] == "user"
@@ -180,6 +188,17 @@ def test_request_shape_and_a_legal_answer(live_server) -> None:
     assert parts[0]["text"].startswith(ZERO_SHOT_PREFIX) and parts[-1]["text"].endswith(ZERO_SHOT_SUFFIX)
     assert "pick up red" in parts[2]["text"] + parts[4]["text"]  # the history
     assert [decoded_size(p["image_url"]["url"]) for p in parts[1::2]] == [(336, 336), (336, 336)]
+    planner.close()
+
+
+@pytest.mark.parametrize("field", ["guided_choice", "structured_outputs"])
+def test_the_legal_actions_go_as_a_choice_list_when_asked(live_server, field) -> None:
+    app, seen = recording_app(["insert blue"])
+    planner = ZeroShotPlanner(settings(f"{live_server(app)}/v1", choice_field=field))
+    assert planner.act(observation()).action == "insert blue"
+    body = seen[0]["body"]
+    sent = body["guided_choice"] if field == "guided_choice" else body["structured_outputs"]["choice"]
+    assert sent == legal_actions(BOARD) and ("structured_outputs" in body) == (field == "structured_outputs")
     planner.close()
 
 
@@ -261,3 +280,25 @@ def test_round_trip_through_our_vlm_server(live_server) -> None:
         assert decision.action in legal_actions(BOARD)
     else:
         assert decision.invalid.startswith("unparsable answer: ") and len(decision.action) <= 200
+
+
+def test_with_a_choice_list_our_vlm_server_answers_a_legal_action(live_server) -> None:
+    """Through our own server, each way of sending the legal actions gets a legal
+    action back, the one the model scores best (the same for both fields)."""
+    from services.common.settings import VLMServerSettings
+    from services.vlm_server.app import create_vlm_app
+    from services.vlm_server.model import TinyLlavaSpec, VLMPolicy, build_processor, build_tiny_model, build_tokenizer
+
+    spec, tok = TinyLlavaSpec(), build_tokenizer()
+    policy = VLMPolicy(build_tiny_model(spec, tok, seed=0), build_processor(tok, spec), "tiny-untrained")
+    server = VLMServerSettings(port=0, checkpoint="unused", auth_token=None, torch_threads=1, image_max_side=512)
+    base = live_server(create_vlm_app(server, policy=policy))
+    wait_for_http(f"{base}/readyz", timeout=60)
+    actions = []
+    for field in ("guided_choice", "structured_outputs"):
+        planner = ZeroShotPlanner(settings(f"{base}/v1", max_tokens=1, choice_field=field))
+        decision = planner.act(observation())
+        planner.close()
+        assert decision.invalid is None and decision.action in legal_actions(BOARD), decision
+        actions.append(decision.action)
+    assert actions[0] == actions[1]
