@@ -31,10 +31,12 @@ setup: system-deps $(STAMP)
 system-deps:
 	@scripts/system_deps.sh $(APT_PACKAGES)
 
-# Reinstalled only when pyproject.toml changes (or the venv is new).
-$(STAMP): pyproject.toml
+# Reinstalled only when a pyproject.toml changes (or the venv is new). The client package
+# (clients/python: the wire models and HTTP clients the project depends on) is installed
+# from the tree in the same pip command, editable, so no index is asked for it.
+$(STAMP): pyproject.toml clients/python/pyproject.toml
 	@scripts/make_venv.sh $(VENV)
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet -e ./clients/python -e '.[test]'
 	@touch $@
 
 test: setup

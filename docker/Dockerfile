@@ -30,14 +30,18 @@ RUN pip install "torch==${TORCH_VERSION}" --index-url "${TORCH_INDEX_URL}"
 WORKDIR /app
 # The dependencies alone (a layer that changes only with pyproject.toml), then the code.
 COPY pyproject.toml README.md ./
+# (reflectvlm-client is the tree's own clients/python, installed below with the code)
 RUN python -c "import subprocess, sys, tomllib; \
 deps = tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']; \
+deps = [d for d in deps if not d.startswith('reflectvlm-client')]; \
 subprocess.check_call([sys.executable, '-m', 'pip', 'install', *deps])"
+COPY clients/python ./clients/python
 COPY services ./services
 COPY orchestrator ./orchestrator
 COPY models ./models
 COPY docker ./docker
-RUN pip install --no-deps -e . \
+RUN pip install --no-deps ./clients/python \
+    && pip install --no-deps -e . \
     && useradd --uid 1000 --user-group --no-create-home --home-dir /tmp reflectvlm \
     && mkdir -p /app/runs /app/data /checkpoints \
     && chown reflectvlm:reflectvlm /app/runs /app/data \

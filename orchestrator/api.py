@@ -47,19 +47,19 @@ from typing import Annotated, Any
 from fastapi import FastAPI, Query, Request
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import Counter, Gauge
-from pydantic import Field, ValidationError
+from pydantic import ValidationError
 
 from services.common import VERSION
 from services.common.http import ClientError, NotReady, create_app, get_request_id
-from services.common.schemas import RequestModel, ResponseModel, TaskSpec
+from services.common.schemas import EpisodeCreated, EpisodeRequest, EvaluationCreated, EvaluationRequest
 from services.common.settings import env_var, load_settings
 
 from .clients import CallMetrics, PolicyClient, ServiceError, SimClient
 from .dagger.jobs import QueueCollector
 from .dagger.service import DaggerEvalRequest, DaggerRunner, DaggerRunRequest  # the DAgger routes (end of the app)
-from .episode import MAX_STEPS, run_episode
+from .episode import run_episode
 from .planners import PLANNERS, Planner, create_planner
-from .planners.vlm import AVOID_REFUSED_HELP, DEFAULT_HORIZON, MAX_REFLECT_ROUNDS
+from .planners.vlm import DEFAULT_HORIZON
 from .roles import Roles, RoleSources
 from .settings import OrchestratorSettings, WorkerSettings
 from .store import EpisodeStore, StoreUnavailable, new_id, now
@@ -75,45 +75,8 @@ def replica_id() -> str:
     return f"{REPLICA}:{secrets.token_hex(4)}"
 
 
-# --- wire models --------------------------------------------------------------
-
-
-class EpisodeRequest(RequestModel):
-    task: TaskSpec
-    init_seed: int = Field(0, ge=0, description="seed of the initial table layout")
-    mode: str = Field(description="planner mode (a registered name: expert, random, propose, reflect-sim, mcts, ...)")
-    horizon: int = Field(DEFAULT_HORIZON, ge=1, le=50, description="reflection horizon H (reflect-* modes)")
-    reflect_rounds: int = Field(1, ge=1, le=MAX_REFLECT_ROUNDS,
-                                description="reflect-* modes: reflect again on a revised plan, up to this many rounds")
-    avoid_refused: bool = Field(False, description=AVOID_REFUSED_HELP)
-    max_steps: int = Field(MAX_STEPS, ge=1, description="step limit of the episode")
-    mcts_iterations: int | None = Field(None, ge=1, le=10_000, description="search iterations per step (mcts)")
-    seed: int = Field(0, ge=0, description="planner seed (random)")
-
-
-class EpisodeCreated(ResponseModel):
-    episode_id: str
-    status: str
-
-
-class EvaluationRequest(RequestModel):
-    modes: list[str] = Field(min_length=1, description="planner modes to compare")
-    tasks: str = Field("eval100", description="task set: eval100, eval<N>, train, seeds:<a>-<b>")
-    limit: int = Field(0, ge=0, description="only the first N tasks of the set (0: all)")
-    seeds: int = Field(1, ge=1, description="seed runs (init_seed 0..N-1)")
-    max_steps: int = Field(MAX_STEPS, ge=1)
-    concurrency: int = Field(2, ge=1, le=64, description="episodes in parallel")
-    horizon: int = Field(DEFAULT_HORIZON, ge=1, le=50)
-    reflect_rounds: int = Field(1, ge=1, le=MAX_REFLECT_ROUNDS)
-    avoid_refused: bool = Field(False, description=AVOID_REFUSED_HELP)
-    mcts_iterations: int | None = Field(None, ge=1, le=10_000)
-    filmstrips: int = Field(0, ge=0, description="draw filmstrips for the first N tasks (in the run directory)")
-
-
-class EvaluationCreated(ResponseModel):
-    evaluation_id: str
-    status: str
-    run_dir: str
+# The wire models (EpisodeRequest, EvaluationRequest and their answers) live in the client
+# package, reflectvlm_client.schemas; services.common.schemas re-exports them.
 
 
 class Busy(Exception):

@@ -13,13 +13,11 @@ from typing import Protocol
 
 from services.common.actions import DONE
 from services.common.images import payload_to_png_bytes, png_bytes_to_payload
-from services.common.schemas import ImagePayload, TaskSpec
+from services.common.schemas import MAX_STEPS, ImagePayload, TaskSpec  # MAX_STEPS: the paper's step limit
 from services.vlm_server.prompts import HISTORY_LENGTH
 
 from .clients import SimClient
 from .planners.base import Observation, Planner, frame_digest, refused_after
-
-MAX_STEPS = 50  # the paper's step limit of an episode
 
 
 class FrameSink(Protocol):

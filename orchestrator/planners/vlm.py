@@ -20,7 +20,10 @@ from typing import Any
 
 from services.common.actions import DONE
 from services.common.plan_choice import choose, plan_choice
-from services.common.schemas import (
+from services.common.schemas import (  # the paper's H, the API's bounds and the avoid-refused help: the wire's
+    AVOID_REFUSED_HELP,  # noqa: F401 - re-exported
+    DEFAULT_HORIZON,
+    MAX_REFLECT_ROUNDS,  # noqa: F401 - re-exported
     ImagePayload,
     PerceiveRequest,
     PerceiveResponse,
@@ -32,12 +35,7 @@ from services.common.schemas import (
 from ..clients import PerceptionClient, PolicyClient, SimClient
 from .base import Observation, Planner, PlannerDecision, frame_digest, refused_after, register
 
-DEFAULT_HORIZON = 5  # the paper's H
 DEFAULT_REFLECT_ROUNDS = 1  # the paper reflects once per step
-MAX_REFLECT_ROUNDS = 5  # what the API accepts: each round costs up to H proposals and H imagined steps
-AVOID_REFUSED_HELP = ("VLM modes: take the policy's best action that the simulator has not refused at this state "
-                      "since the last executed one (by default the paper's protocol: a refused action, which changes "
-                      "nothing, may be asked for again)")
 
 
 def propose_request(obs: Observation, image: ImagePayload, history: list[str], top_k: int | None = None

@@ -39,7 +39,7 @@ import uuid
 import weakref
 from collections.abc import Awaitable, Callable, Mapping
 from pathlib import Path
-from typing import Any, Literal, TextIO, TypeVar
+from typing import Any, TextIO, TypeVar
 
 import anyio
 import anyio.to_thread
@@ -50,12 +50,11 @@ from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html, get_swagge
 from fastapi.responses import HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
-from pydantic import Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from .actions import ActionError
 from .images import ImageError
-from .schemas import ErrorResponse, FieldError, ResponseModel
+from .schemas import ErrorResponse, ReadinessResponse, ResponseModel, ValidationErrorResponse
 from .settings import ServiceSettings
 
 logger = logging.getLogger("reflectvlm.http")
@@ -402,21 +401,6 @@ async def _on_http_exception(request: Request, exc: StarletteHTTPException) -> R
 
 
 # --- OpenAPI: the real error bodies ----------------------------------------
-
-
-class ValidationErrorResponse(ResponseModel):
-    """A malformed request (422): each field that is wrong, why, and what came."""
-
-    error: Literal["invalid request"]
-    detail: list[FieldError] = Field(description="one entry per wrong field; ``got`` is null for a missing one")
-
-
-class ReadinessResponse(ResponseModel):
-    """``GET /readyz``: ``ready`` (200) or ``not ready`` (503) with the reason."""
-
-    status: Literal["ready", "not ready"]
-    reason: str | None = Field(None, description="why not ready (absent when ready)")
-    final: bool = Field(False, description="the service will not become ready by itself (only when not ready)")
 
 
 _REF = "#/components/schemas/"
