@@ -20,7 +20,7 @@ BENCH ?=
 .PHONY: help setup system-deps test run bench clean distclean
 
 help:
-	@echo "make run    set up, start the services, evaluate the shipped VLM (propose, reflect-sim) on 20 eval100 tasks"
+	@echo "make run    set up, start the services, evaluate the shipped VLM (propose, reflect-sim, reflect-sim-untried) on 20 eval100 tasks"
 	@echo "make test   set up, then run the tests"
 	@echo "make setup  Debian packages ($(APT_PACKAGES)) and $(VENV) with the project installed"
 	@echo "make bench  set up, then run the benchmarks in bench/ (BENCH='name ...' picks some)"
@@ -45,9 +45,9 @@ test: setup
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
 # The main job: start 2 sim workers and the VLM server (shipped model) as local
-# services, evaluate propose and reflect-sim on the first 20 tasks of eval100, print the table.
+# services, evaluate propose, reflect-sim and reflect-sim-untried on the first 20 tasks of eval100, print the table.
 run: setup
-	$(VENV)/bin/reflectvlm eval --mode propose,reflect-sim,reflect-sim-unvisited --tasks eval100 --limit 20 --seeds 1 --concurrency 2 \
+	$(VENV)/bin/reflectvlm eval --mode propose,reflect-sim,reflect-sim-untried --tasks eval100 --limit 20 --seeds 1 --concurrency 2 \
 		--out runs/main-eval100
 
 bench: setup
