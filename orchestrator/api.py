@@ -545,6 +545,8 @@ class EvaluationRunner:
                                        "progress": False, "stop": stopping}
             if "filmstrips" in inspect.signature(evaluate).parameters:
                 options["filmstrips"] = req.filmstrips
+            if req.video and "video" in inspect.signature(evaluate).parameters:
+                options["video"] = True
             if "tasks_label" in inspect.signature(evaluate).parameters:
                 options["tasks_label"] = req.tasks + (f" (first {req.limit})" if req.limit else "")
             summary = evaluate(

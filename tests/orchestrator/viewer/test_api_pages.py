@@ -27,7 +27,8 @@ def test_episodes_and_evaluations_of_the_api_have_their_pages(api):
     episode_id = start_episode(api, mode="expert")
     assert wait_done(api, "episodes", episode_id)["success"] is True
     created = httpx.post(f"{api}/v1/evaluations", json={"modes": ["expert"], "tasks": "seeds:3-4", "seeds": 1,
-                                                        "max_steps": 30, "filmstrips": 1}, timeout=10).json()
+                                                        "max_steps": 30, "filmstrips": 1, "video": True},
+                         timeout=10).json()
     evaluation_id = created["evaluation_id"]
     assert wait_done(api, "evaluations", evaluation_id)["status"] == "completed"
 
@@ -52,5 +53,11 @@ def test_episodes_and_evaluations_of_the_api_have_their_pages(api):
     one = f"{api}/ui/evaluations/{evaluation_id}/episodes/expert_3_0"
     assert httpx.get(one, timeout=10).status_code == 200
     assert httpx.get(f"{one}/frames/obs_000.png", timeout=10).content.startswith(PNG_MAGIC)  # its run directory
+    video = httpx.get(f"{one}/video.mp4", timeout=10)  # asked for with the evaluation
+    assert video.headers["content-type"] == "video/mp4" and video.content[4:8] == b"ftyp"
+    assert httpx.get(f"{api}/ui/evaluations/{evaluation_id}/episodes/expert_4_0/video.mp4",
+                     timeout=10).status_code == 404  # only the first task keeps its frames
+    refused = httpx.post(f"{api}/v1/evaluations", json={"modes": ["expert"], "video": True}, timeout=10)
+    assert refused.status_code == 422 and "filmstrips" in refused.text
     missing = httpx.get(f"{api}/ui/evaluations/{API_EPISODES}/episodes/nope", timeout=10)
     assert missing.status_code == 404 and "no episode &#39;nope&#39;" in missing.text

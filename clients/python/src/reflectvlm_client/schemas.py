@@ -791,6 +791,13 @@ class EvaluationRequest(RequestModel):
     avoid_refused: bool = Field(False, description=AVOID_REFUSED_HELP)
     mcts_iterations: int | None = Field(None, ge=1, le=MAX_MCTS_ITERATIONS)
     filmstrips: int = Field(0, ge=0, description="draw filmstrips for the first N tasks (in the run directory)")
+    video: bool = Field(False, description="also write an mp4 beside each filmstrip (needs filmstrips >= 1)")
+
+    @model_validator(mode="after")
+    def _video_needs_frames(self) -> EvaluationRequest:
+        if self.video and self.filmstrips < 1:
+            raise ValueError(f"video needs the frames of filmstrips >= 1 tasks, got filmstrips={self.filmstrips}")
+        return self
 
 
 class EvaluationCreated(ResponseModel):
