@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import socket
 import statistics
 import threading
 import time
@@ -256,14 +258,11 @@ def evaluate(
                 if time.monotonic() - stopped_at >= stop_grace_s:
                     cut.set()
         ended = "completed"
-    except KeyboardInterrupt:  # a second Ctrl-C: cut now, keep and summarize what finished
+    except BaseException as exc:  # KeyboardInterrupt (a second Ctrl-C): cut now, keep and summarize what finished
         stop.set()
         cut.set()
-        ended = "interrupted"
-        raise
-    except BaseException:
-        stop.set()
-        cut.set()
+        if isinstance(exc, KeyboardInterrupt):
+            ended = "interrupted"
         raise
     finally:
         pool.shutdown(wait=True)  # only the running episodes, each ending at its next step once cut
@@ -283,9 +282,6 @@ def run_plan(modes: Sequence[str], task_seeds: Sequence[int], init_seeds: Sequen
              tasks_label: str | None = None) -> dict:
     """What an evaluation sets out to run, and who runs it (``run.json``: the viewer shows
     its progress and tells a running evaluation from one whose process died)."""
-    import os
-    import socket
-
     return {
         "status": "running",
         "modes": list(modes),

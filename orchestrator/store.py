@@ -284,10 +284,8 @@ class EpisodeStore:
         """Every stored record of ``kind`` (``episode`` or ``evaluation``), in no order (the
         episode viewer lists them)."""
         prefix = self.record_key(kind, "")
-        found = self._call(f"listing {kind} records",
-                           lambda: list(self.redis.scan_iter(match=f"{prefix}*", count=500)))
-        keys = [k.decode() if isinstance(k, bytes) else k for k in found]
-        keys = [k for k in keys if ":" not in k[len(prefix):]]  # not an episode's frames hash
+        keys = [k for k in self._scan(f"{prefix}*", f"listing {kind} records")
+                if ":" not in k[len(prefix):]]  # not an episode's frames hash
         docs: list[dict] = []
         for start in range(0, len(keys), 500):
             for raw in self._call(f"reading {kind} records", self.redis.mget, keys[start:start + 500]):
@@ -299,16 +297,15 @@ class EpisodeStore:
                     logger.warning("a %s record in Redis is not JSON; skipped", kind)
         return docs
 
-    def frame_png(self, episode_id: str, name: str) -> bytes | None:
-        """One frame of an episode as the PNG bytes stored."""
-        return self._call("reading a frame", self.redis.hget, self.frames_key(episode_id), name)
-
     # --- housekeeping -------------------------------------------------------
+
+    def _scan(self, match: str, what: str) -> list[str]:
+        found = self._call(what, lambda: list(self.redis.scan_iter(match=match, count=500)))
+        return [key.decode() if isinstance(key, bytes) else key for key in found]
 
     def keys(self) -> list[str]:
         """Every key under this store's prefix."""
-        found = self._call("listing keys", lambda: list(self.redis.scan_iter(match=f"{self.prefix}:*", count=500)))
-        return [key.decode() if isinstance(key, bytes) else key for key in found]
+        return self._scan(f"{self.prefix}:*", "listing keys")
 
     def clear(self) -> int:
         """Delete every key under this store's prefix (tests); returns how many."""
@@ -340,8 +337,12 @@ class RedisFrames:
 
         self.store._call("saving a frame", write)
 
+    def png(self, name: str) -> bytes | None:
+        """A frame as the PNG bytes stored."""
+        return self.store._call("reading a frame", self.store.redis.hget, self.key, name)
+
     def get(self, name: str) -> ImagePayload | None:
-        png = self.store._call("reading a frame", self.store.redis.hget, self.key, name)
+        png = self.png(name)
         return None if png is None else png_bytes_to_payload(png)
 
     def names(self) -> list[str]:

@@ -181,6 +181,20 @@ class ResultsFile:
                 self._offset += whole
             return self._rows
 
+    @property
+    def version(self) -> tuple:
+        """Changes whenever what :meth:`rows` read changes (the file replaced or grown)."""
+        return self._identity, self._offset
+
+
+def mode_figures(summary: dict) -> dict:
+    """The list page's figures of a :func:`summarize` result: success and seconds per
+    step by mode, and the model versions."""
+    modes = summary["modes"]
+    return {"success": {m: round(s["success_rate"], 1) for m, s in modes.items()},
+            "time_per_step_s": {m: round(sum(s["time_per_step_s"].values()), 3) for m, s in modes.items()},
+            "model_versions": sorted({v for s in modes.values() for v in s["model_versions"]})}
+
 
 class RunDirectory:
     """One evaluation's run directory: results.jsonl, summary.json, run.json (its plan),
@@ -194,7 +208,7 @@ class RunDirectory:
 
     def summary(self, rows: list[dict]) -> dict:
         """summarize() of the rows, computed again only once results.jsonl changed."""
-        seen = (self.results._identity, self.results._offset, len(rows))
+        seen = (self.results.version, len(rows))
         if self._summary is None or self._summary[0] != seen:
             self._summary = (seen, summarize(rows) if rows else {"modes": {}})
         return self._summary[1]
@@ -217,7 +231,7 @@ class RunDirectory:
         done = sum(1 for r in rows if r.get("status") == "completed")
         total = plan.get("episodes_total")
         if state is None:
-            state = self._state(plan, done, total)
+            state = self._state(plan)
         extra = extra or {}
         return EvaluationView(
             id=self.id,
@@ -227,9 +241,7 @@ class RunDirectory:
             seeds=len(plan.get("init_seeds") or []) or len({r.get("init_seed") for r in rows}),
             episodes_done=done,
             episodes_total=total if total is not None else extra.get("episodes_total"),
-            success={m: round(s["success_rate"], 1) for m, s in summary["modes"].items()},
-            time_per_step_s={m: round(sum(s["time_per_step_s"].values()), 3) for m, s in summary["modes"].items()},
-            model_versions=sorted({v for s in summary["modes"].values() for v in s["model_versions"]}),
+            **mode_figures(summary),
             created_at=plan.get("started_at") or extra.get("created_at") or self._created(),
             reason=plan.get("reason") or extra.get("reason"),
             source=extra.get("source", "run directory"),
@@ -241,7 +253,7 @@ class RunDirectory:
         except FileNotFoundError:
             return None
 
-    def _state(self, plan: dict, done: int, total: int | None) -> str:
+    def _state(self, plan: dict) -> str:
         status = plan.get("status")
         if status == "running":
             pid, host = plan.get("pid"), plan.get("host")
@@ -272,7 +284,7 @@ def _alive(pid: int) -> bool:
     except ProcessLookupError:
         return False
     except PermissionError:
-        return True
+        pass  # alive, another user's
     return True
 
 
@@ -300,7 +312,39 @@ def find_run_directories(root: Path, depth: int = 3) -> list[Path]:
     return found
 
 
-class DirectoryCatalog:
+class RunsCatalog:
+    """What both catalogs read the same way: an evaluation's episodes, frames and media
+    from its run directory. A subclass says where an evaluation's directory is."""
+
+    def _run(self, evaluation_id: str) -> RunDirectory | None:
+        raise NotImplementedError
+
+    def _located(self, evaluation_id: str, key: str) -> tuple[RunDirectory, EpisodeKey] | None:
+        run, parsed = self._run(evaluation_id), parse_episode_key(key)
+        return None if run is None or parsed is None else (run, parsed)
+
+    def evaluation(self, evaluation_id: str) -> EvaluationView | None:
+        run = self._run(evaluation_id)
+        return run.view() if run else None
+
+    def episodes(self, evaluation_id: str) -> list[dict] | None:
+        run = self._run(evaluation_id)
+        return run.records() if run else None
+
+    def episode(self, evaluation_id: str, key: str) -> dict | None:
+        found = self._located(evaluation_id, key)
+        return found[0].results.rows().get(found[1]) if found else None
+
+    def frame(self, evaluation_id: str, key: str, name: str) -> bytes | None:
+        found = self._located(evaluation_id, key) if valid_frame_name(name) else None
+        return found[0].frame(found[1], name) if found else None
+
+    def media(self, evaluation_id: str, key: str, suffix: str) -> Path | None:
+        found = self._located(evaluation_id, key)
+        return found[0].media(found[1], suffix) if found else None
+
+
+class DirectoryCatalog(RunsCatalog):
     """The evaluations in a run directory, or in every run directory under a folder
     (found again on each listing, so a run started later shows up)."""
 
@@ -338,120 +382,80 @@ class DirectoryCatalog:
         views = [run.view() for run in self._scan().values()]
         return sorted(views, key=lambda v: -(v.created_at or 0.0))
 
-    def evaluation(self, evaluation_id: str) -> EvaluationView | None:
-        run = self._run(evaluation_id)
-        return run.view() if run else None
 
-    def episodes(self, evaluation_id: str) -> list[dict] | None:
-        run = self._run(evaluation_id)
-        return run.records() if run else None
-
-    def episode(self, evaluation_id: str, key: str) -> dict | None:
-        run, parsed = self._run(evaluation_id), parse_episode_key(key)
-        if run is None or parsed is None:
-            return None
-        return run.results.rows().get(parsed)
-
-    def frame(self, evaluation_id: str, key: str, name: str) -> bytes | None:
-        run, parsed = self._run(evaluation_id), parse_episode_key(key)
-        if run is None or parsed is None or not valid_frame_name(name):
-            return None
-        return run.frame(parsed, name)
-
-    def media(self, evaluation_id: str, key: str, suffix: str) -> Path | None:
-        run, parsed = self._run(evaluation_id), parse_episode_key(key)
-        if run is None or parsed is None:
-            return None
-        return run.media(parsed, suffix)
-
-
-class StoreCatalog:
+class StoreCatalog(RunsCatalog):
     """The orchestrator's records: evaluations from Redis (each with its run directory
     on this replica's disk), and the episodes started with ``POST /v1/episodes`` as the
-    pseudo-evaluation :data:`API_EPISODES`, their frames in Redis."""
+    pseudo-evaluation :data:`API_EPISODES`, their steps and frames in Redis."""
 
     def __init__(self, store):
         self.store = store
         self._runs: dict[str, RunDirectory] = {}
 
-    def _run(self, doc: dict) -> RunDirectory:
+    def _run_of(self, doc: dict) -> RunDirectory:
         ident = doc["evaluation_id"]
         run = self._runs.get(ident)
         if run is None:
             run = self._runs[ident] = RunDirectory(Path(doc.get("run_dir") or "."), ident)
         return run
 
+    def _run(self, evaluation_id: str) -> RunDirectory | None:
+        doc = self.store.get_evaluation(evaluation_id)
+        return self._run_of(doc) if doc else None
+
     def _view(self, doc: dict) -> EvaluationView:
         req = doc.get("request") or {}
-        view = self._run(doc).view(state=doc.get("status"), extra={
+        view = self._run_of(doc).view(state=doc.get("status"), extra={
             "tasks": req.get("tasks"), "episodes_total": doc.get("episodes_total"),
             "created_at": doc.get("created_at"), "reason": doc.get("reason"), "source": "API"})
         view.modes = list(req.get("modes") or view.modes)
         return view
 
-    def _api_view(self) -> EvaluationView:
-        rows = self.store.records("episode")
+    def _api_view(self, rows: list[dict]) -> EvaluationView:
+        """The pseudo-evaluation of the API's episodes ``rows``."""
         done = [r for r in rows if r.get("status") != "running"]
         summary = summarize([r for r in done if r.get("status") == "completed"]) if done else {"modes": {}}
-        running = any(r.get("status") == "running" for r in rows)
         return EvaluationView(
-            id=API_EPISODES, state="running" if running else "completed",
+            id=API_EPISODES, state="running" if len(done) < len(rows) else "completed",
             modes=sorted({r.get("mode") for r in rows if r.get("mode")}), tasks="POST /v1/episodes", seeds=0,
-            episodes_done=len(done), episodes_total=len(rows),
-            success={m: round(s["success_rate"], 1) for m, s in summary["modes"].items()},
-            time_per_step_s={m: round(sum(s["time_per_step_s"].values()), 3) for m, s in summary["modes"].items()},
-            model_versions=sorted({v for s in summary["modes"].values() for v in s["model_versions"]}),
+            episodes_done=len(done), episodes_total=len(rows), **mode_figures(summary),
             created_at=max((r.get("created_at") or 0.0 for r in rows), default=None), source="API episodes")
 
     def evaluations(self) -> list[EvaluationView]:
         views = [self._view(doc) for doc in self.store.records("evaluation")]
         views.sort(key=lambda v: -(v.created_at or 0.0))
-        if self.store.records("episode"):
-            views.insert(0, self._api_view())
+        episodes = self.store.records("episode")
+        if episodes:
+            views.insert(0, self._api_view(episodes))
         return views
 
     def evaluation(self, evaluation_id: str) -> EvaluationView | None:
         if evaluation_id == API_EPISODES:
-            return self._api_view()
+            return self._api_view(self.store.records("episode"))
         doc = self.store.get_evaluation(evaluation_id)
         return self._view(doc) if doc else None
 
     def episodes(self, evaluation_id: str) -> list[dict] | None:
         if evaluation_id == API_EPISODES:
-            rows = self.store.records("episode")
-            return sorted(rows, key=lambda r: r.get("created_at") or 0.0)
-        doc = self.store.get_evaluation(evaluation_id)
-        return self._run(doc).records() if doc else None
+            return sorted(self.store.records("episode"), key=lambda r: r.get("created_at") or 0.0)
+        return super().episodes(evaluation_id)
 
     def episode(self, evaluation_id: str, key: str) -> dict | None:
         if evaluation_id == API_EPISODES:
             return self.store.get_episode(key)
-        doc, parsed = self.store.get_evaluation(evaluation_id), parse_episode_key(key)
-        if doc is None or parsed is None:
-            return None
-        return self._run(doc).results.rows().get(parsed)
+        return super().episode(evaluation_id, key)
 
     def frame(self, evaluation_id: str, key: str, name: str) -> bytes | None:
-        if not valid_frame_name(name):
-            return None
         if evaluation_id == API_EPISODES:
-            return self.store.frame_png(key, name)
-        doc, parsed = self.store.get_evaluation(evaluation_id), parse_episode_key(key)
-        if doc is None or parsed is None:
-            return None
-        return self._run(doc).frame(parsed, name)
+            return self.store.frames(key).png(name) if valid_frame_name(name) else None
+        return super().frame(evaluation_id, key, name)
 
     def media(self, evaluation_id: str, key: str, suffix: str) -> Path | None:
-        if evaluation_id == API_EPISODES:
-            return None
-        doc, parsed = self.store.get_evaluation(evaluation_id), parse_episode_key(key)
-        if doc is None or parsed is None:
-            return None
-        return self._run(doc).media(parsed, suffix)
+        return None if evaluation_id == API_EPISODES else super().media(evaluation_id, key, suffix)
 
 
 __all__ = [
     "API_EPISODES", "RUN_PLAN", "Catalog", "DirectoryCatalog", "EvaluationView", "NotARunDirectory", "ResultsFile",
-    "RunDirectory", "StoreCatalog", "episode_key", "episode_row", "failure_cause", "find_run_directories",
-    "parse_episode_key", "valid_frame_name",
+    "RunDirectory", "RunsCatalog", "StoreCatalog", "episode_key", "episode_row", "failure_cause",
+    "find_run_directories", "mode_figures", "parse_episode_key", "valid_frame_name",
 ]

@@ -20,7 +20,7 @@ from fastapi.templating import Jinja2Templates
 
 from services.common.images import png_bytes_to_payload
 
-from .catalog import API_EPISODES, Catalog, EvaluationView, episode_key, episode_row, failure_cause, outcome
+from .catalog import API_EPISODES, Catalog, episode_key, episode_row, failure_cause, outcome
 from .charts import success_chart_svg
 
 TEMPLATES = Jinja2Templates(directory=str(Path(__file__).with_name("templates")))
@@ -72,9 +72,6 @@ def viewer_router(catalog: Catalog, *, title: str = "ReflectVLM", training: Call
     def missing(request: Request, message: str) -> HTMLResponse:
         return page(request, "missing.html", status_code=404, message=message)
 
-    def evaluation_or_none(evaluation_id: str) -> EvaluationView | None:
-        return catalog.evaluation(evaluation_id)
-
     @router.get("", response_class=HTMLResponse)
     @router.get("/", response_class=HTMLResponse)
     def evaluations_page(request: Request, compare: Annotated[list[str] | None, Query()] = None) -> HTMLResponse:
@@ -95,7 +92,7 @@ def viewer_router(catalog: Catalog, *, title: str = "ReflectVLM", training: Call
     @router.get("/evaluations/{evaluation_id}", response_class=HTMLResponse)
     def episodes_page(request: Request, evaluation_id: str, mode: str = "", outcome_is: str = Query("", alias="outcome")
                       ) -> HTMLResponse:
-        view = evaluation_or_none(evaluation_id)
+        view = catalog.evaluation(evaluation_id)
         records = catalog.episodes(evaluation_id) if view else None
         if view is None or records is None:
             return missing(request, f"no evaluation {evaluation_id!r} (unknown, or its record expired)")
@@ -109,7 +106,7 @@ def viewer_router(catalog: Catalog, *, title: str = "ReflectVLM", training: Call
 
     @router.get("/evaluations/{evaluation_id}/status.json")
     def evaluation_status(evaluation_id: str, since: int = Query(0, ge=0)) -> JSONResponse:
-        view = evaluation_or_none(evaluation_id)
+        view = catalog.evaluation(evaluation_id)
         records = catalog.episodes(evaluation_id) if view else None
         if view is None or records is None:
             return JSONResponse({"error": f"no evaluation {evaluation_id!r}"}, status_code=404)
@@ -118,12 +115,9 @@ def viewer_router(catalog: Catalog, *, title: str = "ReflectVLM", training: Call
         return JSONResponse({"evaluation": view.to_json(), "total": len(rows), "replace": replace,
                              "rows": rows if replace else rows[since:]})
 
-    def record_or_none(evaluation_id: str, key: str) -> dict | None:
-        return catalog.episode(evaluation_id, key)
-
     @router.get("/evaluations/{evaluation_id}/episodes/{key}", response_class=HTMLResponse)
     def episode_page(request: Request, evaluation_id: str, key: str, step: int = Query(0, ge=0)) -> HTMLResponse:
-        record = record_or_none(evaluation_id, key)
+        record = catalog.episode(evaluation_id, key)
         if record is None:
             what = "evaluation" if catalog.evaluation(evaluation_id) is None else "episode"
             ident = evaluation_id if what == "evaluation" else key
@@ -137,7 +131,7 @@ def viewer_router(catalog: Catalog, *, title: str = "ReflectVLM", training: Call
 
     @router.get("/evaluations/{evaluation_id}/episodes/{key}/record.json")
     def episode_json(evaluation_id: str, key: str) -> JSONResponse:
-        record = record_or_none(evaluation_id, key)
+        record = catalog.episode(evaluation_id, key)
         if record is None:
             return JSONResponse({"error": f"no episode {key!r} in evaluation {evaluation_id!r}"}, status_code=404)
         return JSONResponse(record)
@@ -155,7 +149,7 @@ def viewer_router(catalog: Catalog, *, title: str = "ReflectVLM", training: Call
         path = catalog.media(evaluation_id, key, "png")
         if path is not None:
             return FileResponse(path, media_type="image/png")
-        record = record_or_none(evaluation_id, key)
+        record = catalog.episode(evaluation_id, key)
         if record is None or catalog.frame(evaluation_id, key, "goal") is None:
             return missing(request, f"no filmstrip of episode {key!r}: its frames were not kept")
         from ..filmstrip import render_filmstrip
