@@ -14,7 +14,7 @@ import numpy as np
 
 from services.common.training_log import METRICS_FILE, read_metrics, scalars
 
-MAX_EVAL_PANELS = 6  # held-out metrics drawn, the least nested first
+MAX_EVAL_PANELS = 6  # held-out measures drawn (a panel each, its breakdowns as lines), the first written first
 SEARCHED = (METRICS_FILE, f"*/{METRICS_FILE}", f"*/*/{METRICS_FILE}")  # under the run directory, in this order
 _ITERATION = re.compile(r"iter_(\d+)")
 
@@ -77,6 +77,16 @@ def _eval_name(tag: str) -> str:
     return "/".join(parts[parts.index("eval") + 1:])
 
 
+def _eval_panel(tag: str) -> tuple[str, str]:
+    """(panel, line) of a held-out metric: one panel per measure, a line per breakdown
+    and phase, e.g. ``eval/by_verb/insert/accuracy`` -> (``accuracy``, ``by_verb/insert``),
+    ``eval/accuracy`` -> (``accuracy``, ``all``), ``unet/eval/held_out_loss`` ->
+    (``held_out_loss``, ``unet``)."""
+    phase = tag.split("/eval/")[0] if "/eval/" in tag else ""
+    *breakdown, measure = _eval_name(tag).split("/")
+    return measure, " ".join(x for x in (phase, "/".join(breakdown)) if x) or "all"
+
+
 def plot_training(run_dir: str | Path) -> bytes:
     """The PNG of the curves of :func:`find_metrics` (``run_dir``): loss, learning rate
     and up to :data:`MAX_EVAL_PANELS` held-out metrics, one line per run and tag.
@@ -95,8 +105,8 @@ def plot_training(run_dir: str | Path) -> bytes:
     for _, tags in runs:
         for tag in tags:
             if _kind(tag) == "eval":
-                evals.setdefault(_eval_name(tag))
-    shown = sorted(evals, key=lambda name: name.count("/"))[:MAX_EVAL_PANELS]  # stable: first seen within a depth
+                evals.setdefault(_eval_panel(tag)[0])
+    shown = list(evals)[:MAX_EVAL_PANELS]  # in the order first written
     panels = ["loss", "learning rate", *shown]
     columns = 2
     rows = -(-len(panels) // columns)
@@ -117,10 +127,13 @@ def plot_training(run_dir: str | Path) -> bytes:
             elif kind == "lr":
                 axes["learning rate"].plot(steps, values, color=color, linestyle=next(styles), linewidth=1.2,
                                            label=name)
-            elif _eval_name(tag) in axes:
-                phase = tag.split("/eval/")[0] if "/eval/" in tag else ""
-                axes[_eval_name(tag)].plot(steps, values, "o-", color=color, markersize=4,
-                                           label=" ".join(x for x in (label if several else "", phase) if x) or None)
+            elif _eval_panel(tag)[0] in axes:
+                panel, line = _eval_panel(tag)
+                shown_as = f"{label} {line}" if several else line
+                (drawn,) = axes[panel].plot(steps, values, "o-", color=color if several and line == "all" else None,
+                                            markersize=4, linewidth=1.2, label=shown_as)
+                axes[panel].annotate(f"{values[-1]:.3g}", (steps[-1], values[-1]), xytext=(4, 0),
+                                     textcoords="offset points", fontsize=7, color=drawn.get_color(), va="center")
     for name, ax in axes.items():
         ax.set_title(name if name in ("loss", "learning rate") else f"held out: {name}", fontsize=10)
         ax.set_xlabel("step", fontsize=8)

@@ -80,7 +80,8 @@ def _train_vlm(args: argparse.Namespace) -> int:
                              held_out_from=args.held_out_from, eval_examples=args.eval_states, seed=args.seed,
                              threads=args.threads,
                              max_examples=args.max_examples, spec=_spec(args.spec),
-                             checkpoint_every=args.checkpoint_every, perception_weight=args.perception_weight,
+                             checkpoint_every=args.checkpoint_every, eval_every=args.eval_every,
+                             perception_weight=args.perception_weight,
                              readout_weight=args.readout_weight, teacher_concepts=args.teacher_concepts,
                              concept_noise=args.concept_noise,
                              tower_lr=args.tower_lr, kinds=[k.strip() for k in args.kinds.split(",") if k.strip()])
@@ -396,6 +397,9 @@ def add_commands(sub) -> None:
     tr.add_argument("--threads", type=int, default=2, help="torch threads")
     tr.add_argument("--checkpoint-every", type=int, default=200,
                     help="steps between resume points in OUT/resume (a rerun with the same arguments continues)")
+    tr.add_argument("--eval-every", type=int, default=200,
+                    help="steps between held-out evaluations written to OUT/metrics.jsonl (at most 200 of the "
+                         "--eval-states states; the last step scores them all); 0: at the end only")
     tr.add_argument("--kinds", default="propose,reflect",
                     help="example kinds to train on (comma-separated: propose, reflect)")
     tr.add_argument("--perception-weight", type=float, default=0.0,

@@ -78,6 +78,9 @@ class TrainConfig:
     replay_examples: int = 0  # 0: replay_data used whole
     spec: dict = field(default_factory=dict)
     checkpoint_every: int = 200  # steps between resume points (a rerun continues from the last)
+    # steps between held-out evaluations during training (the first PERIODIC_EVAL_STATES of
+    # the held-out propose states, written to metrics.jsonl for the curves); 0: at the end only
+    eval_every: int = 200
     # perception.py: weight of the slot read-out loss (facts per colour, must-precede pairs)
     # beside the answer loss; 0 trains on the answers alone. Colour-slot towers only.
     perception_weight: float = 0.0
@@ -100,14 +103,15 @@ class TrainConfig:
                   (self.tower_lr is None or self.tower_lr >= 0,
                    f"tower_lr must be >= 0 (0: the tower stays as it is), got {self.tower_lr}"),
                   (self.epochs > 0, f"epochs must be > 0, got {self.epochs}"),
-                  (self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}")]
+                  (self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}"),
+                  (self.eval_every >= 0, f"eval_every must be >= 0 (0: at the end only), got {self.eval_every}")]
         for ok, message in checks:
             if not ok:
                 raise ValueError(message)
 
     def fingerprint(self) -> str:
         """What a resume point must agree on (threads and checkpoint spacing may change)."""
-        fields = {k: v for k, v in asdict(self).items() if k not in ("threads", "checkpoint_every")}
+        fields = {k: v for k, v in asdict(self).items() if k not in ("threads", "checkpoint_every", "eval_every")}
         return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -379,6 +383,7 @@ def train(config: TrainConfig, progress: bool = True, stop: threading.Event | No
     log.open(rows, total, asdict(config))
     batches = _batches(train_set, config.batch_size, config.seed)
     frames = FrameCache(processor)
+    periodic = [e for e in held_out if e.kind == "propose"][:min(config.eval_examples, PERIODIC_EVAL_STATES)]
     for _ in range(first_step):  # replay the data order up to the resume point
         next(batches)
     session_started = time.time()
@@ -413,6 +418,8 @@ def train(config: TrainConfig, progress: bool = True, stop: threading.Event | No
         optimizer.zero_grad(set_to_none=True)
         losses.append(float(loss.detach()))
         log.step(step + 1, losses[-1], lrs)
+        if config.eval_every and (step + 1) % config.eval_every == 0 and step + 1 < total:
+            log.eval(step + 1, _periodic_eval(model, processor, periodic))
         if step % 10 == 0:
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}", lr=f"{scheduler.get_last_lr()[0]:.2e}")
         stopping = stop is not None and stop.is_set()
@@ -461,6 +468,17 @@ def train(config: TrainConfig, progress: bool = True, stop: threading.Event | No
 
 
 RESUME_DIR = "resume"
+PERIODIC_EVAL_STATES = 200  # held-out states scored every eval_every steps (the final evaluation: eval_examples)
+
+
+def _periodic_eval(model, processor, examples: list[Example]) -> dict:
+    """The model being trained scored on held-out propose ``examples`` (its training
+    weights, not the fp16 copy saved at the end), then back in training mode. Nothing
+    here draws random numbers, so the run's data order and weights are unchanged."""
+    try:
+        return evaluate_accuracy(VLMPolicy(model, processor, "training"), examples, progress=False)
+    finally:
+        model.train()
 
 
 def _batches(train_set: list[Example], batch_size: int, seed: int):

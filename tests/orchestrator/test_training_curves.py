@@ -11,7 +11,7 @@ import pytest
 from PIL import Image
 
 from orchestrator.cli import main
-from orchestrator.training_curves import curves, find_metrics, plot_training, smoothed
+from orchestrator.training_curves import _eval_panel, curves, find_metrics, plot_training, smoothed
 from services.common.training_log import TrainingLog, read_metrics
 
 PANEL_HEIGHT = 340  # pixels a row of two panels takes (3.4 in at 100 dpi)
@@ -37,12 +37,13 @@ def png_size(data: bytes) -> tuple[int, int]:
         return image.size
 
 
-def test_a_trainers_directory_gives_loss_learning_rate_and_a_panel_per_held_out_metric(tmp_path, capsys):
+def test_a_trainers_directory_gives_loss_learning_rate_and_a_panel_per_held_out_measure(tmp_path, capsys):
     run = write_training(tmp_path / "vlm")
     assert main(["plot-training", str(run)]) == 0
     assert capsys.readouterr().out.strip() == f"wrote {run / 'training.png'}"
     width, height = png_size((run / "training.png").read_bytes())
-    assert height == 3 * PANEL_HEIGHT and width > 1000  # loss, lr; accuracy, exact_match; by_verb/insert/accuracy
+    # loss, lr; accuracy (all and by_verb/insert as two lines), exact_match
+    assert height == 2 * PANEL_HEIGHT and width > 1000
     assert png_size(plot_training(write_training(tmp_path / "plain", evals=False)))[1] == PANEL_HEIGHT
 
     tags = curves(read_metrics(run / "metrics.jsonl"))
@@ -63,7 +64,7 @@ def test_a_dagger_run_gives_one_labelled_curve_per_iteration(tmp_path):
     assert [path for _, path in found] == [run / f"iter_{k}" / "checkpoint" / "metrics.jsonl" for k in (1, 2, 10)]
     out = tmp_path / "pictures" / "dagger.png"
     assert main(["plot-training", str(run), "--out", str(out)]) == 0
-    assert png_size(out.read_bytes())[1] == 3 * PANEL_HEIGHT and not (run / "training.png").exists()
+    assert png_size(out.read_bytes())[1] == 2 * PANEL_HEIGHT and not (run / "training.png").exists()
     assert find_metrics(run / "iter_2" / "checkpoint") == [("checkpoint", run / "iter_2" / "checkpoint" /
                                                            "metrics.jsonl")]
 
@@ -76,3 +77,10 @@ def test_a_directory_without_curves_says_what_it_looked_for(tmp_path):
         main(["plot-training", str(tmp_path / "empty")])
     with pytest.raises(SystemExit, match="not a directory"):
         main(["plot-training", str(tmp_path / "nowhere")])
+
+
+def test_a_measure_is_one_panel_and_its_breakdowns_and_phases_its_lines():
+    assert _eval_panel("eval/accuracy") == ("accuracy", "all")
+    assert _eval_panel("eval/by_verb/pick up/accuracy") == ("accuracy", "by_verb/pick up")
+    assert _eval_panel("unet/eval/held_out_loss") == ("held_out_loss", "unet")
+    assert _eval_panel("eval/imagined/changed_psnr") == ("changed_psnr", "imagined")

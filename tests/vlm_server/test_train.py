@@ -136,6 +136,26 @@ def test_every_step_writes_its_loss_and_learning_rates_and_the_end_its_held_out_
     assert not (out / "resume").exists() and (out / "metrics.jsonl").exists()  # the curves outlive the run
 
 
+def test_held_out_metrics_every_k_steps_leave_the_training_as_it_was(trained, tmp_path):
+    from safetensors.torch import load_file
+
+    data, out, record = trained
+    evaluated = train(TrainConfig(data=[str(data)], out=str(tmp_path / "k2"), epochs=3, batch_size=4, spec=SPEC,
+                                  threads=1, eval_examples=6, eval_every=2), progress=False)
+    rows = read_metrics(tmp_path / "k2" / "metrics.jsonl")
+    evals = [r for r in rows if "eval" in r]
+    assert [r["step"] for r in evals] == [2, 4, 6] and record["steps"] == 6  # the last step's is the final one
+    assert all(r["eval"]["states"] == 6 and 0 <= r["eval"]["accuracy"] <= 1 for r in evals)
+    # scoring in between draws no random number and leaves no gradient: the same losses and weights
+    plain = [r["loss"] for r in read_metrics(out / "metrics.jsonl") if "loss" in r]
+    assert [r["loss"] for r in rows if "loss" in r] == pytest.approx(plain, rel=1e-4)
+    assert evaluated["final_loss"] == pytest.approx(record["final_loss"], rel=1e-4)
+    a, b = load_file(str(out / "model.safetensors")), load_file(str(tmp_path / "k2" / "model.safetensors"))
+    assert max(float(((a[k].float() - b[k].float()).abs() - 2e-3 * a[k].float().abs()).max()) for k in a) < 1e-5
+    with pytest.raises(ValueError, match="eval_every must be >= 0"):
+        TrainConfig(data=[str(data)], out=str(tmp_path / "x"), eval_every=-1)
+
+
 def test_train_vlm_reports_to_tensorboard_and_refuses_an_unknown_reporter(trained, tmp_path, capsys):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
