@@ -135,6 +135,8 @@ def plot_training(run_dir: str | Path) -> bytes:
                 axes[panel].annotate(f"{values[-1]:.3g}", (steps[-1], values[-1]), xytext=(4, 0),
                                      textcoords="offset points", fontsize=7, color=drawn.get_color(), va="center")
     for name, ax in axes.items():
+        if name != "loss" and axes["loss"].lines:  # held-out points on the loss's steps, however few they are
+            ax.set_xlim(axes["loss"].get_xlim())
         ax.set_title(name if name in ("loss", "learning rate") else f"held out: {name}", fontsize=10)
         ax.set_xlabel("step", fontsize=8)
         ax.tick_params(labelsize=8)
