@@ -67,7 +67,11 @@ from .service import (
 
 OWNER = "reflectvlm"
 TOO_LONG = {413: {"model": ErrorResponse, "description": "the prompt is longer than the server's limit"}}
-SSE_SCHEMA = {"type": "string", "description": "'data: <chat.completion.chunk JSON>' events, then 'data: [DONE]'"}
+# one server-sent event, as OpenAPI 3.2 and schemathesis read an event stream: its fields
+SSE_SCHEMA = {"type": "object", "required": ["data"],
+              "description": "one server-sent event: 'data: <chat.completion.chunk JSON>' events, then 'data: [DONE]'",
+              "properties": {"data": {"type": "string", "description": "a chat.completion.chunk as JSON, or [DONE]"},
+                             "event": {"type": "string"}, "id": {"type": "string"}, "retry": {"type": "integer"}}}
 STREAM = {200: {"content": {"text/event-stream": {"schema": SSE_SCHEMA}},
                 "description": "a completion; with stream=true, server-sent events: chat.completion.chunk "
                                "objects, then [DONE]"}}
