@@ -383,7 +383,8 @@ def train(config: TrainConfig, progress: bool = True, stop: threading.Event | No
     log.open(rows, total, asdict(config))
     batches = _batches(train_set, config.batch_size, config.seed)
     frames = FrameCache(processor)
-    periodic = [e for e in held_out if e.kind == "propose"][:min(config.eval_examples, PERIODIC_EVAL_STATES)]
+    scored = [e for e in held_out if e.kind == "propose"]  # the periodic evaluations' and the final one's
+    periodic = scored[:min(config.eval_examples, PERIODIC_EVAL_STATES)]
     for _ in range(first_step):  # replay the data order up to the resume point
         next(batches)
     session_started = time.time()
@@ -446,7 +447,7 @@ def train(config: TrainConfig, progress: bool = True, stop: threading.Event | No
             model = model.merge_and_unload()  # the embedded default ships as one plain checkpoint
         VLMPolicy(model.eval(), processor, "training").save(out)
     policy = VLMPolicy.load(out)  # score what was saved (fp16 weights)
-    metrics = evaluate_accuracy(policy, [e for e in held_out if e.kind == "propose"][: config.eval_examples])
+    metrics = evaluate_accuracy(policy, scored[: config.eval_examples])
     log.eval(total, metrics)
     log.close()
     record = {
