@@ -252,6 +252,28 @@ def _pretrain_relations(args: argparse.Namespace) -> int:
     return _pretrain_goal_reader(args, RelationPretraining, pretrain_relations_checkpoint, "pretrain-relations: ")
 
 
+def _deepen_planner(args: argparse.Namespace) -> int:
+    import shutil
+
+    from services.vlm_server.model import VLMPolicy, deepen_language_model
+
+    policy = VLMPolicy.load(args.init)
+    before = policy.model.config.text_config.num_hidden_layers
+    try:
+        deepen_language_model(policy.model, args.layers)
+    except ValueError as exc:
+        raise SystemExit(f"deepen-planner: {exc}") from exc
+    out = Path(args.out)
+    policy.save(out)
+    for record in Path(args.init).glob("*_record.json"):  # the readers' and trainers' records stay with it
+        shutil.copyfile(record, out / record.name)
+    (out / "deepen_record.json").write_text(json.dumps({"init": args.init, "layers_before": before,
+                                                        "layers_added": args.layers}, indent=2) + "\n")
+    print(f"wrote {out}: {args.init} with {args.layers} more language-model layers "
+          f"({before} -> {before + args.layers})")
+    return 0
+
+
 def _graft_perception(args: argparse.Namespace) -> int:
     import shutil
 
@@ -477,6 +499,13 @@ def add_commands(sub) -> None:
                     "tower kept, e.g. upright (any of heights, concepts, relations, upright; default: every weight "
                     "but the planner side)")
     gp.set_defaults(func=_graft_perception)
+
+    dp = sub.add_parser("deepen-planner", help="a checkpoint with more language-model layers, each starting as the "
+                        "identity (it scores as before until train-vlm --init trains it)")
+    dp.add_argument("--init", required=True, help="the checkpoint to deepen")
+    dp.add_argument("--layers", type=int, required=True, help="how many decoder layers to add on top")
+    dp.add_argument("--out", required=True)
+    dp.set_defaults(func=_deepen_planner)
 
     pv = sub.add_parser("probe-vlm", help="perception probes on a colour-slot checkpoint's frozen vision tower, "
                         "and the history-only baseline's next-action accuracy")

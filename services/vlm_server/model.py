@@ -360,6 +360,31 @@ def graft_perception(planner, perception, readers: Sequence[str] = ()):
     return planner
 
 
+def deepen_language_model(model, layers: int):
+    """``model`` with ``layers`` more decoder layers on top of its language model, each a
+    copy of the top layer whose two residual branches (attention output, MLP down
+    projection) start at zero: every new layer starts as the identity, so the deeper
+    model scores exactly as before until it is trained (train-vlm --init). The lever for
+    a planner that fits its own training states no better than held-out ones. Changes
+    ``model`` in place and returns it."""
+    if isinstance(layers, bool) or not isinstance(layers, int) or layers < 1:
+        raise ValueError(f"layers must be a whole number of at least 1, got {layers!r}")
+    language_model = model.model.language_model
+    stack = language_model.layers
+    for _ in range(layers):
+        layer = copy.deepcopy(stack[-1])
+        layer.self_attn.layer_idx = len(stack)  # its own slot in the key/value cache
+        torch.nn.init.zeros_(layer.self_attn.o_proj.weight)
+        torch.nn.init.zeros_(layer.mlp.down_proj.weight)
+        for projection in (layer.self_attn.o_proj, layer.mlp.down_proj):
+            if projection.bias is not None:
+                torch.nn.init.zeros_(projection.bias)
+        stack.append(layer)
+    for config in {id(c): c for c in (model.config.text_config, language_model.config)}.values():
+        config.num_hidden_layers = len(stack)
+    return model
+
+
 def _to_pil(image: np.ndarray) -> Image.Image:
     return Image.fromarray(np.asarray(image, dtype=np.uint8))
 

@@ -171,3 +171,56 @@ def test_the_checkpoint_version_changes_with_any_weight_and_not_with_the_trainin
     weights[(5 << 19)] = 1  # one byte at 2.5 MB
     (two / "model.safetensors").write_bytes(bytes(weights))
     assert checkpoint_version(one) != checkpoint_version(two)
+
+
+def test_a_deepened_language_model_scores_as_before_until_trained_and_reloads_deeper(policy, tmp_path):
+    from services.vlm_server.model import deepen_language_model
+
+    deeper = VLMPolicy(build_tiny_model(SPEC, policy.tokenizer, seed=3), policy.processor, "deeper")
+    deeper.model.load_state_dict(policy.model.state_dict())
+    deepen_language_model(deeper.model, 2)
+    assert len(deeper.model.model.language_model.layers) == SPEC.text_layers + 2
+    for want, got in zip(policy.score(requests()), deeper.score(requests()), strict=True):
+        want, got = dict(want), dict(got)
+        assert got.keys() == want.keys()
+        assert all(abs(got[t] - want[t]) < 1e-4 for t in want)  # the new layers start as the identity
+
+    deeper.save(tmp_path / "deeper", dtype=torch.float32)
+    loaded = VLMPolicy.load(tmp_path / "deeper")
+    assert loaded.model.config.text_config.num_hidden_layers == SPEC.text_layers + 2
+    for want, got in zip(deeper.score(requests()), loaded.score(requests()), strict=True):
+        want, got = dict(want), dict(got)
+        assert all(abs(got[t] - want[t]) < 1e-4 for t in want)
+
+    # the new layers learn: one step on the language-model loss moves their output projections and the scores
+    top = loaded.model.model.language_model.layers[-1]
+    inputs = loaded.processor(text=[requests()[0].prompt + " pick up red"],
+                              images=[[_to_pil(im) for im in requests()[0].images]], return_tensors="pt")
+    loss = loaded.model(**inputs, labels=inputs["input_ids"]).loss
+    loss.backward()
+    assert top.self_attn.o_proj.weight.grad.abs().sum() > 0 and top.mlp.down_proj.weight.grad.abs().sum() > 0
+    with torch.no_grad():
+        for param in loaded.model.parameters():
+            if param.grad is not None:
+                param -= 1.0 * param.grad
+    loaded._prefix_cache.clear()
+    moved = dict(loaded.score(requests()[:1])[0])
+    assert max(abs(moved[t] - dict(deeper.score(requests()[:1])[0])[t]) for t in moved) > 1e-3
+
+    with pytest.raises(ValueError, match="layers must be a whole number of at least 1, got 0"):
+        deepen_language_model(deeper.model, 0)
+
+
+def test_deepen_planner_command_writes_a_deeper_checkpoint_with_its_records(saved, tmp_path):
+    import json
+
+    from orchestrator.cli import main
+
+    (saved / "upright_record.json").write_text('{"epochs": 1}')
+    assert main(["deepen-planner", "--init", str(saved), "--layers", "1", "--out", str(tmp_path / "deeper")]) == 0
+    assert VLMPolicy.load(tmp_path / "deeper").model.config.text_config.num_hidden_layers == SPEC.text_layers + 1
+    assert json.loads((tmp_path / "deeper" / "upright_record.json").read_text()) == {"epochs": 1}
+    record = json.loads((tmp_path / "deeper" / "deepen_record.json").read_text())
+    assert (record["layers_before"], record["layers_added"]) == (SPEC.text_layers, 1)
+    with pytest.raises(SystemExit, match="deepen-planner: layers must be a whole number of at least 1, got -1"):
+        main(["deepen-planner", "--init", str(saved), "--layers", "-1", "--out", str(tmp_path / "bad")])
