@@ -350,6 +350,7 @@ def _train_dynamics(args: argparse.Namespace) -> int:
             max_transitions=args.max_transitions, seed=args.seed, threads=args.threads, spec=_dyn_spec(args.spec),
             num_inference_steps=args.num_inference_steps, guidance_scale=args.guidance_scale,
             image_guidance_scale=args.image_guidance_scale, checkpoint_every=args.checkpoint_every,
+            eval_every=args.eval_every,
         )
         record, code = _stoppable("train-dynamics", args.out, lambda stop: train(config, progress=not args.quiet,
                                                                                 stop=stop, report_to=args.report_to))
@@ -564,6 +565,8 @@ def add_commands(sub) -> None:
     td.add_argument("--threads", type=int, default=2, help="torch threads")
     td.add_argument("--checkpoint-every", type=int, default=200,
                     help="steps between resume points in OUT/resume (a rerun with the same arguments continues)")
+    td.add_argument("--eval-every", type=int, default=250,
+                    help="steps of a phase between its held-out losses in OUT/metrics.jsonl (0: before and after it)")
     td.add_argument("--quiet", action="store_true")
     _report_to_argument(td)
     td.set_defaults(func=_train_dynamics)

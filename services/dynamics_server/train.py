@@ -96,6 +96,7 @@ class DynamicsTrainConfig:
     guidance_scale: float = 3.0
     image_guidance_scale: float = 1.5
     checkpoint_every: int = 200
+    eval_every: int = 250  # steps of a phase between its held-out losses in metrics.jsonl (0: before and after only)
     frame_cache: int = 8192
 
     def __post_init__(self) -> None:
@@ -105,7 +106,7 @@ class DynamicsTrainConfig:
             raise ValueError(f"decoder_loss must be l1 or mse, got {self.decoder_loss!r}")
         if not 0 <= self.uncond_prob <= 1 / 3:
             raise ValueError(f"uncond_prob must be in [0, 1/3], got {self.uncond_prob}")
-        for name in ("vae_steps", "unet_steps", "decoder_steps"):
+        for name in ("vae_steps", "unet_steps", "decoder_steps", "eval_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
@@ -127,7 +128,8 @@ class DynamicsTrainConfig:
 
     def fingerprint(self) -> str:
         """What a resume point must agree on (threads, spacing and cache may change)."""
-        fields = {k: v for k, v in asdict(self).items() if k not in ("threads", "checkpoint_every", "frame_cache")}
+        fields = {k: v for k, v in asdict(self).items() if k not in ("threads", "checkpoint_every", "frame_cache",
+                                                                     "eval_every")}
         return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -441,6 +443,10 @@ def train(config: DynamicsTrainConfig, progress: bool = True, stop: threading.Ev
             optimizer.zero_grad(set_to_none=True)
             losses.append(float(loss.detach()))
             log.step(offset + step + 1, losses[-1], lr, phase=name, phase_step=step + 1)
+            if (held_batches is not None and config.eval_every and (step + 1) % config.eval_every == 0
+                    and step + 1 < total):  # the fixed held-out batches: no training randomness is drawn
+                log.eval(offset + step + 1, {"held_out_loss": held_out_loss(phase, config.eval_batches)},
+                         phase=name, phase_step=step + 1)
             if step % 10 == 0:
                 bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}", lr=f"{scheduler.get_last_lr()[0]:.2e}")
             stopping = stop is not None and stop.is_set()

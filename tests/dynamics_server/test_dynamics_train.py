@@ -124,6 +124,26 @@ def test_an_interrupted_run_resumes_to_the_same_weights(transitions_dir, tmp_pat
     assert np.array_equal(a, b)
 
 
+def test_held_out_losses_every_k_steps_leave_the_training_as_it_was(transitions_dir, tmp_path) -> None:
+    small = dict(vae_steps=8, unet_steps=16, decoder_steps=4, eval_states=0, checkpoint_every=0)
+    train(config(transitions_dir, tmp_path / "plain", eval_every=0, **small), progress=False)
+    train(config(transitions_dir, tmp_path / "watched", eval_every=5, **small), progress=False)
+    plain, watched = (read_metrics(tmp_path / name / "metrics.jsonl") for name in ("plain", "watched"))
+    assert [(r["phase"], r["phase_step"]) for r in watched if "eval" in r] == [
+        ("vae", 0), ("vae", 5), ("vae", 8), ("unet", 0), ("unet", 5), ("unet", 10), ("unet", 15), ("unet", 16),
+        ("decoder", 0), ("decoder", 4)]
+    assert [r["step"] for r in watched if r.get("phase_step") == 5 and "eval" in r] == [5, 8 + 5]
+    assert all(r["eval"]["held_out_loss"] > 0 for r in watched if "eval" in r)
+    assert [r["loss"] for r in watched if "loss" in r] == pytest.approx([r["loss"] for r in plain if "loss" in r],
+                                                                         rel=1e-4)
+    image = scene(8, 20)
+    a, b = (DynamicsModel.load(tmp_path / name).imagine([image], ["pick up red"], 2, seed=5)[0]
+            for name in ("plain", "watched"))
+    assert np.abs(a.astype(int) - b.astype(int)).max() <= 1
+    with pytest.raises(ValueError, match="eval_every must be >= 0, got -1"):
+        config(transitions_dir, tmp_path / "bad", eval_every=-1)
+
+
 def test_cli_train_and_eval(transitions_dir, tmp_path, capsys) -> None:
     out = tmp_path / "cli-model"
     spec = ["--spec", "image_size=32", "--spec", "vae_channels=8,16", "--spec", "unet_channels=16,32",
