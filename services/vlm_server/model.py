@@ -374,13 +374,12 @@ def deepen_language_model(model, layers: int):
     for _ in range(layers):
         layer = copy.deepcopy(stack[-1])
         layer.self_attn.layer_idx = len(stack)  # its own slot in the key/value cache
-        torch.nn.init.zeros_(layer.self_attn.o_proj.weight)
-        torch.nn.init.zeros_(layer.mlp.down_proj.weight)
         for projection in (layer.self_attn.o_proj, layer.mlp.down_proj):
+            torch.nn.init.zeros_(projection.weight)
             if projection.bias is not None:
                 torch.nn.init.zeros_(projection.bias)
         stack.append(layer)
-    for config in {id(c): c for c in (model.config.text_config, language_model.config)}.values():
+    for config in (model.config.text_config, language_model.config):  # often one object; both are read
         config.num_hidden_layers = len(stack)
     return model
 

@@ -213,11 +213,13 @@ def test_a_deepened_language_model_scores_as_before_until_trained_and_reloads_de
 
 def test_deepen_planner_command_writes_a_deeper_checkpoint_with_its_records(saved, tmp_path):
     import json
+    import shutil
 
     from orchestrator.cli import main
 
-    (saved / "upright_record.json").write_text('{"epochs": 1}')
-    assert main(["deepen-planner", "--init", str(saved), "--layers", "1", "--out", str(tmp_path / "deeper")]) == 0
+    source = shutil.copytree(saved, tmp_path / "source")  # the module's checkpoint stays as the other tests had it
+    (source / "upright_record.json").write_text('{"epochs": 1}')
+    assert main(["deepen-planner", "--init", str(source), "--layers", "1", "--out", str(tmp_path / "deeper")]) == 0
     assert VLMPolicy.load(tmp_path / "deeper").model.config.text_config.num_hidden_layers == SPEC.text_layers + 1
     assert json.loads((tmp_path / "deeper" / "upright_record.json").read_text()) == {"epochs": 1}
     record = json.loads((tmp_path / "deeper" / "deepen_record.json").read_text())
