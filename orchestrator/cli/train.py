@@ -192,6 +192,20 @@ def _pretrain_upright(args: argparse.Namespace) -> int:
     return _run_reader_pretraining(args, settings, pretrain_upright_checkpoint, "pretrain-upright: ")
 
 
+def _pretrain_placed_tops(args: argparse.Namespace) -> int:
+    import torch
+
+    from services.vlm_server.placed_tops import PlacedTopPretraining, pretrain_placed_tops_checkpoint
+
+    torch.set_num_threads(args.threads)
+    settings = PlacedTopPretraining(data=args.data, held_out=args.held_out_data, states=args.states,
+                                    held_out_states=args.held_out_states, epochs=args.epochs,
+                                    batch_size=args.batch_size, lr=args.lr, channels=args.channels,
+                                    extra_stages=args.extra_stages, held_out_from=args.held_out_from,
+                                    seed=args.seed)
+    return _run_reader_pretraining(args, settings, pretrain_placed_tops_checkpoint, "pretrain-placed-tops: ")
+
+
 def _report_to_argument(parser: argparse.ArgumentParser) -> None:
     """--report-to: where the curves go beside OUT/metrics.jsonl (services.common.training_log.REPORTERS)."""
     parser.add_argument("--report-to", action="append", choices=tuple(REPORTERS), default=[],
@@ -490,6 +504,23 @@ def add_commands(sub) -> None:
     pu.add_argument("--quiet", action="store_true")
     _report_to_argument(pu)
     pu.set_defaults(func=_pretrain_upright)
+
+    pt = sub.add_parser("pretrain-placed-tops", help="train a board-concepts tower's placed-top reader (the goal "
+                        "top of each piece in its place, zero for the rest of the board's window) on collected "
+                        "frames; the concepts' top is then read by it")
+    _collected_reader_arguments(pt, "a board-concepts checkpoint (one without the reader gets a copy of its "
+                                "height reader)", 8000, "training states whose current and goal frames it sees",
+                                "scored before training and each epoch")
+    pt.add_argument("--epochs", type=int, default=4)
+    pt.add_argument("--batch-size", type=int, default=64, help="(frame, colour) cases per step")
+    pt.add_argument("--lr", type=float, default=1e-3)
+    pt.add_argument("--channels", type=int, default=0,
+                    help="the reader's width (0: the height reader's, started as its copy without extra stages)")
+    pt.add_argument("--extra-stages", type=int, default=0,
+                    help="(conv, pool) stages beyond the height reader's three: a wider view, started afresh")
+    pt.add_argument("--quiet", action="store_true")
+    _report_to_argument(pt)
+    pt.set_defaults(func=_pretrain_placed_tops)
 
     gp = sub.add_parser("graft-perception", help="a board-concepts checkpoint from the language model and concept "
                         "embedding of one (train-vlm --teacher-concepts) and the readers of another (pretrain-*)")

@@ -139,9 +139,14 @@ def order_of_tops(guesses: Sequence[dict[str, float]], seeds: Sequence[int]) -> 
     ``seeds[k]``) order each frame's pairs of colours that have a guess: on the related
     pairs (where the lower top goes first), and must-precede overall when relatedness
     is known."""
+    return order_of_guesses(guesses, [must_precede(seed) for seed in seeds])
+
+
+def order_of_guesses(guesses: Sequence[dict[str, float]], befores: Sequence[dict[tuple[str, str], bool]]) -> dict:
+    """:func:`order_of_tops` with each frame's must-precede table given (``befores[k]``,
+    as :func:`perception.must_precede` makes it)."""
     right = related = full = pairs = 0
-    for tops, seed in zip(guesses, seeds, strict=True):
-        before = must_precede(seed)
+    for tops, before in zip(guesses, befores, strict=True):
         for (a, b), value in before.items():
             if a not in tops or b not in tops:
                 continue

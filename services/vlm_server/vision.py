@@ -90,7 +90,8 @@ class ColorSlotVisionConfig(PretrainedConfig):
                  board_box: Sequence[float] | None = None, pair_distances: Sequence[int] = (),
                  pair_shade_bins: int = 4, height_channels: int = 0, height_min_area: float = 2.0,
                  concept_hidden: int = 0, presence_threshold: float = 0.5, upright_channels: int = 0,
-                 upright_crop: int = 48, consistent_relations: bool = False, **kwargs) -> None:
+                 upright_crop: int = 48, consistent_relations: bool = False, placed_top_channels: int = 0,
+                 placed_top_extra_stages: int = 0, **kwargs) -> None:
         super().__init__(**kwargs)
         if image_size % (TOKEN_GRID * 4):
             raise ValueError(f"image_size must be a multiple of {TOKEN_GRID * 4}, got {image_size}")
@@ -168,6 +169,17 @@ class ColorSlotVisionConfig(PretrainedConfig):
         # the pair reader's guesses made consistent (consistent_relations below): off by
         # default, so a checkpoint reads as it was trained
         self.consistent_relations = bool(consistent_relations)
+        # > 0: the concepts' "top" of a colour read in its place is read by a second height
+        # reader trained on the pieces in their place in current frames and goals
+        # (``reflectvlm pretrain-placed-tops``). The first reader, trained on goals alone,
+        # still feeds the slot tokens, so every other concept reads as before
+        if placed_top_channels and not concept_hidden:
+            raise ValueError("placed_top_channels needs concept_hidden: the reader reads the concepts' top")
+        if placed_top_channels < 0 or placed_top_extra_stages < 0:
+            raise ValueError(f"placed_top_channels and placed_top_extra_stages must be >= 0, got "
+                             f"{placed_top_channels} and {placed_top_extra_stages}")
+        self.placed_top_channels = int(placed_top_channels)
+        self.placed_top_extra_stages = int(placed_top_extra_stages)  # PlacedTopReader's
 
     @property
     def patch_size(self) -> int:
@@ -314,14 +326,19 @@ class _MaskedWindowReader(nn.Module):
     """A small CNN over the board's window (RGB) and one or more soft masks, conditioned
     on the masks from the first layer: [N, 3 + masks, h, w] -> [N]."""
 
-    def __init__(self, channels: int, masks: int) -> None:
+    def __init__(self, channels: int, masks: int, extra_stages: int = 0) -> None:
         super().__init__()
         c = channels
+        # extra_stages: more (conv, pool) stages before the last conv, each doubling the
+        # receptive field (three stages see about 18 pixels, two voxels of height)
+        extra = [layer for k in range(extra_stages)
+                 for layer in (nn.Conv2d(c * 4 // 3 if k == 0 else 2 * c, 2 * c, 3, padding=1), nn.GELU(),
+                               nn.MaxPool2d(2))]
         self.net = nn.Sequential(
             nn.Conv2d(3 + masks, c, 3, padding=1), nn.GELU(), nn.MaxPool2d(2),
-            nn.Conv2d(c, c * 4 // 3, 3, padding=1), nn.GELU(), nn.MaxPool2d(2),
-            nn.Conv2d(c * 4 // 3, 2 * c, 3, padding=1), nn.GELU(), nn.AdaptiveMaxPool2d(1), nn.Flatten(),
-            nn.Linear(2 * c, 64), nn.GELU(), nn.Linear(64, 1))
+            nn.Conv2d(c, c * 4 // 3, 3, padding=1), nn.GELU(), nn.MaxPool2d(2), *extra,
+            nn.Conv2d(2 * c if extra_stages else c * 4 // 3, 2 * c, 3, padding=1), nn.GELU(),
+            nn.AdaptiveMaxPool2d(1), nn.Flatten(), nn.Linear(2 * c, 64), nn.GELU(), nn.Linear(64, 1))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         weight = self.net[0].weight
@@ -347,6 +364,35 @@ class HeightReader(_MaskedWindowReader):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return super().forward(x) * TOP_SCALE
+
+
+class PlacedTopReader(_MaskedWindowReader):
+    """The top in voxels of a piece in its place, in a current frame or a goal, from the
+    board's window (RGB) and that piece's soft mask: [N, 4, h, w] -> [N]. The height reader's design
+    with two more input channels, the window's x and y (in [0, 1]), since the max-pooled
+    features lose where in the window they were: under the fixed oblique camera a top
+    edge's height in voxels depends on how far up the window it is. Starts as a copy of a
+    height reader (:meth:`copy_height_reader`, the coordinates' weights at zero)."""
+
+    COORDINATES = 2
+
+    def __init__(self, channels: int, extra_stages: int = 0) -> None:
+        super().__init__(channels, masks=1 + self.COORDINATES, extra_stages=extra_stages)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        n, _, h, w = x.shape
+        ys = torch.linspace(0, 1, h, dtype=x.dtype, device=x.device)[:, None].expand(h, w)
+        xs = torch.linspace(0, 1, w, dtype=x.dtype, device=x.device)[None, :].expand(h, w)
+        coordinates = torch.stack([xs, ys])[None].expand(n, -1, -1, -1)
+        return super().forward(torch.cat([x, coordinates], 1)) * TOP_SCALE
+
+    def copy_height_reader(self, reader: HeightReader) -> None:
+        """Take ``reader``'s weights (of the same width); the coordinates start unused."""
+        weights = dict(reader.state_dict())
+        first = weights["net.0.weight"]
+        weights["net.0.weight"] = torch.cat([first, first.new_zeros(first.shape[0], self.COORDINATES,
+                                                                    *first.shape[2:])], 1)
+        self.load_state_dict(weights)
 
 
 class PairReader(_MaskedWindowReader):
@@ -417,6 +463,8 @@ class ColorSlotVisionModel(PreTrainedModel):
             self.concept_norm = nn.LayerNorm(d)
         if config.upright_channels:
             self.upright_reader = UprightReader(config.upright_channels)
+        if config.placed_top_channels:
+            self.placed_top_reader = PlacedTopReader(config.placed_top_channels, config.placed_top_extra_stages)
         self._forced: torch.Tensor | None = None
         self._forced_readings: tuple[str, ...] = ()
         self._token_cache: OrderedDict[bytes, torch.Tensor] = OrderedDict()
@@ -634,6 +682,8 @@ class ColorSlotVisionModel(PreTrainedModel):
             # one on the table that shows in the window has neither
             at_goal = facts[..., CONCEPT_FACTS.index("at_goal")] > 0.5
             in_board = (at_goal | (facts[..., CONCEPT_FACTS.index("misplaced")] > 0.5)).float() * in_window
+            if self.config.placed_top_channels:
+                tops = self.placed_tops(window, board, (in_window > 0.5) & at_goal)
             top = tops.clamp(min=0) / CONCEPT_TOP_RANGE * in_window * at_goal
             if "top" in readings:
                 top, in_board = truth[..., CONCEPTS.index("top")], truth[..., CONCEPTS.index("top_read")]
@@ -676,6 +726,34 @@ class ColorSlotVisionModel(PreTrainedModel):
         self.config.upright_channels, self.config.upright_crop = int(channels), int(crop)
         self.upright_reader = UprightReader(channels).to(self.slot_embedding.device)
         self.clear_token_cache()
+
+    def add_placed_top_reader(self, channels: int, extra_stages: int = 0) -> None:
+        """Give a board-concepts tower a placed-top reader and record it in the config.
+        It starts as a copy of the height reader when it has its width and no extra
+        stages (it then reads the goal tops of the pieces in place from the first step),
+        afresh otherwise."""
+        if not self.config.concept_hidden:
+            raise ValueError("a placed-top reader needs a board-concepts tower (concept_hidden > 0)")
+        if channels < 1 or extra_stages < 0:
+            raise ValueError(f"the placed-top reader's width must be >= 1 and its extra stages >= 0, "
+                             f"got {channels} and {extra_stages}")
+        self.config.placed_top_channels, self.config.placed_top_extra_stages = int(channels), int(extra_stages)
+        self.placed_top_reader = PlacedTopReader(channels, extra_stages).to(self.slot_embedding.device)
+        if channels == self.config.height_channels and not extra_stages:
+            self.placed_top_reader.copy_height_reader(self.height_reader)
+        else:
+            self.placed_top_reader.restart()
+        self.clear_token_cache()
+
+    def placed_tops(self, window: torch.Tensor, board: torch.Tensor, readable: torch.Tensor) -> torch.Tensor:
+        """From :meth:`board_masks`' window and masks: the placed-top reader's tops in
+        voxels [B, len(COLORS)] for the ``readable`` colours ([B, len(COLORS)] bool: in
+        the window and read in their place), zero elsewhere."""
+        tops = window.new_zeros(readable.shape, dtype=torch.float32)
+        rows, colors = readable.nonzero(as_tuple=True)
+        if len(rows):
+            tops[rows, colors] = self.placed_top_reader(torch.cat([window[rows], board[rows, colors][:, None]], 1))
+        return tops
 
     def read_relations(self, window: torch.Tensor, board: torch.Tensor, present: torch.Tensor,
                        readable: torch.Tensor, facts: torch.Tensor) -> torch.Tensor:
