@@ -287,6 +287,40 @@ def train_reader_epochs(reader: nn.Module, settings, cases: int, resume: Path | 
     return history, elapsed
 
 
+def pretrain_concepts_reader_checkpoint(settings, out: str | Path, init: str, name: str, reader: str,
+                                        fit_reader, train, progress: bool = True,
+                                        stop: threading.Event | None = None, report_to: Sequence[str] = ()) -> dict:
+    """The commands that train one reader of a board-concepts tower on collected frames
+    (pretrain-upright, pretrain-placed-tops): load ``init``, refuse a tower without
+    concepts (``reader`` names what is missing), ``fit_reader(tower)`` gives the tower
+    the reader ``settings`` ask for and returns whether it grew one, ``train(tower,
+    processor, settings, resume, progress, stop, log)`` trains it; the checkpoint is
+    saved to ``out`` with ``{name}_record.json`` beside it. Resumable: each epoch's
+    point is kept under ``out/resume``; the curves go to ``out/metrics.jsonl`` and the
+    reporters of ``report_to``."""
+    from services.common.provenance import provenance
+
+    from .model import VLMPolicy
+
+    policy = VLMPolicy.load(init)
+    model, processor = policy.model, policy.processor
+    tower = model.model.vision_tower
+    if not isinstance(tower, ColorSlotVisionModel) or not tower.config.concept_hidden:
+        raise ValueError(f"the {reader} is part of a board-concepts tower, {init} has {type(tower).__name__}"
+                         + ("" if not isinstance(tower, ColorSlotVisionModel) else " without concepts"))
+    grown = fit_reader(tower)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    report = train(tower.eval(), processor, settings, out / "resume", progress, stop,
+                   TrainingLog(out, name, report_to))
+    tower.clear_token_cache()
+    VLMPolicy(model.eval(), processor, "pretraining").save(out)
+    record = {"settings": {**asdict(settings), "init": init, "grown": grown}, **report, **provenance(),
+              "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    (out / f"{name}_record.json").write_text(json.dumps(record, indent=2) + "\n")
+    return record
+
+
 def pretrain_heights_checkpoint(settings: HeightPretraining, out: str | Path, init: str, progress: bool = True,
                                 stop: threading.Event | None = None, report_to: Sequence[str] = ()) -> dict:
     """Load ``init`` (a colour-slot VLM checkpoint; a tower without a height reader is

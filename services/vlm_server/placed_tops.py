@@ -21,7 +21,7 @@ import json
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -31,7 +31,14 @@ from services.common.actions import COLORS
 from services.common.training_log import TrainingLog
 from services.sim_worker.assembly.tasksets import HELD_OUT_FROM
 
-from .heights import GoalCases, order_of_guesses, predict_cases, reader_fingerprint, train_reader_epochs
+from .heights import (
+    GoalCases,
+    order_of_guesses,
+    predict_cases,
+    pretrain_concepts_reader_checkpoint,
+    reader_fingerprint,
+    train_reader_epochs,
+)
 from .perception import _frames, _training_and_held_out_states
 from .vision import TOP_SCALE, ColorSlotVisionModel
 
@@ -168,34 +175,17 @@ def pretrain_placed_tops_checkpoint(settings: PlacedTopPretraining, out: str | P
                                     report_to: Sequence[str] = ()) -> dict:
     """Load ``init`` (a board-concepts checkpoint; one without a placed-top reader of
     these settings gets one: a copy of its height reader at its width and no extra
-    stages, else afresh), train the reader, save the checkpoint to ``out``
-    with ``placed_tops_record.json`` beside it. Resumable: each epoch's point is kept
-    under ``out/resume``; the curves go to ``out/metrics.jsonl`` and the reporters of
-    ``report_to``."""
-    from services.common.provenance import provenance
+    stages, else afresh), train the reader, save the checkpoint to ``out`` with
+    ``placed_tops_record.json`` beside it (:func:`heights.pretrain_concepts_reader_checkpoint`)."""
 
-    from .model import VLMPolicy
+    def fit_reader(tower: ColorSlotVisionModel) -> bool:
+        channels = settings.channels or tower.config.height_channels
+        grown = (tower.config.placed_top_channels, tower.config.placed_top_extra_stages) != (channels,
+                                                                                              settings.extra_stages)
+        if grown:
+            torch.manual_seed(settings.seed)
+            tower.add_placed_top_reader(channels, settings.extra_stages)
+        return grown
 
-    policy = VLMPolicy.load(init)
-    model, processor = policy.model, policy.processor
-    tower = model.model.vision_tower
-    if not isinstance(tower, ColorSlotVisionModel) or not tower.config.concept_hidden:
-        raise ValueError(f"the placed-top reader is part of a board-concepts tower, {init} has "
-                         f"{type(tower).__name__}" + ("" if not isinstance(tower, ColorSlotVisionModel)
-                                                       else " without concepts"))
-    channels = settings.channels or tower.config.height_channels
-    grown = (tower.config.placed_top_channels, tower.config.placed_top_extra_stages) != (channels,
-                                                                                          settings.extra_stages)
-    if grown:
-        torch.manual_seed(settings.seed)
-        tower.add_placed_top_reader(channels, settings.extra_stages)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    report = train_placed_top_reader(tower.eval(), processor, settings, out / "resume", progress, stop,
-                                     TrainingLog(out, "placed_tops", report_to))
-    tower.clear_token_cache()
-    VLMPolicy(model.eval(), processor, "pretraining").save(out)
-    record = {"settings": {**asdict(settings), "init": init, "grown": grown}, **report, **provenance(),
-              "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-    (out / "placed_tops_record.json").write_text(json.dumps(record, indent=2) + "\n")
-    return record
+    return pretrain_concepts_reader_checkpoint(settings, out, init, "placed_tops", "placed-top reader", fit_reader,
+                                               train_placed_top_reader, progress, stop, report_to)

@@ -16,11 +16,10 @@ pieces read off their goal from this reader.
 
 from __future__ import annotations
 
-import json
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -30,7 +29,12 @@ from services.common.actions import COLORS
 from services.common.training_log import TrainingLog
 from services.sim_worker.assembly.tasksets import HELD_OUT_FROM
 
-from .heights import predict_cases, reader_fingerprint, train_reader_epochs
+from .heights import (
+    predict_cases,
+    pretrain_concepts_reader_checkpoint,
+    reader_fingerprint,
+    train_reader_epochs,
+)
 from .perception import _frames, _training_and_held_out_states
 from .vision import ColorSlotVisionModel
 
@@ -137,30 +141,14 @@ def pretrain_upright_checkpoint(settings: UprightPretraining, out: str | Path, i
                                 report_to: Sequence[str] = ()) -> dict:
     """Load ``init`` (a board-concepts checkpoint; one without an upright reader gets a
     fresh one), train the reader, save the checkpoint to ``out`` with
-    ``upright_record.json`` beside it. Resumable: each epoch's point is kept under
-    ``out/resume``; the curves go to ``out/metrics.jsonl`` and the reporters of
-    ``report_to``."""
-    from services.common.provenance import provenance
+    ``upright_record.json`` beside it (:func:`heights.pretrain_concepts_reader_checkpoint`)."""
 
-    from .model import VLMPolicy
+    def fit_reader(tower: ColorSlotVisionModel) -> bool:
+        grown = not tower.config.upright_channels
+        if grown or (tower.config.upright_channels, tower.config.upright_crop) != (settings.channels, settings.crop):
+            torch.manual_seed(settings.seed)
+            tower.add_upright_reader(settings.channels, settings.crop)
+        return grown
 
-    policy = VLMPolicy.load(init)
-    model, processor = policy.model, policy.processor
-    tower = model.model.vision_tower
-    if not isinstance(tower, ColorSlotVisionModel) or not tower.config.concept_hidden:
-        raise ValueError(f"the upright reader is part of a board-concepts tower, {init} has {type(tower).__name__}"
-                         + ("" if not isinstance(tower, ColorSlotVisionModel) else " without concepts"))
-    grown = not tower.config.upright_channels
-    if grown or (tower.config.upright_channels, tower.config.upright_crop) != (settings.channels, settings.crop):
-        torch.manual_seed(settings.seed)
-        tower.add_upright_reader(settings.channels, settings.crop)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    report = train_upright_reader(tower.eval(), processor, settings, out / "resume", progress, stop,
-                                  TrainingLog(out, "upright", report_to))
-    tower.clear_token_cache()
-    VLMPolicy(model.eval(), processor, "pretraining").save(out)
-    record = {"settings": {**asdict(settings), "init": init, "grown": grown}, **report, **provenance(),
-              "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-    (out / "upright_record.json").write_text(json.dumps(record, indent=2) + "\n")
-    return record
+    return pretrain_concepts_reader_checkpoint(settings, out, init, "upright", "upright reader", fit_reader,
+                                               train_upright_reader, progress, stop, report_to)

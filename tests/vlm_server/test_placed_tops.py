@@ -12,7 +12,7 @@ import torch
 
 from services.common.actions import COLORS
 from services.common.training_log import read_metrics
-from services.vlm_server.model import TinyLlavaSpec, VLMPolicy, build_processor, build_tiny_model, build_tokenizer
+from services.vlm_server.model import TinyLlavaSpec, VLMPolicy
 from services.vlm_server.perception import frame_concepts
 from services.vlm_server.placed_tops import (
     PlacedTopCases,
@@ -21,21 +21,7 @@ from services.vlm_server.placed_tops import (
     train_placed_top_reader,
 )
 from services.vlm_server.vision import CONCEPT_FACTS, CONCEPT_TOP_RANGE, CONCEPTS
-
-SPEC = TinyLlavaSpec(vision="board-concepts", image_size=112, vision_hidden=32, vision_layers=1, text_hidden=32,
-                     text_layers=1, text_heads=2)
-
-
-@pytest.fixture(scope="module")
-def collected(tmp_path_factory):
-    from orchestrator.cli import main
-
-    root = tmp_path_factory.mktemp("placed_tops")
-    assert main(["collect", "--tasks", "seeds:3-4", "--inits", "1", "--image-size", "112", "--workers", "1",
-                 "--quiet", "--out", str(root / "data")]) == 0
-    tok = build_tokenizer()
-    VLMPolicy(build_tiny_model(SPEC, tok, seed=0), build_processor(tok, SPEC), "test").save(root / "concepts")
-    return root
+from tests.fixtures import TINY_CONCEPTS, save_tiny_vlm
 
 
 def _frames(root, count: int) -> list[str]:
@@ -50,12 +36,12 @@ def _pixels(policy, paths):
     return policy.processor.image_processor([_image(p) for p in paths], return_tensors="pt")["pixel_values"]
 
 
-def test_a_new_reader_is_a_copy_of_the_height_reader_and_reads_only_the_top(collected):
-    policy = VLMPolicy.load(collected / "concepts")
+def test_a_new_reader_is_a_copy_of_the_height_reader_and_reads_only_the_top(collected_boards):
+    policy = VLMPolicy.load(collected_boards / "concepts")
     tower = policy.model.model.vision_tower.eval()
-    pixels = _pixels(policy, _frames(collected, 8))
+    pixels = _pixels(policy, _frames(collected_boards, 8))
     k = len(COLORS)
-    truth = torch.stack([frame_concepts(p) for p in _frames(collected, 8)])
+    truth = torch.stack([frame_concepts(p) for p in _frames(collected_boards, 8)])
     with torch.no_grad():
         tower.height_reader.net[-1].bias.add_(2.0)  # tops of about 2 voxels, not clamped away
         before = tower.read_concepts(pixels, truth, ["present", "at_goal"])
@@ -98,10 +84,10 @@ def test_the_scores_count_what_the_planner_gets():
     assert (goal["related_pairs"], goal["order_on_related_pairs"]) == (2, 0.0)  # red first, read higher
 
 
-def test_the_reader_trains_resumes_and_is_saved_with_the_checkpoint(collected, tmp_path):
+def test_the_reader_trains_resumes_and_is_saved_with_the_checkpoint(collected_boards, tmp_path):
     from orchestrator.cli import main
 
-    data, init = str(collected / "data"), str(collected / "concepts")
+    data, init = str(collected_boards / "data"), str(collected_boards / "concepts")
     out = tmp_path / "placed"
     assert main(["pretrain-placed-tops", "--data", data, "--held-out-data", data, "--held-out-from", "4", "--init",
                  init, "--out", str(out), "--states", "30", "--held-out-states", "10", "--epochs", "1",
@@ -127,9 +113,8 @@ def test_the_reader_trains_resumes_and_is_saved_with_the_checkpoint(collected, t
     assert all(torch.allclose(v.float(), tower.placed_top_reader.state_dict()[k].float(), rtol=2e-3, atol=1e-5)
                for k, v in trained.items())
 
-    heights = TinyLlavaSpec(**{**SPEC.__dict__, "vision": "board-heights"})
-    tok = build_tokenizer()
-    VLMPolicy(build_tiny_model(heights, tok, seed=0), build_processor(tok, heights), "test").save(tmp_path / "h")
+    heights = TinyLlavaSpec(**{**TINY_CONCEPTS.__dict__, "vision": "board-heights"})
+    save_tiny_vlm(tmp_path / "h", "test", spec=heights)
     with pytest.raises(SystemExit, match="pretrain-placed-tops: the placed-top reader is part of a board-concepts"):
         main(["pretrain-placed-tops", "--data", data, "--held-out-data", data, "--held-out-from", "4", "--init",
               str(tmp_path / "h"), "--out", str(tmp_path / "bad"), "--quiet"])

@@ -11,7 +11,7 @@ from services.common.actions import COLORS
 from services.common.training_log import read_metrics
 from services.sim_worker.goal_renders import load_goal_shards, render_goal_shards
 from services.vlm_server.heights import goal_cases
-from services.vlm_server.model import TinyLlavaSpec, VLMPolicy, build_processor, build_tiny_model, build_tokenizer
+from services.vlm_server.model import TinyLlavaSpec, VLMPolicy
 from services.vlm_server.perception import must_precede
 from services.vlm_server.relations import (
     RelationPretraining,
@@ -21,9 +21,7 @@ from services.vlm_server.relations import (
     train_pair_reader,
 )
 from services.vlm_server.vision import CONCEPT_FACTS, CONCEPTS, RELATIONS, consistent_relations
-
-SPEC = TinyLlavaSpec(vision="board-concepts", image_size=112, vision_hidden=32, vision_layers=1, text_hidden=32,
-                     text_layers=1, text_heads=2)
+from tests.fixtures import TINY_CONCEPTS, save_tiny_vlm
 
 
 @pytest.fixture(scope="module")
@@ -31,8 +29,7 @@ def goals(tmp_path_factory):
     root = tmp_path_factory.mktemp("goals")
     render_goal_shards(0, 7, root / "train", shard_size=4, progress=False)
     render_goal_shards(900, 901, root / "held_out", shard_size=4, progress=False)
-    tok = build_tokenizer()
-    VLMPolicy(build_tiny_model(SPEC, tok, seed=0), build_processor(tok, SPEC), "test").save(root / "concepts")
+    save_tiny_vlm(root / "concepts", "test", spec=TINY_CONCEPTS)
     return root
 
 
@@ -91,9 +88,8 @@ def test_the_reader_trains_resumes_and_the_checkpoint_reads_relations_on_goal_fr
 
 
 def test_a_tower_without_concepts_is_refused(goals, tmp_path):
-    tok = build_tokenizer()
-    spec = TinyLlavaSpec(**{**SPEC.__dict__, "vision": "board-heights"})
-    VLMPolicy(build_tiny_model(spec, tok, seed=0), build_processor(tok, spec), "test").save(tmp_path / "heights")
+    spec = TinyLlavaSpec(**{**TINY_CONCEPTS.__dict__, "vision": "board-heights"})
+    save_tiny_vlm(tmp_path / "heights", "test", spec=spec)
     settings = RelationPretraining([str(goals / "train")], [str(goals / "held_out")], epochs=1)
     with pytest.raises(ValueError, match="without concepts"):
         pretrain_relations_checkpoint(settings, tmp_path / "out", str(tmp_path / "heights"), progress=False)

@@ -11,28 +11,14 @@ import torch
 
 from services.common.actions import COLORS
 from services.common.training_log import read_metrics
-from services.vlm_server.model import TinyLlavaSpec, VLMPolicy, build_processor, build_tiny_model, build_tokenizer
+from services.vlm_server.model import TinyLlavaSpec, VLMPolicy, build_tiny_model, build_tokenizer
 from services.vlm_server.upright import UprightPretraining, train_upright_reader
 from services.vlm_server.vision import CONCEPT_FACTS, CONCEPTS, NUM_CLASSES
-
-SPEC = TinyLlavaSpec(vision="board-concepts", image_size=112, vision_hidden=32, vision_layers=1, text_hidden=32,
-                     text_layers=1, text_heads=2)
-
-
-@pytest.fixture(scope="module")
-def collected(tmp_path_factory):
-    from orchestrator.cli import main
-
-    root = tmp_path_factory.mktemp("upright")
-    assert main(["collect", "--tasks", "seeds:3-4", "--inits", "1", "--image-size", "112", "--workers", "1",
-                 "--quiet", "--out", str(root / "data")]) == 0
-    tok = build_tokenizer()
-    VLMPolicy(build_tiny_model(SPEC, tok, seed=0), build_processor(tok, SPEC), "test").save(root / "concepts")
-    return root
+from tests.fixtures import TINY_CONCEPTS, save_tiny_vlm
 
 
 def test_a_crop_is_centred_on_the_colours_pixels_and_zero_beyond_the_frame():
-    tower = build_tiny_model(SPEC, build_tokenizer(), seed=0).model.vision_tower.eval()
+    tower = build_tiny_model(TINY_CONCEPTS, build_tokenizer(), seed=0).model.vision_tower.eval()
     tower.add_upright_reader(8, 16)
     pixels = torch.rand(2, 3, 112, 112, generator=torch.Generator().manual_seed(0))
     masks = torch.zeros(2, NUM_CLASSES, 56, 56)  # at mask_pool 2
@@ -48,10 +34,10 @@ def test_a_crop_is_centred_on_the_colours_pixels_and_zero_beyond_the_frame():
         type(tower.config)(**{**tower.config.to_dict(), "upright_channels": 8, "upright_crop": 18})
 
 
-def test_the_reader_trains_resumes_and_reads_upright_of_the_pieces_off_the_goal(collected, tmp_path):
+def test_the_reader_trains_resumes_and_reads_upright_of_the_pieces_off_the_goal(collected_boards, tmp_path):
     from orchestrator.cli import main
 
-    data, init = str(collected / "data"), str(collected / "concepts")
+    data, init = str(collected_boards / "data"), str(collected_boards / "concepts")
     out = tmp_path / "upright"
     assert main(["pretrain-upright", "--data", data, "--held-out-data", data, "--held-out-from", "4", "--init", init,
                  "--out", str(out), "--states", "30", "--held-out-states", "10", "--epochs", "1", "--batch-size",
@@ -79,8 +65,8 @@ def test_the_reader_trains_resumes_and_reads_upright_of_the_pieces_off_the_goal(
     from services.vlm_server.perception import frame_concepts
     from services.vlm_server.train import _image
 
-    rows = json.loads((collected / "data" / "llava.json").read_text())
-    frames = [str(collected / "data" / r["image"][1]) for r in rows if r["kind"] == "propose"][:6]
+    rows = json.loads((collected_boards / "data" / "llava.json").read_text())
+    frames = [str(collected_boards / "data" / r["image"][1]) for r in rows if r["kind"] == "propose"][:6]
     pixels = policy.processor.image_processor([_image(p) for p in frames], return_tensors="pt")["pixel_values"]
     truth = torch.stack([frame_concepts(p) for p in frames])
     with torch.no_grad():
@@ -99,8 +85,7 @@ def test_the_reader_trains_resumes_and_reads_upright_of_the_pieces_off_the_goal(
     assert tower.piece_crops(pixels.float(), masks, r[:0], c[:0]).shape == (0, 4, 32, 32)
 
     with pytest.raises(SystemExit, match="pretrain-upright: the upright reader is part of a board-concepts tower"):
-        heights = TinyLlavaSpec(**{**SPEC.__dict__, "vision": "board-heights"})
-        tok = build_tokenizer()
-        VLMPolicy(build_tiny_model(heights, tok, seed=0), build_processor(tok, heights), "test").save(tmp_path / "h")
+        heights = TinyLlavaSpec(**{**TINY_CONCEPTS.__dict__, "vision": "board-heights"})
+        save_tiny_vlm(tmp_path / "h", "test", spec=heights)
         main(["pretrain-upright", "--data", data, "--held-out-data", data, "--held-out-from", "4", "--init",
               str(tmp_path / "h"), "--out", str(tmp_path / "bad"), "--quiet"])
