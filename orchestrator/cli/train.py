@@ -267,8 +267,6 @@ def _pretrain_relations(args: argparse.Namespace) -> int:
 
 
 def _deepen_planner(args: argparse.Namespace) -> int:
-    import shutil
-
     from services.vlm_server.model import VLMPolicy, deepen_language_model
 
     policy = VLMPolicy.load(args.init)
@@ -277,14 +275,47 @@ def _deepen_planner(args: argparse.Namespace) -> int:
         deepen_language_model(policy.model, args.layers)
     except ValueError as exc:
         raise SystemExit(f"deepen-planner: {exc}") from exc
-    out = Path(args.out)
-    policy.save(out)
-    for record in Path(args.init).glob("*_record.json"):  # the readers' and trainers' records stay with it
-        shutil.copyfile(record, out / record.name)
-    (out / "deepen_record.json").write_text(json.dumps({"init": args.init, "layers_before": before,
-                                                        "layers_added": args.layers}, indent=2) + "\n")
+    out = _save_changed_checkpoint(policy, args.init, args.out, "deepen",
+                                   {"layers_before": before, "layers_added": args.layers})
     print(f"wrote {out}: {args.init} with {args.layers} more language-model layers "
           f"({before} -> {before + args.layers})")
+    return 0
+
+
+def _save_changed_checkpoint(policy, init: str, out: str, name: str, record: dict) -> Path:
+    """Save ``policy`` (``init`` changed by a command) to ``out`` with ``init``'s records
+    (the readers' and trainers' stay with it) and ``{name}_record.json`` saying what changed."""
+    import shutil
+
+    out = Path(out)
+    policy.save(out)
+    for kept in Path(init).glob("*_record.json"):
+        shutil.copyfile(kept, out / kept.name)
+    (out / f"{name}_record.json").write_text(json.dumps({"init": init, **record}, indent=2) + "\n")
+    return out
+
+
+def _set_readings(args: argparse.Namespace) -> int:
+    from services.vlm_server.model import VLMPolicy
+    from services.vlm_server.vision import ColorSlotVisionModel
+
+    policy = VLMPolicy.load(args.init)
+    tower = policy.model.model.vision_tower
+    if not isinstance(tower, ColorSlotVisionModel) or not tower.config.concept_hidden:
+        raise SystemExit(f"set-readings: the readings are a board-concepts tower's, {args.init} has "
+                         f"{type(tower).__name__}" + (" without concepts" if isinstance(tower, ColorSlotVisionModel)
+                                                      else ""))
+    mirrored = None if args.mirrored_readers is None else [
+        r.strip() for r in args.mirrored_readers.split(",") if r.strip() and r.strip() != "none"]
+    consistent = None if args.consistent_relations is None else args.consistent_relations == "yes"
+    try:
+        tower.set_readings(consistent, mirrored)
+    except ValueError as exc:
+        raise SystemExit(f"set-readings: {exc}") from exc
+    readings = {"consistent_relations": tower.config.consistent_relations,
+                "mirrored_readers": tower.config.mirrored_readers}
+    out = _save_changed_checkpoint(policy, args.init, args.out, "readings", readings)
+    print(f"wrote {out}: {args.init} read with " + ", ".join(f"{k}={v}" for k, v in readings.items()))
     return 0
 
 
@@ -538,6 +569,15 @@ def add_commands(sub) -> None:
     dp.add_argument("--layers", type=int, required=True, help="how many decoder layers to add on top")
     dp.add_argument("--out", required=True)
     dp.set_defaults(func=_deepen_planner)
+
+    sr = sub.add_parser("set-readings", help="a board-concepts checkpoint read another way, its weights unchanged: "
+                        "the pair reader's guesses made an order, readers that read each case mirrored too")
+    sr.add_argument("--init", required=True, help="the board-concepts checkpoint")
+    sr.add_argument("--out", required=True)
+    sr.add_argument("--consistent-relations", choices=("yes", "no"), help="default: as it is")
+    sr.add_argument("--mirrored-readers", help="comma-separated, of heights, relations, upright; none for none "
+                    "(default: as it is)")
+    sr.set_defaults(func=_set_readings)
 
     pv = sub.add_parser("probe-vlm", help="perception probes on a colour-slot checkpoint's frozen vision tower, "
                         "and the history-only baseline's next-action accuracy")

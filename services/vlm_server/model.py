@@ -329,7 +329,8 @@ def graft_perception(planner, perception, readers: Sequence[str] = ()):
     ``planner`` in place and returns it. An upright reader the perception has (and
     the planner not, or another one) comes with it, its settings too. ``readers``
     (names in GRAFT_READERS): only these readers come from ``perception``, the rest of
-    the planner's tower stays (one reader retrained, the others kept)."""
+    the planner's tower stays (one reader retrained, the others kept). How the planner
+    reads its readers (consistent_relations, mirrored_readers) stays as it was."""
     towers = planner.model.vision_tower, perception.model.vision_tower
     for name, tower in zip(("planner", "perception"), towers, strict=True):
         if not getattr(tower.config, "concept_hidden", 0):
@@ -345,8 +346,9 @@ def graft_perception(planner, perception, readers: Sequence[str] = ()):
     if takes_upright and reader.upright_channels and (reader.upright_channels, reader.upright_crop) != (
             towers[0].config.upright_channels, towers[0].config.upright_crop):
         towers[0].add_upright_reader(reader.upright_channels, reader.upright_crop)
-    ignored = ("transformers_version", "_name_or_path") + (() if takes_upright else ("upright_channels",
-                                                                                     "upright_crop"))
+    # how the readers' outputs are used (not weights) stays the planner's
+    ignored = ("transformers_version", "_name_or_path", "consistent_relations", "mirrored_readers") + (
+        () if takes_upright else ("upright_channels", "upright_crop"))
     differ = [k for k in towers[0].config.to_diff_dict() | towers[1].config.to_diff_dict()
               if k not in ignored
               and not _same_setting(getattr(towers[0].config, k, None), getattr(towers[1].config, k, None))]

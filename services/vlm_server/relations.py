@@ -15,11 +15,10 @@ frames that show a goal (``vision.RELATIONS``).
 
 from __future__ import annotations
 
-import json
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +28,14 @@ from torch import nn
 from services.common.actions import COLORS
 from services.common.training_log import TrainingLog
 
-from .heights import GoalCases, HeightPretraining, goal_cases, predict_cases, train_reader_epochs
+from .heights import (
+    GoalCases,
+    HeightPretraining,
+    goal_cases,
+    predict_cases,
+    pretrain_concepts_reader_checkpoint,
+    train_reader_epochs,
+)
 from .perception import must_precede
 from .vision import ColorSlotVisionModel
 
@@ -119,26 +125,8 @@ def pretrain_relations_checkpoint(settings: RelationPretraining, out: str | Path
                                   progress: bool = True, stop: threading.Event | None = None,
                                   report_to: Sequence[str] = ()) -> dict:
     """Load ``init`` (a board-concepts checkpoint), train its pair reader, save the
-    checkpoint to ``out`` with ``relations_record.json`` beside it. Resumable: each
-    epoch's point is kept under ``out/resume``; the curves go to ``out/metrics.jsonl``
-    and the reporters of ``report_to``."""
-    from services.common.provenance import provenance
-
-    from .model import VLMPolicy
-
-    policy = VLMPolicy.load(init)
-    model, processor = policy.model, policy.processor
-    tower = model.model.vision_tower
-    if not isinstance(tower, ColorSlotVisionModel) or not tower.config.concept_hidden:
-        raise ValueError(f"the pair reader is part of a board-concepts tower, {init} has {type(tower).__name__}"
-                         + ("" if not isinstance(tower, ColorSlotVisionModel) else " without concepts"))
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    report = train_pair_reader(tower, processor, settings, out / "resume", progress, stop,
-                               TrainingLog(out, "relations", report_to))
-    tower.clear_token_cache()
-    VLMPolicy(model.eval(), processor, "pretraining").save(out)
-    record = {"settings": {**asdict(settings), "init": init}, **report, **provenance(),
-              "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-    (out / "relations_record.json").write_text(json.dumps(record, indent=2) + "\n")
-    return record
+    checkpoint to ``out`` with ``relations_record.json`` beside it
+    (:func:`heights.pretrain_concepts_reader_checkpoint`; every such tower has a pair
+    reader, so none is grown)."""
+    return pretrain_concepts_reader_checkpoint(settings, out, init, "relations", "pair reader",
+                                               lambda tower: False, train_pair_reader, progress, stop, report_to)

@@ -81,6 +81,11 @@ CONCEPT_TOP_RANGE = 16.0  # voxels (a tall goal is about 10)
 ORACLE_READINGS = (*CONCEPT_FACTS, "top", "relations")
 
 
+# the tower's window readers that can read a case mirrored too (config mirrored_readers);
+# the placed-top reader cannot: its x coordinate input does not mirror with the pixels
+MIRRORABLE_READERS = ("heights", "relations", "upright")
+
+
 class ColorSlotVisionConfig(PretrainedConfig):
     model_type = MODEL_TYPE
 
@@ -91,7 +96,7 @@ class ColorSlotVisionConfig(PretrainedConfig):
                  pair_shade_bins: int = 4, height_channels: int = 0, height_min_area: float = 2.0,
                  concept_hidden: int = 0, presence_threshold: float = 0.5, upright_channels: int = 0,
                  upright_crop: int = 48, consistent_relations: bool = False, placed_top_channels: int = 0,
-                 placed_top_extra_stages: int = 0, **kwargs) -> None:
+                 placed_top_extra_stages: int = 0, mirrored_readers: Sequence[str] = (), **kwargs) -> None:
         super().__init__(**kwargs)
         if image_size % (TOKEN_GRID * 4):
             raise ValueError(f"image_size must be a multiple of {TOKEN_GRID * 4}, got {image_size}")
@@ -180,6 +185,10 @@ class ColorSlotVisionConfig(PretrainedConfig):
                              f"{placed_top_channels} and {placed_top_extra_stages}")
         self.placed_top_channels = int(placed_top_channels)
         self.placed_top_extra_stages = int(placed_top_extra_stages)  # PlacedTopReader's
+        # the readers named here read each case twice, as it is and mirrored left-right,
+        # and take the mean (of the tops in voxels, of the logits): a second look for
+        # free, since every reader was trained on random mirrors (heights.train_reader_epochs)
+        self.mirrored_readers = checked_mirrored_readers(mirrored_readers, self)
 
     @property
     def patch_size(self) -> int:
@@ -188,6 +197,22 @@ class ColorSlotVisionConfig(PretrainedConfig):
     @property
     def num_tokens(self) -> int:
         return NUM_CLASSES + self.global_tokens
+
+
+def checked_mirrored_readers(names: Sequence[str], config: ColorSlotVisionConfig) -> list[str]:
+    """``names`` as the config keeps them (sorted, once each), if each is a mirrorable
+    reader that ``config``'s tower has; a ValueError saying which is not otherwise."""
+    unknown = sorted(set(names) - set(MIRRORABLE_READERS))
+    if unknown:
+        raise ValueError(f"mirrored_readers must be among {', '.join(MIRRORABLE_READERS)}, got "
+                         f"{', '.join(map(str, unknown))}")
+    has = {"heights": config.height_channels, "relations": config.concept_hidden,
+           "upright": config.upright_channels}
+    missing = [name for name in sorted(set(names)) if not has[name]]
+    if missing:
+        raise ValueError(f"mirrored_readers names readers this tower does not have: {', '.join(missing)} "
+                         f"(heights needs height_channels, relations concept_hidden, upright upright_channels)")
+    return sorted(set(names))
 
 
 BOARD_STACK_HEIGHT = 0.12  # metres: the highest a board with its pieces in stands (generator's headroom)
@@ -539,8 +564,29 @@ class ColorSlotVisionModel(PreTrainedModel):
         tops = window.new_zeros(present.shape)
         rows, colors = present.nonzero(as_tuple=True)
         if len(rows):
-            tops[rows, colors] = self.height_reader(torch.cat([window[rows], board[rows, colors][:, None]], 1))
+            tops[rows, colors] = self.read_with("heights", torch.cat([window[rows], board[rows, colors][:, None]], 1))
         return tops, present.to(window.dtype)
+
+    def set_readings(self, consistent_relations: bool | None = None,
+                     mirrored_readers: Sequence[str] | None = None) -> None:
+        """Change how the readers' outputs are read (no weight changes; None: as it is):
+        the pair reader's guesses made an order, the readers that read mirrored too."""
+        if mirrored_readers is not None:
+            self.config.mirrored_readers = checked_mirrored_readers(mirrored_readers, self.config)
+        if consistent_relations is not None:
+            self.config.consistent_relations = bool(consistent_relations)
+        self.clear_token_cache()
+
+    def read_with(self, reader: str, x: torch.Tensor) -> torch.Tensor:
+        """The output of the window reader ``reader`` (in MIRRORABLE_READERS) on ``x``
+        [N, C, h, w]; for one in the config's mirrored_readers, the mean of its outputs
+        on ``x`` and on ``x`` mirrored left-right, read in one batch."""
+        module = getattr(self, {"heights": "height_reader", "relations": "pair_reader",
+                                "upright": "upright_reader"}[reader])
+        if reader not in self.config.mirrored_readers:
+            return module(x)
+        both = module(torch.cat([x, x.flip(-1)]))
+        return (both[: len(x)] + both[len(x):]) / 2
 
     def masks(self, pixels: torch.Tensor) -> torch.Tensor:
         """[B, 3, H, W] in [0, 1] -> [B, NUM_CLASSES, H / pool, W / pool] soft class masks."""
@@ -672,7 +718,7 @@ class ColorSlotVisionModel(PreTrainedModel):
                 rows, colors = off_goal.nonzero(as_tuple=True)
                 if len(rows):
                     crops = self.piece_crops(pixels.float(), masks, rows, colors)
-                    facts[rows, colors, upright] = torch.sigmoid(self.upright_reader(crops))
+                    facts[rows, colors, upright] = torch.sigmoid(self.read_with("upright", crops))
             if "relations" in readings:
                 relations = truth[..., CONCEPTS.index(RELATIONS[0]):]
             else:
@@ -771,7 +817,7 @@ class ColorSlotVisionModel(PreTrainedModel):
                  for a in readable[f].nonzero()[:, 0].tolist()
                  for b in readable[f].nonzero()[:, 0].tolist() if a != b]
         f, a, b = (torch.tensor(x) for x in zip(*cases, strict=True))
-        logits = self.pair_reader(torch.cat([window[f], board[f, a][:, None], board[f, b][:, None]], 1))
+        logits = self.read_with("relations", torch.cat([window[f], board[f, a][:, None], board[f, b][:, None]], 1))
         relations[f, b, a] = torch.sigmoid(logits)
         return consistent_relations(relations) if self.config.consistent_relations else relations
 

@@ -107,6 +107,32 @@ def test_concept_settings_are_checked():
                               concept_hidden=16)
 
 
+def test_mirrored_readers_average_each_case_with_its_mirror_image():
+    from services.vlm_server.vision import ColorSlotVisionConfig
+
+    tower = _tower(CONCEPT_SPEC)
+    tower.add_upright_reader(8, 32)
+    generator = torch.Generator().manual_seed(0)
+    cases = {"heights": torch.rand(3, 4, 16, 20, generator=generator),
+             "relations": torch.rand(3, 5, 16, 20, generator=generator),
+             "upright": torch.rand(3, 4, 32, 32, generator=generator)}
+    modules = {"heights": tower.height_reader, "relations": tower.pair_reader, "upright": tower.upright_reader}
+    with torch.no_grad():
+        for name, x in cases.items():
+            once, mirrored = modules[name](x), modules[name](x.flip(-1))
+            assert torch.allclose(tower.read_with(name, x), once, atol=1e-6)  # not named: read once
+            assert (once - mirrored).abs().max() > 1e-4  # an untrained reader is not mirror-symmetric
+            tower.config.mirrored_readers = [name]
+            assert torch.allclose(tower.read_with(name, x), (once + mirrored) / 2, atol=1e-5)
+            assert torch.allclose(tower.read_with(name, x), tower.read_with(name, x.flip(-1)), atol=1e-5)
+            tower.config.mirrored_readers = []
+    with pytest.raises(ValueError, match="mirrored_readers must be among heights, relations, upright, got eyes"):
+        ColorSlotVisionConfig(image_size=112, hidden_size=32, mirrored_readers=["eyes"])
+    with pytest.raises(ValueError, match="readers this tower does not have: upright"):
+        ColorSlotVisionConfig(image_size=112, hidden_size=32, board_box=(0.1, 0.1, 0.9, 0.9), height_channels=8,
+                              concept_hidden=32, mirrored_readers=["heights", "upright"])
+
+
 def test_true_concepts_the_concept_head_and_teacher_forced_training(tmp_path):
     from orchestrator.cli import main
     from services.vlm_server.perception import (
@@ -259,6 +285,10 @@ def test_grafting_takes_the_planner_side_from_one_tower_and_the_readers_from_ano
     assert (tower.config.upright_channels, tower.config.upright_crop) == (8, 32)
     assert all(torch.equal(v, with_reader.model.vision_tower.upright_reader.state_dict()[k])
                for k, v in tower.upright_reader.state_dict().items())
+    # how the planner reads its readers is the planner's, whatever the perception's
+    tower.config.consistent_relations, tower.config.mirrored_readers = True, ["heights"]
+    graft_perception(planner, with_reader)
+    assert tower.config.consistent_relations and tower.config.mirrored_readers == ["heights"]
     wider = TinyLlavaSpec(**{**CONCEPT_SPEC.__dict__, "vision_hidden": 48})
     with pytest.raises(ValueError, match=r"the same settings to graft, they differ in \[.*hidden_size"):
         graft_perception(planner, build_tiny_model(wider, tok, seed=1))
@@ -315,3 +345,35 @@ def test_graft_perception_command_writes_a_loadable_checkpoint(tmp_path):
         VLMPolicy(build_tiny_model(HEIGHTS, tok, seed=1), build_processor(tok, HEIGHTS), "test").save(tmp_path / "h")
         main(["graft-perception", "--planner", str(tmp_path / "planner"), "--perception", str(tmp_path / "h"),
               "--out", str(tmp_path / "bad")])
+
+
+def test_set_readings_command_changes_how_a_checkpoint_reads_and_nothing_else(tmp_path):
+    from orchestrator.cli import main
+
+    tok = build_tokenizer()
+    model = build_tiny_model(CONCEPT_SPEC, tok, seed=1)
+    model.model.vision_tower.add_upright_reader(8, 32)
+    VLMPolicy(model, build_processor(tok, CONCEPT_SPEC), "test").save(tmp_path / "plain")
+    assert main(["set-readings", "--init", str(tmp_path / "plain"), "--out", str(tmp_path / "read"),
+                 "--mirrored-readers", "upright,heights", "--consistent-relations", "yes"]) == 0
+    plain, read = (VLMPolicy.load(tmp_path / name).model for name in ("plain", "read"))
+    config = read.model.vision_tower.config
+    assert config.mirrored_readers == ["heights", "upright"] and config.consistent_relations
+    assert not plain.model.vision_tower.config.mirrored_readers
+    weights = plain.state_dict()
+    assert all(torch.equal(v, weights[k]) for k, v in read.state_dict().items())
+    record = json.loads((tmp_path / "read" / "readings_record.json").read_text())
+    assert record["mirrored_readers"] == ["heights", "upright"] and record["init"] == str(tmp_path / "plain")
+    assert main(["set-readings", "--init", str(tmp_path / "read"), "--out", str(tmp_path / "again"),
+                 "--mirrored-readers", "none"]) == 0  # the rest stays as it was
+    again = VLMPolicy.load(tmp_path / "again").model.model.vision_tower.config
+    assert again.mirrored_readers == [] and again.consistent_relations
+    with pytest.raises(SystemExit, match="set-readings: mirrored_readers must be among heights, relations, "
+                                         "upright, got eyes"):
+        main(["set-readings", "--init", str(tmp_path / "plain"), "--out", str(tmp_path / "bad"),
+              "--mirrored-readers", "eyes"])
+    VLMPolicy(build_tiny_model(HEIGHTS, tok, seed=1), build_processor(tok, HEIGHTS), "test").save(tmp_path / "h")
+    with pytest.raises(SystemExit, match="set-readings: the readings are a board-concepts tower's"):
+        main(["set-readings", "--init", str(tmp_path / "h"), "--out", str(tmp_path / "bad"),
+              "--mirrored-readers", "heights"])
+    assert not (tmp_path / "bad").exists()
