@@ -282,6 +282,20 @@ def _deepen_planner(args: argparse.Namespace) -> int:
     return 0
 
 
+def _average_planners(args: argparse.Namespace) -> int:
+    from services.vlm_server.model import VLMPolicy, average_planners
+
+    policies = [VLMPolicy.load(path) for path in args.init]
+    try:
+        average_planners([p.model for p in policies])
+    except ValueError as exc:
+        raise SystemExit(f"average-planners: {exc}") from exc
+    out = _save_changed_checkpoint(policies[0], args.init[0], args.out, "average", {"averaged": args.init})
+    print(f"wrote {out}: the language model and projector averaged over {', '.join(args.init)}, "
+          f"the vision tower of {args.init[0]}")
+    return 0
+
+
 def _save_changed_checkpoint(policy, init: str, out: str, name: str, record: dict) -> Path:
     """Save ``policy`` (``init`` changed by a command) to ``out`` with ``init``'s records
     (the readers' and trainers' stay with it) and ``{name}_record.json`` saying what changed."""
@@ -569,6 +583,14 @@ def add_commands(sub) -> None:
     dp.add_argument("--layers", type=int, required=True, help="how many decoder layers to add on top")
     dp.add_argument("--out", required=True)
     dp.set_defaults(func=_deepen_planner)
+
+    ap = sub.add_parser("average-planners", help="a checkpoint whose language model and projector are the mean "
+                        "of several checkpoints' (one architecture; a model soup of fine-tunes from one start), the "
+                        "vision tower the first's")
+    ap.add_argument("--init", action="append", required=True, help="a checkpoint (two or more; the first gives the "
+                    "vision tower)")
+    ap.add_argument("--out", required=True)
+    ap.set_defaults(func=_average_planners)
 
     sr = sub.add_parser("set-readings", help="a board-concepts checkpoint read another way, its weights unchanged: "
                         "the pair reader's guesses made an order, readers that read each case mirrored too")

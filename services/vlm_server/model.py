@@ -386,6 +386,29 @@ def deepen_language_model(model, layers: int):
     return model
 
 
+def average_planners(models: Sequence) -> object:
+    """The first of ``models`` (LLaVA models of one architecture) with its language model
+    and projector replaced by the mean of theirs, weight by weight (a model soup: the
+    fine-tunes of one start, e.g. the language model trained alone on the same readers
+    from two seeds or two readers, average into one that scores better than either);
+    the vision tower, its readers and settings stay the first's. Changes the first in
+    place and returns it."""
+    if len(models) < 2:
+        raise ValueError(f"averaging needs at least two models, got {len(models)}")
+    states = [m.state_dict() for m in models]
+    first = states[0]
+    for k, other in enumerate(states[1:], 1):
+        differ = sorted(set(first) ^ set(other)) + sorted(
+            n for n in set(first) & set(other) if first[n].shape != other[n].shape)
+        if differ:
+            raise ValueError(f"the models must share one architecture to average, model {k} differs from the "
+                             f"first in {differ[:5]}{' ...' if len(differ) > 5 else ''}")
+    averaged = {name: (sum(state[name].float() for state in states) / len(states)).to(first[name].dtype)
+                for name in first if not name.startswith("model.vision_tower.")}
+    models[0].load_state_dict({**first, **averaged})
+    return models[0]
+
+
 def _to_pil(image: np.ndarray) -> Image.Image:
     return Image.fromarray(np.asarray(image, dtype=np.uint8))
 

@@ -4,6 +4,8 @@ by a plain forward pass over prompt + candidate."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -226,3 +228,33 @@ def test_deepen_planner_command_writes_a_deeper_checkpoint_with_its_records(save
     assert (record["layers_before"], record["layers_added"]) == (SPEC.text_layers, 1)
     with pytest.raises(SystemExit, match="deepen-planner: layers must be a whole number of at least 1, got -1"):
         main(["deepen-planner", "--init", str(saved), "--layers", "-1", "--out", str(tmp_path / "bad")])
+
+
+def test_averaged_planners_take_the_mean_language_model_and_the_first_tower(policy, tmp_path):
+    from orchestrator.cli import main
+
+    for name, seed in (("a", 4), ("b", 5)):
+        VLMPolicy(build_tiny_model(SPEC, policy.tokenizer, seed=seed), policy.processor, name).save(tmp_path / name)
+    assert main(["average-planners", "--init", str(tmp_path / "a"), "--init", str(tmp_path / "b"),
+                 "--out", str(tmp_path / "soup")]) == 0
+    a, b, soup = (VLMPolicy.load(tmp_path / n).model.state_dict() for n in ("a", "b", "soup"))
+    language = [k for k in soup if not k.startswith("model.vision_tower.")]
+    tower = [k for k in soup if k.startswith("model.vision_tower.")]
+    assert language and tower
+    # saved in float16, as every checkpoint: the mean to within its rounding
+    assert all(torch.allclose(soup[k].float(), (a[k].float() + b[k].float()) / 2, rtol=1e-3, atol=1e-4)
+               for k in language)
+    assert any(not torch.equal(a[k], b[k]) for k in language)  # two seeds: there was something to average
+    assert all(torch.equal(soup[k], a[k]) for k in tower)
+    record = json.loads((tmp_path / "soup" / "average_record.json").read_text())
+    assert record["averaged"] == [str(tmp_path / "a"), str(tmp_path / "b")]
+    assert VLMPolicy.load(tmp_path / "soup").score(requests())  # it loads and scores
+    deeper = TinyLlavaSpec(**{**SPEC.__dict__, "text_layers": SPEC.text_layers + 1})
+    VLMPolicy(build_tiny_model(deeper, policy.tokenizer, seed=6), policy.processor, "c").save(tmp_path / "c")
+    with pytest.raises(SystemExit, match="average-planners: the models must share one architecture to average, "
+                                         "model 1 differs from the first in"):
+        main(["average-planners", "--init", str(tmp_path / "a"), "--init", str(tmp_path / "c"),
+              "--out", str(tmp_path / "bad")])
+    with pytest.raises(SystemExit, match="averaging needs at least two models, got 1"):
+        main(["average-planners", "--init", str(tmp_path / "a"), "--out", str(tmp_path / "bad")])
+    assert not (tmp_path / "bad").exists()
