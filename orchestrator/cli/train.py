@@ -53,6 +53,11 @@ def _last_point(resume: Path) -> str:
     return f"no resume point in {resume}: a rerun starts afresh"
 
 
+def _comma_list(value: str) -> list[str]:
+    """``"a, b,,c"`` -> ``["a", "b", "c"]``: the names of a comma-separated option."""
+    return [part.strip() for part in value.split(",") if part.strip()]
+
+
 def _spec(values: list[str]) -> dict:
     """--spec key=value pairs for TinyLlavaSpec: integers, and the vision tower's name."""
     from services.vlm_server.model import VISION_TOWERS
@@ -84,7 +89,7 @@ def _train_vlm(args: argparse.Namespace) -> int:
                              perception_weight=args.perception_weight,
                              readout_weight=args.readout_weight, teacher_concepts=args.teacher_concepts,
                              concept_noise=args.concept_noise,
-                             tower_lr=args.tower_lr, kinds=[k.strip() for k in args.kinds.split(",") if k.strip()])
+                             tower_lr=args.tower_lr, kinds=_comma_list(args.kinds))
         record, code = _stoppable("train-vlm", args.out, lambda stop: train(config, progress=not args.quiet,
                                                                            stop=stop, report_to=args.report_to))
     except ValueError as exc:
@@ -107,7 +112,7 @@ def _eval_vlm(args: argparse.Namespace) -> int:
     try:
         metrics = evaluate_accuracy(VLMPolicy.load(args.checkpoint), examples[: args.states], progress=not args.quiet,
                                     true_concepts=args.true_concepts,
-                                    true_readings=[r.strip() for r in args.true_readings.split(",") if r.strip()])
+                                    true_readings=_comma_list(args.true_readings))
     except ValueError as exc:
         raise SystemExit(f"eval-vlm: {exc}") from exc
     print(json.dumps(metrics, indent=2))
@@ -311,16 +316,15 @@ def _save_changed_checkpoint(policy, init: str, out: str, name: str, record: dic
 
 def _set_readings(args: argparse.Namespace) -> int:
     from services.vlm_server.model import VLMPolicy
-    from services.vlm_server.vision import ColorSlotVisionModel
+    from services.vlm_server.vision import lacks_concepts
 
     policy = VLMPolicy.load(args.init)
     tower = policy.model.model.vision_tower
-    if not isinstance(tower, ColorSlotVisionModel) or not tower.config.concept_hidden:
+    if lacks_concepts(tower):
         raise SystemExit(f"set-readings: the readings are a board-concepts tower's, {args.init} has "
-                         f"{type(tower).__name__}" + (" without concepts" if isinstance(tower, ColorSlotVisionModel)
-                                                      else ""))
+                         f"{lacks_concepts(tower)}")
     mirrored = None if args.mirrored_readers is None else [
-        r.strip() for r in args.mirrored_readers.split(",") if r.strip() and r.strip() != "none"]
+        r for r in _comma_list(args.mirrored_readers) if r != "none"]
     consistent = None if args.consistent_relations is None else args.consistent_relations == "yes"
     try:
         tower.set_readings(consistent, mirrored)
@@ -338,7 +342,7 @@ def _graft_perception(args: argparse.Namespace) -> int:
 
     from services.vlm_server.model import GRAFT_READERS, VLMPolicy, graft_perception
 
-    readers = [r.strip() for r in args.readers.split(",") if r.strip()]
+    readers = _comma_list(args.readers)
     planner, perception = VLMPolicy.load(args.planner), VLMPolicy.load(args.perception)
     try:
         graft_perception(planner.model, perception.model, readers)

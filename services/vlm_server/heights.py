@@ -43,7 +43,7 @@ from services.sim_worker.assembly.tasksets import HELD_OUT_FROM, is_held_out
 from services.sim_worker.goal_renders import load_goal_shards
 
 from .perception import goal_tops, must_precede
-from .vision import TOP_SCALE, ColorSlotVisionModel
+from .vision import TOP_SCALE, ColorSlotVisionModel, lacks_concepts
 
 
 @dataclass
@@ -305,9 +305,8 @@ def pretrain_concepts_reader_checkpoint(settings, out: str | Path, init: str, na
     policy = VLMPolicy.load(init)
     model, processor = policy.model, policy.processor
     tower = model.model.vision_tower
-    if not isinstance(tower, ColorSlotVisionModel) or not tower.config.concept_hidden:
-        raise ValueError(f"the {reader} is part of a board-concepts tower, {init} has {type(tower).__name__}"
-                         + ("" if not isinstance(tower, ColorSlotVisionModel) else " without concepts"))
+    if lacks_concepts(tower):
+        raise ValueError(f"the {reader} is part of a board-concepts tower, {init} has {lacks_concepts(tower)}")
     grown = fit_reader(tower)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -333,9 +333,8 @@ def graft_perception(planner, perception, readers: Sequence[str] = ()):
     reads its readers (consistent_relations, mirrored_readers) stays as it was."""
     towers = planner.model.vision_tower, perception.model.vision_tower
     for name, tower in zip(("planner", "perception"), towers, strict=True):
-        if not getattr(tower.config, "concept_hidden", 0):
-            raise ValueError(f"grafting needs two board-concepts towers, the {name} has {type(tower).__name__}"
-                             + (" without concepts" if isinstance(tower, vision.ColorSlotVisionModel) else ""))
+        if vision.lacks_concepts(tower):
+            raise ValueError(f"grafting needs two board-concepts towers, the {name} has {vision.lacks_concepts(tower)}")
     unknown = sorted(set(readers) - set(GRAFT_READERS))
     if unknown:
         raise ValueError(f"readers must be among {', '.join(GRAFT_READERS)}, got {', '.join(unknown)}")

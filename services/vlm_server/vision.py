@@ -81,9 +81,11 @@ CONCEPT_TOP_RANGE = 16.0  # voxels (a tall goal is about 10)
 ORACLE_READINGS = (*CONCEPT_FACTS, "top", "relations")
 
 
-# the tower's window readers that can read a case mirrored too (config mirrored_readers);
-# the placed-top reader cannot: its x coordinate input does not mirror with the pixels
-MIRRORABLE_READERS = ("heights", "relations", "upright")
+# the tower's window readers that can read a case mirrored too (config mirrored_readers),
+# by name, and the module that is each; the placed-top reader cannot: its x coordinate
+# input does not mirror with the pixels
+MIRRORABLE_MODULES = {"heights": "height_reader", "relations": "pair_reader", "upright": "upright_reader"}
+MIRRORABLE_READERS = tuple(MIRRORABLE_MODULES)
 
 
 class ColorSlotVisionConfig(PretrainedConfig):
@@ -206,13 +208,22 @@ def checked_mirrored_readers(names: Sequence[str], config: ColorSlotVisionConfig
     if unknown:
         raise ValueError(f"mirrored_readers must be among {', '.join(MIRRORABLE_READERS)}, got "
                          f"{', '.join(map(str, unknown))}")
+    names = sorted(set(names))
     has = {"heights": config.height_channels, "relations": config.concept_hidden,
            "upright": config.upright_channels}
-    missing = [name for name in sorted(set(names)) if not has[name]]
+    missing = [name for name in names if not has[name]]
     if missing:
         raise ValueError(f"mirrored_readers names readers this tower does not have: {', '.join(missing)} "
                          f"(heights needs height_channels, relations concept_hidden, upright upright_channels)")
-    return sorted(set(names))
+    return names
+
+
+def lacks_concepts(tower) -> str:
+    """'' for a board-concepts tower; for an error message otherwise, what it is instead
+    (its class, "without concepts" for a colour-slot tower that has none)."""
+    if isinstance(tower, ColorSlotVisionModel) and tower.config.concept_hidden:
+        return ""
+    return type(tower).__name__ + (" without concepts" if isinstance(tower, ColorSlotVisionModel) else "")
 
 
 BOARD_STACK_HEIGHT = 0.12  # metres: the highest a board with its pieces in stands (generator's headroom)
@@ -581,8 +592,7 @@ class ColorSlotVisionModel(PreTrainedModel):
         """The output of the window reader ``reader`` (in MIRRORABLE_READERS) on ``x``
         [N, C, h, w]; for one in the config's mirrored_readers, the mean of its outputs
         on ``x`` and on ``x`` mirrored left-right, read in one batch."""
-        module = getattr(self, {"heights": "height_reader", "relations": "pair_reader",
-                                "upright": "upright_reader"}[reader])
+        module = getattr(self, MIRRORABLE_MODULES[reader])
         if reader not in self.config.mirrored_readers:
             return module(x)
         both = module(torch.cat([x, x.flip(-1)]))
