@@ -112,7 +112,7 @@ def _eval_vlm(args: argparse.Namespace) -> int:
     try:
         metrics = evaluate_accuracy(VLMPolicy.load(args.checkpoint), examples[: args.states], progress=not args.quiet,
                                     true_concepts=args.true_concepts,
-                                    true_readings=_comma_list(args.true_readings))
+                                    true_readings=_comma_list(args.true_readings), split_at=args.split_at)
     except ValueError as exc:
         raise SystemExit(f"eval-vlm: {exc}") from exc
     print(json.dumps(metrics, indent=2))
@@ -629,6 +629,9 @@ def add_commands(sub) -> None:
     ev_vlm.add_argument("--true-readings", default="",
                         help="board-concepts tower: these readings true, the rest read, e.g. present,upright "
                              "(any of present, at_goal, held, upright, misplaced, top, relations)")
+    ev_vlm.add_argument("--split-at", type=int, default=None,
+                        help="also the figures of the first N states scored and of the rest (under parts), "
+                             "e.g. --states 4000 --split-at 2000: the protocol's 2000 and every state after them")
     ev_vlm.add_argument("--quiet", action="store_true")
     ev_vlm.set_defaults(func=_eval_vlm)
 

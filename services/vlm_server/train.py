@@ -579,15 +579,50 @@ def _load_progress(resume: Path, config: TrainConfig, model, optimizer, schedule
     return int(meta["step"]), list(meta["losses"]), float(meta["elapsed_s"]), int(meta.get(ROWS_KEY, 0))
 
 
+class _AccuracyTally:
+    """Right and exact counts by the expert's verb, and the pick-up states by regime
+    with what was picked when wrong: one set of states' part of eval-vlm's figures."""
+
+    def __init__(self) -> None:
+        self.right, self.exact, self.totals = Counter(), Counter(), Counter()
+        self.regimes: dict[str, Counter] = {}
+
+    def add(self, verb: str, right: bool, exact: bool, regime: str | None = None, wrong_pick: str = "") -> None:
+        self.totals[verb] += 1
+        self.right[verb] += right
+        self.exact[verb] += exact
+        if regime is not None:
+            counts = self.regimes.setdefault(regime, Counter())
+            counts["states"] += 1
+            counts["right" if right else wrong_pick] += 1
+
+    def summary(self) -> dict:
+        n = sum(self.totals.values())
+        return {
+            "states": n,
+            "accuracy": sum(self.right.values()) / max(1, n),
+            "exact_match": sum(self.exact.values()) / max(1, n),
+            "by_verb": {v: {"states": self.totals[v], "accuracy": self.right[v] / self.totals[v],
+                            "exact_match": self.exact[v] / self.totals[v]} for v in sorted(self.totals)},
+            "pick_up_by_regime": {
+                regime: {"states": c["states"], "accuracy": c["right"] / c["states"],
+                         "wrong_picks": {k: v for k, v in c.most_common() if k not in ("states", "right")}}
+                for regime, c in sorted(self.regimes.items())},
+        }
+
+
 def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: int = 8,
-                      progress: bool = True, true_concepts: bool = False, true_readings: Sequence[str] = ()) -> dict:
+                      progress: bool = True, true_concepts: bool = False, true_readings: Sequence[str] = (),
+                      split_at: int | None = None) -> dict:
     """A proposal is right when it is in the expert's acceptable set; exact match is
     beside it; both broken down by the expert's verb. Where the states carry their
     labels, the pick-up states also by regime (``perception.pick_up_regime``) with what
     was picked when wrong (the picked piece's expert status, or the other verb).
     ``true_concepts``: a board-concepts tower sees each frame's true concepts instead
     of reading them (what the policy plans given perfect perception); ``true_readings``
-    (vision.ORACLE_READINGS): only these true, the rest read (what each reader costs)."""
+    (vision.ORACLE_READINGS): only these true, the rest read (what each reader costs).
+    ``split_at``: also the figures of the first ``split_at`` examples and of the rest
+    (``parts``), so one pass scores a protocol's prefix and the states after it."""
     from .perception import pick_up_regime, state_labels
 
     tower = _base_model(policy.model).model.vision_tower
@@ -596,12 +631,15 @@ def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: in
     if true_concepts and true_readings:
         raise ValueError(f"true_concepts takes every reading: true_readings {list(true_readings)} would narrow it")
 
+    if split_at is not None and not 0 < split_at < len(examples):
+        raise ValueError(f"split_at must leave states on both sides, between 1 and {len(examples) - 1}: "
+                         f"got {split_at} for {len(examples)} states")
     forced = true_concepts or true_readings
-    right, exact = Counter(), Counter()
+    tally = _AccuracyTally()
+    parts = {} if split_at is None else {f"first_{split_at}": _AccuracyTally(), f"after_{split_at}": _AccuracyTally()}
+    index = 0
     revision = Counter()  # reflect examples: the plan's first action against the reflected one
     plans_by_state: dict[tuple, tuple[list[str], list]] = {}  # reflect examples of one state: its judged plans
-    totals = Counter()
-    regimes: dict[str, Counter] = {}
     bar = tqdm(range(0, len(examples), batch_size), desc="eval", unit="batch", disable=not progress)
     for start in bar:
         chunk = examples[start : start + batch_size]
@@ -612,9 +650,6 @@ def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: in
         for example, ranked in zip(chunk, scores, strict=True):
             best = ranked[0][0]
             verb = parse_action(example.answer).verb
-            totals[verb] += 1
-            right[verb] += best in example.acceptable
-            exact[verb] += best == example.answer
             if example.plan:
                 scored = dict(ranked)
                 margin = ranked[0][1] - scored.get(example.plan[0], float("-inf"))
@@ -623,23 +658,18 @@ def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: in
                 plans_by_state.setdefault(key, (example.acceptable, []))[1].append((example.plan[0], scored))
             label = state_labels(example.root, example.task, example.init_seed, example.t) \
                 if verb == "pick up" and example.root else None
-            if label is not None:
-                counts = regimes.setdefault(pick_up_regime(label), Counter())
-                counts["states"] += 1
-                chosen = parse_action(best)
-                counts["right" if best in example.acceptable else
-                       label.status.get(chosen.color, "?") if chosen.verb == "pick up" else chosen.verb] += 1
-    n = sum(totals.values())
+            chosen = parse_action(best)
+            outcome = dict(verb=verb, right=best in example.acceptable, exact=best == example.answer,
+                           regime=None if label is None else pick_up_regime(label),
+                           wrong_pick="" if label is None else
+                           label.status.get(chosen.color, "?") if chosen.verb == "pick up" else chosen.verb)
+            tally.add(**outcome)
+            if parts:
+                parts[f"first_{split_at}" if index < split_at else f"after_{split_at}"].add(**outcome)
+            index += 1
     return {
-        "states": n,
-        "accuracy": sum(right.values()) / max(1, n),
-        "exact_match": sum(exact.values()) / max(1, n),
-        "by_verb": {v: {"states": totals[v], "accuracy": right[v] / totals[v], "exact_match": exact[v] / totals[v]}
-                    for v in sorted(totals)},
-        "pick_up_by_regime": {
-            regime: {"states": c["states"], "accuracy": c["right"] / c["states"],
-                     "wrong_picks": {k: v for k, v in c.most_common() if k not in ("states", "right")}}
-            for regime, c in sorted(regimes.items())},
+        **tally.summary(),
+        **({"parts": {name: part.summary() for name, part in parts.items()}} if parts else {}),
         **({"reflection": revision_summary(revision)} if revision else {}),
         **({"plan_choice": plan_choice_summary(list(plans_by_state.values()))} if plans_by_state else {}),
     }

@@ -240,6 +240,24 @@ def test_accuracy_counts_acceptable_and_exact(trained):
     assert metrics["pick_up_by_regime"] == {}  # these states carry no perception labels (test_perception's do)
 
 
+def test_accuracy_split_scores_the_prefix_and_the_rest_as_separate_runs_would(trained):
+    data, out, _ = trained
+    examples = load_examples([data])
+    policy = VLMPolicy.load(out)
+    split = 8  # one batch: the parts alone are scored in the same batches as the whole
+    assert len(examples) > split
+    metrics = evaluate_accuracy(policy, examples, progress=False, split_at=split)
+    whole = evaluate_accuracy(policy, examples, progress=False)
+    assert {k: metrics[k] for k in whole} == whole
+    for name, part in ((f"first_{split}", examples[:split]), (f"after_{split}", examples[split:])):
+        alone = evaluate_accuracy(policy, part, progress=False)
+        assert metrics["parts"][name] == {k: alone[k] for k in metrics["parts"][name]}
+        assert metrics["parts"][name]["states"] == len(part)
+    for bad in (0, len(examples)):
+        with pytest.raises(ValueError, match="split_at must leave states on both sides"):
+            evaluate_accuracy(policy, examples, progress=False, split_at=bad)
+
+
 def test_a_reflect_example_gives_back_its_plan_and_a_propose_example_none():
     plan = ["pick up red", "insert red", "put down blue"]
     reflect = Example(prompts.reflect_prompt(["pick up blue"], plan, COLORS), ["g", "c", "f"], "insert red",
