@@ -637,7 +637,7 @@ def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: in
     forced = true_concepts or true_readings
     tally = _AccuracyTally()
     parts = {} if split_at is None else {f"first_{split_at}": _AccuracyTally(), f"after_{split_at}": _AccuracyTally()}
-    index = 0
+    first_part, rest_part = parts.values() if parts else (None, None)
     revision = Counter()  # reflect examples: the plan's first action against the reflected one
     plans_by_state: dict[tuple, tuple[list[str], list]] = {}  # reflect examples of one state: its judged plans
     bar = tqdm(range(0, len(examples), batch_size), desc="eval", unit="batch", disable=not progress)
@@ -647,7 +647,7 @@ def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: in
                     for e in chunk]
         with _forced_concepts(tower, chunk, readings=true_readings) if forced else nullcontext():
             scores = policy.score(requests)
-        for example, ranked in zip(chunk, scores, strict=True):
+        for index, (example, ranked) in enumerate(zip(chunk, scores, strict=True), start):
             best = ranked[0][0]
             verb = parse_action(example.answer).verb
             if example.plan:
@@ -658,15 +658,14 @@ def evaluate_accuracy(policy: VLMPolicy, examples: list[Example], batch_size: in
                 plans_by_state.setdefault(key, (example.acceptable, []))[1].append((example.plan[0], scored))
             label = state_labels(example.root, example.task, example.init_seed, example.t) \
                 if verb == "pick up" and example.root else None
-            chosen = parse_action(best)
-            outcome = dict(verb=verb, right=best in example.acceptable, exact=best == example.answer,
-                           regime=None if label is None else pick_up_regime(label),
-                           wrong_pick="" if label is None else
-                           label.status.get(chosen.color, "?") if chosen.verb == "pick up" else chosen.verb)
+            outcome = dict(verb=verb, right=best in example.acceptable, exact=best == example.answer)
+            if label is not None:
+                chosen = parse_action(best)
+                outcome.update(regime=pick_up_regime(label), wrong_pick=label.status.get(chosen.color, "?")
+                               if chosen.verb == "pick up" else chosen.verb)
             tally.add(**outcome)
             if parts:
-                parts[f"first_{split_at}" if index < split_at else f"after_{split_at}"].add(**outcome)
-            index += 1
+                (first_part if index < split_at else rest_part).add(**outcome)
     return {
         **tally.summary(),
         **({"parts": {name: part.summary() for name, part in parts.items()}} if parts else {}),
