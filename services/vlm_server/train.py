@@ -353,6 +353,8 @@ def train(config: TrainConfig, progress: bool = True, stop: threading.Event | No
                          "slot read-outs would read the true concepts back")
     perception = _perception(config, model)
     readout = _readout(config, model)
+    if _tower_stays(config, tower, perception):
+        tower.freeze()  # its tokens computed once per frame: the step costs the language model's time
     tower_ids = {id(p) for p in tower.parameters()}
     params = [p for p in model.parameters() if p.requires_grad]
     if perception is not None:
@@ -466,6 +468,14 @@ def train(config: TrainConfig, progress: bool = True, stop: threading.Event | No
     (out / "training_record.json").write_text(json.dumps(record, indent=2) + "\n")
     remove_resume_point(resume)
     return record
+
+
+def _tower_stays(config: TrainConfig, tower, perception) -> bool:
+    """Whether nothing in this run changes or bypasses the tower's reading: its own
+    learning rate 0 (or LoRA adapters on the language model only), no loss on its
+    features, no teacher forcing."""
+    unchanged = config.tower_lr == 0 or (config.lora and not any(p.requires_grad for p in tower.parameters()))
+    return (unchanged and hasattr(tower, "freeze") and perception is None and not config.teacher_concepts)
 
 
 RESUME_DIR = "resume"

@@ -59,6 +59,10 @@ NUM_CLASSES = len(CLASS_NAMES)
 CLASS_RGB: tuple[tuple[float, float, float], ...] = (
     *(RGB[c] for c in COLORS), TABLE_RGB, FIXTURE_RGB, GRIPPER_RGB)
 TOKEN_CACHE_ENTRIES = 64  # images whose tokens an eval-mode tower keeps (an episode's goal frame recurs every step)
+TOKEN_CHUNK = 8  # images a cached read computes at once (8: 30 ms an image on 2 cores, 40 at once: 50-60)
+FROZEN_TOKEN_CACHE_ENTRIES = 250_000  # a frozen tower's, in training: 16 x 128 floats (8 KB) an image, 2 GB at most
+FROZEN_CACHE_TOWERS = 2  # frozen towers' caches a process keeps (a DAgger run trains a new copy of one each round)
+_FROZEN_CACHES: dict[str, OrderedDict] = {}  # weights fingerprint -> tokens by image, shared by copies of a tower
 TOKEN_GRID = 4  # the processor counts (image_size / patch_size) ** 2 placeholders per image
 MOMENTS = 8  # log area, centre x/y, spread x/y, covariance, top and bottom extent
 FOURIER_BANDS = 4
@@ -504,6 +508,7 @@ class ColorSlotVisionModel(PreTrainedModel):
         self._forced: torch.Tensor | None = None
         self._forced_readings: tuple[str, ...] = ()
         self._token_cache: OrderedDict[bytes, torch.Tensor] = OrderedDict()
+        self._frozen = False
         self.post_init()
 
     @contextmanager
@@ -529,11 +534,40 @@ class ColorSlotVisionModel(PreTrainedModel):
             self._forced, self._forced_readings = None, ()
 
     def clear_token_cache(self) -> None:
-        """Forget the cached tokens (after changing weights in place)."""
-        self._token_cache.clear()
+        """Forget the cached tokens (after changing weights in place); a frozen tower's
+        shared cache stays as it is for the other copies of its weights."""
+        self._token_cache = OrderedDict()
+
+    def freeze(self) -> None:
+        """Train the model around this tower without changing it: its weights get no
+        gradients, and every image's tokens are computed once (without gradients) and
+        kept while among the last ``FROZEN_TOKEN_CACHE_ENTRIES`` seen, in training mode
+        too. Reading the pixels is nearly all of a training step's time, and an epoch
+        shows each frame about three times (goal, current, a reflection's future)."""
+        self.requires_grad_(False)
+        self._frozen = True
+        key = self.weights_fingerprint()
+        if key not in _FROZEN_CACHES:
+            while len(_FROZEN_CACHES) >= FROZEN_CACHE_TOWERS:
+                _FROZEN_CACHES.pop(next(iter(_FROZEN_CACHES)))
+            _FROZEN_CACHES[key] = OrderedDict()
+        self._token_cache = _FROZEN_CACHES[key]
+
+    def weights_fingerprint(self) -> str:
+        """A hash of every weight and buffer: two towers with one fingerprint read alike."""
+        digest = hashlib.blake2b(digest_size=16)
+        for name, tensor in sorted(self.state_dict().items()):
+            digest.update(name.encode())
+            digest.update(tensor.detach().float().cpu().contiguous().numpy().tobytes())
+        return digest.hexdigest()
+
+    @property
+    def frozen(self) -> bool:
+        return self._frozen
 
     def train(self, mode: bool = True):
-        self.clear_token_cache()
+        if not self._frozen:  # a frozen tower's tokens stay what they were
+            self.clear_token_cache()
         return super().train(mode)
 
     def _load_from_state_dict(self, *args, **kwargs):
@@ -651,7 +685,7 @@ class ColorSlotVisionModel(PreTrainedModel):
                 tokens = self.concept_tokens(self.read_concepts(pixel_values, forced, self._forced_readings))
             else:
                 tokens = self.concept_tokens(forced * (forced[..., CONCEPTS.index("present"), None] > 0.5))
-        elif self.training or torch.is_grad_enabled():
+        elif (self.training or torch.is_grad_enabled()) and not self._frozen:
             tokens = self._tokens(pixel_values)
         else:
             tokens = self._cached_tokens(pixel_values)
@@ -669,7 +703,9 @@ class ColorSlotVisionModel(PreTrainedModel):
         missing = [i for i, key in enumerate(keys) if key not in self._token_cache]
         fresh = {}
         if missing:
-            computed = self._tokens(pixel_values[missing])
+            with torch.no_grad():  # in chunks: a few images at a time keep the feature maps in cache
+                computed = torch.cat([self._tokens(pixel_values[missing[i:i + TOKEN_CHUNK]])
+                                      for i in range(0, len(missing), TOKEN_CHUNK)])
             fresh = {keys[i]: tokens for i, tokens in zip(missing, computed, strict=True)}
         rows = []
         for key in keys:
@@ -680,7 +716,7 @@ class ColorSlotVisionModel(PreTrainedModel):
             rows.append(tokens)
         for key, tokens in fresh.items():
             self._token_cache[key] = tokens
-        while len(self._token_cache) > TOKEN_CACHE_ENTRIES:
+        while len(self._token_cache) > (FROZEN_TOKEN_CACHE_ENTRIES if self._frozen else TOKEN_CACHE_ENTRIES):
             self._token_cache.popitem(last=False)
         return torch.stack(rows)
 

@@ -185,6 +185,43 @@ def test_train_vlm_reports_to_tensorboard_and_refuses_an_unknown_reporter(traine
     assert re.search(r"--report-to: invalid choice: 'wandb' \(choose from '?tensorboard'?\)", capsys.readouterr().err)
 
 
+def test_a_frozen_tower_reads_each_frame_once_and_trains_as_a_tower_read_every_step(trained, tmp_path,
+                                                                                   monkeypatch):
+    """``tower_lr=0``: the tower's tokens are computed once per distinct frame (every
+    example here is seen 3 times), and the run trains the language model as a run
+    that reads every frame afresh at every step with the tower's weights held."""
+    from services.vlm_server.train import _base_model
+    from services.vlm_server.vision import ColorSlotVisionModel
+
+    data, init, _ = trained
+    reads = []
+    real_tokens = ColorSlotVisionModel._tokens
+    monkeypatch.setattr(ColorSlotVisionModel, "_tokens",
+                        lambda self, pv: reads.append(len(pv)) or real_tokens(self, pv))
+
+    def run(out: Path) -> dict:
+        reads.clear()
+        return train(TrainConfig(data=[str(data)], out=str(out), init=str(init), epochs=3, batch_size=4, lr=1e-3,
+                                 tower_lr=0.0, threads=1, eval_examples=0), progress=False)
+
+    frozen = run(tmp_path / "frozen")
+    frozen_reads = sum(reads)
+    monkeypatch.setattr(ColorSlotVisionModel, "freeze", lambda self: self.requires_grad_(False))  # no cache
+    afresh = run(tmp_path / "afresh")
+    frames = {p for e in load_examples([data]) if e.task < 900 for p in e.images}
+    assert frozen_reads == len(frames) and sum(reads) == 3 * len(frames)  # read once, against once an epoch
+    losses = [[r["loss"] for r in read_metrics(tmp_path / name / "metrics.jsonl") if "loss" in r]
+              for name in ("frozen", "afresh")]
+    assert losses[0] == pytest.approx(losses[1], rel=1e-4)
+    weights = [VLMPolicy.load(tmp_path / name).model for name in ("frozen", "afresh")]
+    for a, b in zip(weights[0].state_dict().values(), weights[1].state_dict().values(), strict=True):
+        assert torch.allclose(a.float(), b.float(), rtol=2e-3, atol=1e-5)
+    start = _base_model(VLMPolicy.load(init).model).model.vision_tower.state_dict()
+    moved = _base_model(weights[0]).model.vision_tower.state_dict()
+    assert all(torch.equal(start[k], moved[k]) for k in start)  # the tower is as it was
+    assert frozen["final_loss"] == pytest.approx(afresh["final_loss"], rel=1e-4)
+
+
 def test_reload_and_reload_through_the_server_give_identical_scores(trained):
     data, out, _ = trained
     example = load_examples([data])[0]
