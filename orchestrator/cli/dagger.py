@@ -1,5 +1,5 @@
 """The DAgger subcommands of ``reflectvlm`` (``worker``, ``dagger``, ``dagger-eval``, ``dagger-export``,
-``dagger-table``), added to the parser by :func:`add_dagger_commands`; the options of ``dagger`` and
+``dagger-restore``, ``dagger-table``), added to the parser by :func:`add_dagger_commands`; the options of ``dagger`` and
 ``dagger-eval`` come from their tables (:mod:`orchestrator.dagger.config`). Thin: parse, then call."""
 
 from __future__ import annotations
@@ -108,6 +108,20 @@ def _dagger_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _dagger_restore(args: argparse.Namespace) -> int:
+    from orchestrator.dagger.restore import restore_run
+    from orchestrator.dagger.state import DaggerError
+
+    try:
+        done = restore_run(Path(args.export), Path(args.out), init=args.init, data=tuple(args.data or ()))
+    except DaggerError as exc:
+        print(f"reflectvlm dagger-restore: {exc}", file=sys.stderr)
+        return 2
+    print(f"restored iterations {', '.join(map(str, done['iterations']))} of {args.export} into {done['out']} "
+          f"(their {', '.join(done['remade'])} phases are made again on resume); go on with:\n{done['command']}")
+    return 0
+
+
 def _dagger_table(args: argparse.Namespace) -> int:
     from orchestrator.dagger.report import load_run, variant_table
 
@@ -123,8 +137,8 @@ def _dagger_table(args: argparse.Namespace) -> int:
 
 
 def add_dagger_commands(sub) -> None:
-    """Add ``worker``, ``dagger``, ``dagger-eval``, ``dagger-export`` and ``dagger-table`` to ``reflectvlm``'s
-    subparsers."""
+    """Add ``worker``, ``dagger``, ``dagger-eval``, ``dagger-export``, ``dagger-restore`` and ``dagger-table`` to
+    ``reflectvlm``'s subparsers."""
     wk = sub.add_parser("worker", help="pull DAgger rollout jobs from the Redis queue and run them",
                         formatter_class=DefaultsHelpFormatter)
     wk.add_argument("--queue", help="queue name (default: REFLECTVLM_WORKER_QUEUE, reflectvlm-dagger)")
@@ -159,6 +173,16 @@ def add_dagger_commands(sub) -> None:
     dx.add_argument("run", help="the run directory")
     dx.add_argument("--out", required=True, help="the export directory, e.g. results/dagger/NAME")
     dx.set_defaults(func=_dagger_export)
+
+    dr = sub.add_parser("dagger-restore", help="make a run directory again from its export, to go on with more "
+                        "iterations (the rollouts and datasets are made again from the kept checkpoints)",
+                        formatter_class=DefaultsHelpFormatter)
+    dr.add_argument("export", help="the export directory (reflectvlm dagger-export's --out)")
+    dr.add_argument("--out", required=True, help="the new run directory, e.g. runs/dagger/NAME")
+    dr.add_argument("--init", help="where the run's starting checkpoint lies here (default: the path recorded)")
+    dr.add_argument("--data", action="append", help="where the run's expert data lies here, every --data of the "
+                    "run in order (default: the paths recorded)")
+    dr.set_defaults(func=_dagger_restore)
 
     dt = sub.add_parser("dagger-table", help="the paper's Table 1 from one or more DAgger run directories",
                         formatter_class=DefaultsHelpFormatter)

@@ -92,6 +92,9 @@ class DaggerConfig(Options):
                                              "reflect-diffusion evaluation (default: REFLECTVLM_DYN_CHECKPOINT)",
                                              path=True)
     seed: int = option(0, "--seed", "seed of the job sampling and the training", ge=0)
+    coin_key: str | None = option(None, "--coin-key", "what the rollouts' learner/expert coins are seeded with "
+                                  "beside --seed (default: the run's key, from its name and directory; "
+                                  "dagger-restore keeps the exported run's)", omit_default=True)
     poll_s: float = option(0.5, None, "seconds between looks at the queue while rollouts run", gt=0, resumable=True)
     rollout_timeout_s: float = option(0.0, "--rollout-timeout", "seconds to wait for rollouts (0: no limit)", ge=0,
                                       note="0: no limit", resumable=True)

@@ -91,6 +91,7 @@ class RolloutJob:
     model_version: str | None = None
     seed: int = 0
     version: int = JOB_FORMAT_VERSION
+    coin: str = ""  # what the coins are seeded with beside seed (empty: run); a restored run keeps its export's
 
     def __post_init__(self) -> None:
         checks = [
@@ -123,7 +124,7 @@ class RolloutJob:
     @property
     def rng_seed(self) -> int:
         """Seed of the learner/expert coin flips: fixed by the key, so a redelivered job replays."""
-        text = f"{self.seed}:{self.run}:{self.iteration}:{self.task_seed}:{self.init_seed}"
+        text = f"{self.seed}:{self.coin or self.run}:{self.iteration}:{self.task_seed}:{self.init_seed}"
         return int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "big")
 
     def to_json(self) -> dict:

@@ -83,7 +83,7 @@ from ..settings import WorkerSettings
 from .config import DaggerConfig, EvalSpec
 from .evaluation import evaluate_policy, serve_checkpoint
 from .jobs import MISSING, TERMINAL_FAILURES, JobQueue, QueueUnavailable, RolloutJob
-from .report import write_iteration_summary, write_run_summary
+from .report import restored_differences, write_iteration_summary, write_run_summary
 from .rollouts import aggregate, complete_jobs, filter_dataset, is_complete, job_path, remove_staging
 from .state import PHASES, DaggerError, DaggerState
 
@@ -143,7 +143,8 @@ def sample_jobs(config: DaggerConfig, k: int, checkpoint: Path, model_version: s
     out = str(iteration_dir(config, k) / "rollouts")
     return [RolloutJob(run=config.run_key, iteration=k, task_seed=s, init_seed=i, checkpoint=str(checkpoint),
                        out_dir=out, p=config.p, horizon=config.horizon, max_steps=config.max_steps,
-                       image_size=config.image_size, model_version=model_version, seed=config.seed)
+                       image_size=config.image_size, model_version=model_version, seed=config.seed,
+                       coin=config.coin_key or "")
             for s, i in sorted(pairs)]
 
 
@@ -250,6 +251,8 @@ class _Phases:
                 logger.info("iteration %d: %s", k, phase)
                 info = getattr(self, f"_{phase}")(k)
                 self.state.mark(k, phase, **info)
+                for difference in restored_differences(self.state, k) if phase == "aggregate" else ():
+                    logger.warning("iteration %d, made again from its export, differs from it: %s", k, difference)
                 if self.hooks.after_phase is not None:
                     self.hooks.after_phase(k, phase)
             self._write_iteration_summary(k)

@@ -49,6 +49,12 @@ def iteration_summary(state: DaggerState, k: int) -> dict:
 
         return {**summary, "policy": str(init), "policy_version": checkpoint_version(init) if init.is_dir() else None,
                 "evaluation": evaluation, "variants": variants}
+    restored = state.data["iterations"].get(str(k), {}).get("restored")
+    if restored is not None:  # made again from an export (reflectvlm dagger-restore)
+        summary["restored"] = {**restored, "differences": restored_differences(state, k)}
+    if "enqueue" not in phases:  # restored, its rollouts not made again yet: what the export recorded
+        return {**summary, "policy_version": restored["recorded"]["policy_version"], "training": phases["train"],
+                "reload": phases["reload"], "evaluation": evaluation, "variants": variants}
     enqueue, rollouts, aggregate_ = phases["enqueue"], phases["rollouts"], phases["aggregate"]
     return {
         **summary,
@@ -65,6 +71,27 @@ def iteration_summary(state: DaggerState, k: int) -> dict:
         "evaluation": evaluation,
         "variants": variants,
     }
+
+
+RESTORE_COMPARED = {"rollouts": ("complete",), "dataset": ("episodes", "episodes_successful", "steps", "learner_steps")}
+
+
+def restored_differences(state: DaggerState, k: int) -> list[str]:
+    """Where iteration k's rollouts made again differ from what its export recorded
+    (empty when they agree, when they are not made again yet, or when the iteration
+    was not restored)."""
+    iteration = state.data["iterations"].get(str(k), {})
+    recorded = iteration.get("restored", {}).get("recorded")
+    phases = iteration.get("phases", {})
+    if not recorded or "aggregate" not in phases:
+        return []
+    now = {"rollouts": phases["rollouts"], "dataset": phases["aggregate"]["dataset"]}
+    out = [f"{part}.{field}: recorded {recorded[part][field]}, now {now[part].get(field)}"
+           for part, fields in RESTORE_COMPARED.items() for field in fields
+           if recorded[part][field] != now[part].get(field)]
+    if recorded["policy_version"] != phases["enqueue"]["policy_version"]:
+        out.append(f"policy_version: recorded {recorded['policy_version']}, now {phases['enqueue']['policy_version']}")
+    return out
 
 
 def write_iteration_summary(state: DaggerState, k: int) -> dict:

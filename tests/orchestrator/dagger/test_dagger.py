@@ -9,6 +9,7 @@ import json
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -551,3 +552,59 @@ def test_api_adds_an_evaluation_to_a_stopped_run_as_a_process(tmp_path, checkpoi
     assert doc["evaluation"]["status"] == "completed", doc
     assert doc["table"].splitlines()[0] == "| variant | iter 0 | iter 1 |"
     assert doc["iterations"]["0"]["phases"] == ["evaluate"]
+
+
+@needs_redis
+def test_a_restored_export_makes_its_rollouts_again_keeps_its_training_and_goes_on(tmp_path, checkpoint, tok,
+                                                                                   monkeypatch, capsys):
+    """The export of a finished iteration, its run directory gone: ``dagger-restore``
+    makes a run that rolls iteration 1 out again (the same jobs, the same policy: the
+    same samples), does not train it again, and trains iteration 2 on both rounds."""
+    import shutil
+
+    import services.vlm_server.train as training
+    from orchestrator.cli import main
+    from orchestrator.dagger.export import export_run
+    from orchestrator.dagger.report import RESTORE_COMPARED
+    from orchestrator.dagger.restore import config_of
+    from tests.fixtures import save_tiny_vlm
+
+    settings = settings_for(tok)
+    first = small_config(tmp_path / "runs" / "first", checkpoint, eval_tasks=0)
+    run_dagger(first, settings, progress=False)
+    recorded = json.loads((tmp_path / "runs" / "first" / "state.json").read_text())["iterations"]["1"]["phases"]
+    export = tmp_path / "results" / "run"
+    export_run(tmp_path / "runs" / "first", export)
+    shutil.rmtree(tmp_path / "runs" / "first")
+
+    restored = tmp_path / "elsewhere" / "again"
+    assert main(["dagger-restore", str(export), "--out", str(restored)]) == 0
+    said = capsys.readouterr().out
+    assert f"restored iterations 1 of {export} into {restored}" in said and "--iterations 2" in said
+    state = json.loads((restored / "state.json").read_text())
+    assert list(state["iterations"]["1"]["phases"]) == ["train", "reload", "evaluate"]
+    assert state["iterations"]["1"]["phases"]["train"]["checkpoint"] == str(restored / "iter_1" / "checkpoint")
+    assert (restored / "iter_1" / "checkpoint" / "model.safetensors").is_file()
+    assert main(["dagger-restore", str(export), "--out", str(restored)]) == 2  # not over a run
+    assert "holds a DAgger run already" in capsys.readouterr().err
+    assert main(["dagger-restore", str(restored), "--out", str(tmp_path / "x")]) == 2
+    assert "is a DAgger run, not an export" in capsys.readouterr().err
+    other = tmp_path / "other"
+    save_tiny_vlm(other, "other", seed=5)
+    assert main(["dagger-restore", str(export), "--out", str(tmp_path / "y"), "--init", str(other)]) == 2
+    assert "the run started from" in capsys.readouterr().err and not (tmp_path / "y").exists()
+
+    trained = []
+    real_train = training.train
+    monkeypatch.setattr(training, "train", lambda config, **kw: trained.append(config) or real_train(config, **kw))
+    go_on = dataclasses.replace(config_of(state["config"]), iterations=2)
+    run_dagger(go_on, settings, progress=False)
+    again = json.loads((restored / "state.json").read_text())["iterations"]
+    assert [Path(c.out) for c in trained] == [restored / "iter_2" / "checkpoint"]  # iteration 1 not trained again
+    remade = again["1"]["phases"]["aggregate"]["dataset"]
+    assert {f: remade[f] for f in RESTORE_COMPARED["dataset"]} == {
+        f: recorded["aggregate"]["dataset"][f] for f in RESTORE_COMPARED["dataset"]}  # the same samples
+    summary = json.loads((restored / "iter_1" / "summary.json").read_text())
+    assert summary["restored"]["differences"] == [] and summary["dataset"]["steps"] > 0
+    assert {str(restored / "iter_1" / "dataset"), str(restored / "iter_2" / "dataset")} <= set(trained[0].data)
+    assert again["2"]["phases"]["train"]["checkpoint"] == str(restored / "iter_2" / "checkpoint")

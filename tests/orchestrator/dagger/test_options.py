@@ -90,7 +90,8 @@ def every_option_argv(tmp_path) -> list[str]:
             "--eval-modes", "propose,reflect-sim", "--eval-modes", "reflect-diffusion", "--eval-max-steps", "2",
             "--eval-concurrency", "2", "--vlm-url", "http://127.0.0.1:1", "--sim-url", "http://127.0.0.1:2",
             "--sim-url", "http://127.0.0.1:3", "--dynamics-url", "http://127.0.0.1:4", "--dynamics-checkpoint",
-            str(tmp_path / "dynamics"), "--seed", "7", "--rollout-timeout", "30", "--reflect-rounds", "3"]
+            str(tmp_path / "dynamics"), "--seed", "7", "--coin-key", "first.0123abcd", "--rollout-timeout", "30",
+            "--reflect-rounds", "3"]
 
 
 def test_a_config_from_the_command_line_makes_a_command_line_that_gives_it_again(tmp_path):
