@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from .config import DaggerConfig
-from .report import RESTORE_COMPARED, write_run_summary
+from .report import RESTORE_COMPARED, write_iteration_summary, write_run_summary
 from .state import STATE_FILE, DaggerError, DaggerState, read_run_state, timestamp
 
 REMADE_PHASES = ("enqueue", "rollouts", "aggregate")  # made again by the loop on resume
@@ -85,6 +85,8 @@ def restore_run(export_dir: Path, out_dir: Path, init: str | None = None, data: 
                                "exported_from": state["exported"]["from"]}}
     new = DaggerState(out_dir / STATE_FILE, data_)
     new.save()
+    for k in iterations:
+        write_iteration_summary(new, int(k))  # dagger-table reads the restored run before the loop runs again
     write_run_summary(new)
     return {"out": str(out_dir), "iterations": sorted(int(k) for k in iterations), "command": go_on.command(),
             "remade": list(REMADE_PHASES)}

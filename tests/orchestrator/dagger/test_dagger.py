@@ -585,6 +585,8 @@ def test_a_restored_export_makes_its_rollouts_again_keeps_its_training_and_goes_
     assert list(state["iterations"]["1"]["phases"]) == ["train", "reload", "evaluate"]
     assert state["iterations"]["1"]["phases"]["train"]["checkpoint"] == str(restored / "iter_1" / "checkpoint")
     assert (restored / "iter_1" / "checkpoint" / "model.safetensors").is_file()
+    assert main(["dagger-table", str(restored)]) == 0  # the restored run's table before it goes on
+    capsys.readouterr()
     assert main(["dagger-restore", str(export), "--out", str(restored)]) == 2  # not over a run
     assert "holds a DAgger run already" in capsys.readouterr().err
     assert main(["dagger-restore", str(restored), "--out", str(tmp_path / "x")]) == 2
