@@ -561,10 +561,6 @@ class ColorSlotVisionModel(PreTrainedModel):
             digest.update(tensor.detach().float().cpu().contiguous().numpy().tobytes())
         return digest.hexdigest()
 
-    @property
-    def frozen(self) -> bool:
-        return self._frozen
-
     def train(self, mode: bool = True):
         if not self._frozen:  # a frozen tower's tokens stay what they were
             self.clear_token_cache()
