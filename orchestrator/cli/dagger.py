@@ -129,7 +129,7 @@ def _dagger_table(args: argparse.Namespace) -> int:
         iterations = [s for run in args.runs for s in load_run(Path(run))]
     except FileNotFoundError as exc:
         raise SystemExit(str(exc)) from exc
-    table = variant_table(iterations, args.metric)
+    table = variant_table(iterations, args.metric, paper=args.paper and args.metric == "success")
     if args.out:
         Path(args.out).write_text(table + "\n")
     print(table)
@@ -190,5 +190,7 @@ def add_dagger_commands(sub) -> None:
     dt.add_argument("--metric", choices=list(TABLE_METRICS), default="success",
                     help="what a cell shows: success %% on the evaluation, or the %% of steps whose action the "
                          "simulator refused")
+    dt.add_argument("--paper", action=argparse.BooleanOptionalAction, default=True,
+                    help="under each of the paper's variants, the paper's row (success only)")
     dt.add_argument("--out", help="also write the markdown table here")
     dt.set_defaults(func=_dagger_table)

@@ -24,6 +24,17 @@ VARIANTS = (
     ("reflect w/ sim", True, "reflect-sim"),
 )
 
+# the paper's success % of each variant by iteration (Table 1; iteration 0 is its
+# behaviour-cloned model, evaluated with propose only): the row ``dagger-table`` puts
+# beside each of ours
+PAPER_SUCCESS = {
+    "w/o reflect": {0: 47.8, 1: 58.2, 2: 74.4, 3: 77.8},
+    "w/o reflect@test": {0: 47.8, 1: 64.4, 2: 76.0, 3: 82.2},
+    "reflect w/ diffusion": {1: 66.2, 2: 75.8, 3: 82.4},
+    "reflect w/ sim": {1: 66.8, 2: 75.4, 3: 85.4},
+}
+PAPER_LABEL = "paper: "
+
 
 # ---------------------------------------------------------------------- the summaries
 
@@ -164,15 +175,18 @@ def _refused_cell(summary: dict, variant: dict) -> str:
 TABLE_METRICS: dict[str, Callable[[dict, dict], str]] = {"success": _success_cell, "refused": _refused_cell}
 
 
-def variant_table(iterations: Sequence[dict], metric: str = "success") -> str:
+def variant_table(iterations: Sequence[dict], metric: str = "success", paper: bool = False) -> str:
     """Markdown: one row per variant (paper Table 1 order first), one column per
     iteration; a cell is the variant's ``metric`` (``TABLE_METRICS``): success % (±
     std over seeds when there are several), or ``refused_percent``; a cell whose episode
     count differs from the table's most common one shows it (``n=20``). ``iterations``
     may come from several runs (e.g. one with and one without ``--no-reflect-data``);
-    a variant two runs both have is shown once per run."""
+    a variant two runs both have is shown once per run. ``paper``: under each of the
+    paper's variants, its row of Table 1 in the same columns (success only)."""
     if metric not in TABLE_METRICS:
         raise ValueError(f"unknown table metric {metric!r}; expected one of {', '.join(TABLE_METRICS)}")
+    if paper and metric != "success":
+        raise ValueError(f"the paper's rows are success %; the table's metric is {metric!r}")
     cell_of = TABLE_METRICS[metric]
     rows: dict[str, dict[int, str]] = {}
     owners: dict[str, set[str]] = {}
@@ -199,10 +213,15 @@ def variant_table(iterations: Sequence[dict], metric: str = "success") -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for label in sorted(rows, key=rank):
         lines.append("| " + " | ".join([label] + [rows[label].get(k, "-") for k in columns]) + " |")
+        base = label.split(" (")[0]
+        theirs = PAPER_SUCCESS.get(base) if paper else None  # once per variant, under its first run's row
+        if theirs and not any(line.startswith(f"| {PAPER_LABEL}{base} |") for line in lines):
+            lines.append("| " + " | ".join([PAPER_LABEL + base] + [f"{theirs[k]:.1f}" if k in theirs else "-"
+                                                                     for k in columns]) + " |")
     if not rows:
         lines.append("| (no evaluated iteration yet) |" + " - |" * len(columns))
     return "\n".join(lines)
 
 
-__all__ = ["SUMMARY_FILE", "TABLE_FILE", "TABLE_METRICS", "VARIANTS", "iteration_summary", "load_run",
+__all__ = ["PAPER_SUCCESS", "SUMMARY_FILE", "TABLE_FILE", "TABLE_METRICS", "VARIANTS", "iteration_summary", "load_run",
            "refused_percent", "variant_name", "variant_table", "write_iteration_summary", "write_run_summary"]

@@ -139,6 +139,19 @@ def test_variant_names_and_a_table_from_two_runs():
     assert lines[2] == "| w/o reflect | 58.2 ± 1.5 | - |"
     assert lines[3] == "| w/o reflect@test | 64.4 | 76.0 |"
     assert lines[4] == "| reflect w/ sim | 66.8 | 75.4 |"
+    # the paper's row under each of its variants, in the same columns; once when two runs share a variant
+    with_paper = variant_table([
+        iteration("with", 0, True, {"propose": (48.3, 3)}),
+        iteration("with", 3, True, {"propose": (70.0, 3), "reflect-sim": (71.0, 3)}),
+        iteration("again", 3, True, {"propose": (69.0, 3)}),
+    ], paper=True).splitlines()
+    assert with_paper[2:] == ["| w/o reflect@test (again) | - | 69.0 ± 1.5 |",
+                              "| paper: w/o reflect@test | 47.8 | 82.2 |",
+                              "| w/o reflect@test (with) | 48.3 ± 1.5 | 70.0 ± 1.5 |",
+                              "| reflect w/ sim | - | 71.0 ± 1.5 |",
+                              "| paper: reflect w/ sim | - | 85.4 |"]
+    with pytest.raises(ValueError, match="the paper's rows are success %"):
+        variant_table([iteration("with", 1, True, {"propose": (64.4, 1)})], metric="refused", paper=True)
 
 
 def test_cli_dagger_with_redis_down_says_so_and_exits_2(tmp_path, checkpoint):
