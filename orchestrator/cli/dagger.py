@@ -81,14 +81,23 @@ def _dagger_eval(args: argparse.Namespace) -> int:
     except (SettingsError, ValueError) as exc:
         raise SystemExit(str(exc)) from exc
     configure_logging(settings.log_level, json_lines=False)
-    try:  # the run's own H and, without --iteration, its last iteration
-        summary = add_evaluation(Path(args.run), args.iteration, spec, settings, progress=not args.quiet)
-    except DaggerError as exc:
-        print(f"reflectvlm dagger-eval: {exc}", file=sys.stderr)
-        return 2
+    stop = threading.Event()
+    with StopOnSignals(stop, f"stopping. No new episode starts; the running ones finish (cut after "
+                             f"{args.stop_grace:g} s) and the finished ones are recorded. Ctrl-C again cuts now "
+                             "(the finished episodes stay in the iteration's eval directory for a rerun).",
+                       "cutting the running episodes") as signals:
+        try:  # the run's own H and, without --iteration, its last iteration
+            summary = add_evaluation(Path(args.run), args.iteration, spec, settings, progress=not args.quiet,
+                                     stop=stop, stop_grace_s=args.stop_grace)
+        except DaggerError as exc:
+            print(f"reflectvlm dagger-eval: {exc}", file=sys.stderr)
+            return 2
     print(summary["table"])
     print(f"\nwrote {args.run}/summary.json, {args.run}/table.md")
-    return 0
+    if summary["stopped"]:
+        print(f"stopped before the end: the same command runs the episodes left "
+              f"({same_command('dagger-eval', 'dagger-eval RUN ...')})", file=sys.stderr)
+    return signals.exit_code
 
 
 def _dagger_export(args: argparse.Namespace) -> int:
@@ -165,6 +174,9 @@ def add_dagger_commands(sub) -> None:
                     help="iteration to evaluate (repeatable; 0: the run's --init policy; default: the last)")
     EvalSpec.add_arguments(de)
     de.add_argument("--quiet", action="store_true", help="no progress bars")
+    de.add_argument("--stop-grace", type=float, default=30.0,
+                    help="on Ctrl-C or SIGTERM, seconds the running episodes may take to finish before they are cut "
+                         "at their next step; the finished ones are recorded as the iteration's evaluation")
     de.set_defaults(func=_dagger_eval)
 
     dx = sub.add_parser("dagger-export", help="copy a run's checkpoints and evaluations (not its rollouts or "

@@ -110,14 +110,17 @@ def iterations_to_evaluate(state: dict, iterations: Sequence[int] | None) -> lis
 
 
 def add_evaluation(run_dir: Path, iterations: Sequence[int] | None, spec: EvalSpec, settings: WorkerSettings,
-                   progress: bool = True) -> dict:
+                   progress: bool = True, stop: threading.Event | None = None, stop_grace_s: float = 0.0) -> dict:
     """Evaluate finished iterations of a DAgger run again, with more modes, tasks or
     seeds (``reflectvlm dagger-eval``); iteration 0 is the run's ``--init`` policy (the
     paper's BC column), None the run's last. Episodes go to ``iter_k/eval`` beside the
     loop's (those already there are not run again); an iteration's evaluation becomes
     every episode in that directory, and its summary, the run's summary and
     ``table.md`` are rewritten. The planners look ``spec.horizon`` steps ahead, else
-    the run's H. Returns the run summary."""
+    the run's H. Once ``stop`` is set no episode starts (the running ones have
+    ``stop_grace_s``), the episodes finished so far are recorded as the iteration's
+    evaluation and no later iteration is evaluated; the run summary then says
+    ``stopped`` (a rerun runs the rest). Returns the run summary."""
     state = DaggerState(Path(run_dir) / STATE_FILE, read_run_state(run_dir))
     if loop_running(state.data):
         raise DaggerError(f"the DAgger run in {run_dir} is running (pid {state.data['pid']}); add evaluations once "
@@ -130,7 +133,9 @@ def add_evaluation(run_dir: Path, iterations: Sequence[int] | None, spec: EvalSp
         out_dir = Path(run_dir) / f"iter_{k}" / "eval"
         logger.info("iteration %d: evaluating %s with %s on %d task(s)", k, checkpoint, ",".join(spec.modes),
                     spec.tasks)
-        evaluate_policy(checkpoint, version, spec, out_dir, settings, progress)
+        if stop is not None and stop.is_set():
+            break
+        evaluate_policy(checkpoint, version, spec, out_dir, settings, progress, stop, stop_grace_s)
         with state_lock(Path(run_dir)):  # another dagger-eval of the run may have recorded its own meanwhile
             state = DaggerState(state.path, read_run_state(run_dir))
             everything = summarize(list(load_results(out_dir).values()))  # the loop's episodes and these
@@ -141,7 +146,8 @@ def add_evaluation(run_dir: Path, iterations: Sequence[int] | None, spec: EvalSp
             state.mark(k, "evaluate", modes=kept_modes(everything), eval_dir=str(out_dir), added=added)
             write_iteration_summary(state, k)
     with state_lock(Path(run_dir)):
-        return write_run_summary(DaggerState(state.path, read_run_state(run_dir)))
+        summary = write_run_summary(DaggerState(state.path, read_run_state(run_dir)))
+    return {**summary, "stopped": bool(stop is not None and stop.is_set())}
 
 
 def serve_checkpoint(vlm_url: str, checkpoint: Path, version: str | None, token: str | None) -> dict:

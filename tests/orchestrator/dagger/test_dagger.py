@@ -363,6 +363,44 @@ def test_dagger_eval_adds_modes_and_iteration_0_to_a_finished_run_without_rerunn
     assert [s["iteration"] for s in load_run(run)] == [0, 1]
 
 
+def test_a_stopped_dagger_eval_records_the_episodes_it_finished_and_a_rerun_runs_only_the_rest(tmp_path,
+                                                                                                 checkpoint):
+    import threading
+    import time
+
+    from orchestrator.dagger.config import EvalSpec
+    from orchestrator.dagger.evaluation import add_evaluation
+
+    run = tmp_path / "run"
+    finished_run(run, checkpoint)
+    spec = EvalSpec(modes=("propose",), tasks=4, max_steps=2)
+    settings = settings_for("no-redis-needed")
+    results = run / "iter_0" / "eval" / "results.jsonl"
+    stop = threading.Event()
+
+    def stop_after_the_first_episode():  # as the CLI's SIGTERM handler does
+        deadline = time.monotonic() + 120
+        while not (results.exists() and results.read_text().strip()) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        stop.set()
+
+    watcher = threading.Thread(target=stop_after_the_first_episode)
+    watcher.start()
+    summary = add_evaluation(run, [0, 1], spec, settings, progress=False, stop=stop, stop_grace_s=0.0)
+    watcher.join()
+    assert summary["stopped"] is True
+    finished = [json.loads(line) for line in results.read_text().splitlines()]
+    assert 1 <= len(finished) < 4  # the episodes finished before the stop, not the ones after it
+    recorded = json.loads((run / "state.json").read_text())["iterations"]["0"]["phases"]["evaluate"]
+    assert recorded["modes"]["propose"]["episodes"] == len(finished)  # what it has is the iteration's evaluation
+    assert not (run / "iter_1" / "eval" / "results.jsonl").exists()  # no later iteration once stopped
+    summary = add_evaluation(run, [0, 1], spec, settings, progress=False)
+    assert summary["stopped"] is False
+    again = [json.loads(line) for line in results.read_text().splitlines()]
+    assert len(again) == 4 and again[: len(finished)] == finished  # the finished ones were not run again
+    assert (run / "iter_1" / "eval" / "results.jsonl").exists()
+
+
 def test_dagger_eval_refuses_an_unfinished_iteration_a_running_run_and_a_directory_that_is_no_run(tmp_path,
                                                                                                 checkpoint):
     from orchestrator.dagger.config import EvalSpec
