@@ -33,6 +33,8 @@ EVAL_CLI_ONLY = {
     "run": "the run directory: over HTTP the run's id in the path",
     "iteration": "--iteration: over HTTP the body's `iterations` list",
     "quiet": "--quiet: an evaluation the API starts never shows progress bars",
+    "stop_grace": "--stop-grace: how the process stops on Ctrl-C or SIGTERM, not what it evaluates (an API "
+                  "evaluation keeps the default)",
 }
 
 
