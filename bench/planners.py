@@ -51,7 +51,6 @@ def run_variant(mode: str, rounds: int, tasks: list[int], max_steps: int, roles,
     planner = create_planner(mode, **roles.planner_roles(PLANNERS[mode].needs | {"sim"}), seed=0, **extra)
     components: dict[str, float] = {}
     steps = revised = reflections = solved = 0
-    actions = []
     started = time.perf_counter()
     for seed in tasks:
         record = run_episode(roles.sim(), planner, TaskSpec(seed=seed), 0, max_steps=max_steps)
@@ -61,11 +60,10 @@ def run_variant(mode: str, rounds: int, tasks: list[int], max_steps: int, roles,
         reflections += sum(s.reflections for s in record.steps)
         for name, seconds in record.time_by_component().items():
             components[name] = components.get(name, 0.0) + seconds
-        actions.append([s.action for s in record.steps])
     wall = time.perf_counter() - started
     return {"s_per_step": wall / steps, "steps": steps, "solved": solved,
             "revised_per_step": revised / steps, "reflections_per_step": reflections / steps,
-            "component_s_per_step": {k: v / steps for k, v in components.items()}, "actions": actions}
+            "component_s_per_step": {k: v / steps for k, v in components.items()}}
 
 
 def main() -> int:

@@ -130,11 +130,11 @@ def add_evaluation(run_dir: Path, iterations: Sequence[int] | None, spec: EvalSp
     iterations = iterations_to_evaluate(state.data, iterations)
     targets = {k: evaluation_target(state.data, Path(run_dir), k) for k in iterations}  # all checked first
     for k, (checkpoint, version) in targets.items():
+        if stop is not None and stop.is_set():  # before the log line: no evaluation is announced that never runs
+            break
         out_dir = Path(run_dir) / f"iter_{k}" / "eval"
         logger.info("iteration %d: evaluating %s with %s on %d task(s)", k, checkpoint, ",".join(spec.modes),
                     spec.tasks)
-        if stop is not None and stop.is_set():
-            break
         evaluate_policy(checkpoint, version, spec, out_dir, settings, progress, stop, stop_grace_s)
         with state_lock(Path(run_dir)):  # another dagger-eval of the run may have recorded its own meanwhile
             state = DaggerState(state.path, read_run_state(run_dir))

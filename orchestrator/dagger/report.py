@@ -211,11 +211,13 @@ def variant_table(iterations: Sequence[dict], metric: str = "success", paper: bo
 
     header = ["variant"] + [f"iter {k}" for k in columns]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    with_paper_row: set[str] = set()
     for label in sorted(rows, key=rank):
         lines.append("| " + " | ".join([label] + [rows[label].get(k, "-") for k in columns]) + " |")
         base = label.split(" (")[0]
         theirs = PAPER_SUCCESS.get(base) if paper else None  # once per variant, under its first run's row
-        if theirs and not any(line.startswith(f"| {PAPER_LABEL}{base} |") for line in lines):
+        if theirs and base not in with_paper_row:
+            with_paper_row.add(base)
             lines.append("| " + " | ".join([PAPER_LABEL + base] + [f"{theirs[k]:.1f}" if k in theirs else "-"
                                                                      for k in columns]) + " |")
     if not rows:
