@@ -132,13 +132,16 @@ def _dagger_restore(args: argparse.Namespace) -> int:
 
 
 def _dagger_table(args: argparse.Namespace) -> int:
-    from orchestrator.dagger.report import load_run, variant_table
+    from orchestrator.dagger.report import load_run, phase_table, variant_table
 
     try:
         iterations = [s for run in args.runs for s in load_run(Path(run))]
     except FileNotFoundError as exc:
         raise SystemExit(str(exc)) from exc
-    table = variant_table(iterations, args.metric, paper=args.paper and args.metric == "success")
+    if args.phases:
+        table = phase_table(iterations)
+    else:
+        table = variant_table(iterations, args.metric, paper=args.paper and args.metric == "success")
     if args.out:
         Path(args.out).write_text(table + "\n")
     print(table)
@@ -204,5 +207,8 @@ def add_dagger_commands(sub) -> None:
                          "simulator refused")
     dt.add_argument("--paper", action=argparse.BooleanOptionalAction, default=True,
                     help="under each of the paper's variants, the paper's row (success only)")
+    dt.add_argument("--phases", action="store_true",
+                    help="instead of Table 1, the wall time of each phase of each iteration (rollouts, training, "
+                         "evaluation), to plan a run")
     dt.add_argument("--out", help="also write the markdown table here")
     dt.set_defaults(func=_dagger_table)

@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import logging
 import threading
+import time
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -135,14 +136,16 @@ def add_evaluation(run_dir: Path, iterations: Sequence[int] | None, spec: EvalSp
         out_dir = Path(run_dir) / f"iter_{k}" / "eval"
         logger.info("iteration %d: evaluating %s with %s on %d task(s)", k, checkpoint, ",".join(spec.modes),
                     spec.tasks)
+        started = time.monotonic()
         evaluate_policy(checkpoint, version, spec, out_dir, settings, progress, stop, stop_grace_s)
+        wall_s = round(time.monotonic() - started, 1)
         with state_lock(Path(run_dir)):  # another dagger-eval of the run may have recorded its own meanwhile
             state = DaggerState(state.path, read_run_state(run_dir))
             everything = summarize(list(load_results(out_dir).values()))  # the loop's episodes and these
             (out_dir / SUMMARY).write_text(json.dumps(everything, indent=2) + "\n")
             (out_dir / TABLE).write_text(markdown_table(everything) + "\n")
             record = state.phases(k).get("evaluate", {})
-            added = record.get("added", []) + [{"at": timestamp(), **spec.record()}]
+            added = record.get("added", []) + [{"at": timestamp(), **spec.record(), "wall_s": wall_s}]
             state.mark(k, "evaluate", modes=kept_modes(everything), eval_dir=str(out_dir), added=added)
             write_iteration_summary(state, k)
     with state_lock(Path(run_dir)):

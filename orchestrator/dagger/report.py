@@ -73,7 +73,8 @@ def iteration_summary(state: DaggerState, k: int) -> dict:
         "policy_version": enqueue["policy_version"],
         "rollouts": {"jobs": len(enqueue["jobs"]), "complete": rollouts["complete"],
                      "failed": len(rollouts["failed"]), "wall_s": rollouts["wall_s"],
-                     "rollouts_per_min": rollouts["rollouts_per_min"], "p": config["p"],
+                     "rollouts_per_min": rollouts["rollouts_per_min"], "workers": rollouts.get("workers"),
+                     "p": config["p"],
                      "horizon": config["horizon"]},
         "dataset": aggregate_["dataset"],
         "train_data": aggregate_["train_data"],
@@ -145,7 +146,13 @@ def load_run(run_dir: Path) -> list[dict]:
     if not files:
         raise FileNotFoundError(f"{run_dir} holds no iteration summary (iter_*/summary.json): not a DAgger run, "
                                 "or its first iteration has not finished")
-    return [json.loads(f.read_text()) for f in files]
+    summaries = [json.loads(f.read_text()) for f in files]
+    for f, summary in zip(files, summaries, strict=True):
+        evaluation = summary.get("evaluation", {})
+        beside = f.parent / "eval"  # an export or a moved run: its episodes lie beside the summary
+        if evaluation.get("eval_dir") and not Path(evaluation["eval_dir"]).is_dir() and beside.is_dir():
+            evaluation["eval_dir"] = str(beside)
+    return summaries
 
 
 def refused_percent(episodes: Iterable[dict]) -> float | None:
@@ -225,5 +232,58 @@ def variant_table(iterations: Sequence[dict], metric: str = "success", paper: bo
     return "\n".join(lines)
 
 
+# ------------------------------------------------------------------ the phases' times
+
+
+def _minutes(seconds: float | None) -> str:
+    return "-" if seconds is None else f"{seconds / 60:.1f}"
+
+
+def _evaluation_cell(summary: dict) -> str:
+    """Per mode: episodes and mean seconds an episode (from the episode records),
+    then the evaluation runs' recorded wall time where every run recorded one."""
+    evaluation = summary.get("evaluation", {})
+    eval_dir = evaluation.get("eval_dir")
+    rows = list(load_results(Path(eval_dir)).values()) if eval_dir else []
+    parts = []
+    for mode in sorted(evaluation.get("modes", {})):
+        walls = [r["wall_s"] for r in rows if r["mode"] == mode and r.get("wall_s") is not None]
+        n = evaluation["modes"][mode].get("episodes", len(walls))
+        parts.append(f"{mode} {n} eps" + (f", {sum(walls) / len(walls):.1f} s/ep" if walls else ""))
+    added = evaluation.get("added", [])
+    if added and all("wall_s" in a for a in added):
+        parts.append(f"{_minutes(sum(a['wall_s'] for a in added))} min in all")
+    return "; ".join(parts) or "-"
+
+
+def phase_table(iterations: Sequence[dict]) -> str:
+    """Markdown: one row per (run, iteration) with the wall time of its phases, so a
+    user can plan a run: rollouts (minutes, rollouts a minute and the workers that
+    made them, the states the expert relabelled), training (examples, optimizer steps,
+    minutes, seconds a step) and evaluation (per mode, episodes and seconds an
+    episode). An iteration restored from an export whose rollouts are not made again
+    yet shows the rollout time the export recorded."""
+    header = ["run", "iter", "rollouts min", "rollouts/min (workers)", "states", "train examples", "train steps",
+              "train min", "s/step", "evaluation"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for s in sorted(iterations, key=lambda s: (s.get("run", "?"), int(s["iteration"]))):
+        rollouts, training = s.get("rollouts"), s.get("training") or {}
+        if rollouts:
+            workers = f" ({rollouts['workers']})" if rollouts.get("workers") else ""
+            rollout_cells = [_minutes(rollouts["wall_s"]), f"{rollouts['rollouts_per_min']:.1f}{workers}",
+                             str(s.get("dataset", {}).get("steps", "-"))]
+        elif s.get("restored"):
+            rollout_cells = [_minutes(s["restored"]["recorded"].get("rollouts_wall_s")) + " (recorded)", "-", "-"]
+        else:  # iteration 0: the --init policy, nothing rolled out or trained
+            rollout_cells = ["-", "-", "-"]
+        steps, seconds = training.get("steps"), training.get("train_seconds")
+        train_cells = [str(training.get("train_examples", "-")), str(steps or "-"), _minutes(seconds),
+                       f"{seconds / steps:.2f}" if steps and seconds else "-"]
+        lines.append("| " + " | ".join([s.get("run", "?"), str(s["iteration"])] + rollout_cells + train_cells
+                                       + [_evaluation_cell(s)]) + " |")
+    return "\n".join(lines)
+
+
 __all__ = ["PAPER_SUCCESS", "SUMMARY_FILE", "TABLE_FILE", "TABLE_METRICS", "VARIANTS", "iteration_summary", "load_run",
-           "refused_percent", "variant_name", "variant_table", "write_iteration_summary", "write_run_summary"]
+           "phase_table", "refused_percent", "variant_name", "variant_table", "write_iteration_summary",
+           "write_run_summary"]

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import subprocess
 import sys
 import time
@@ -461,6 +462,15 @@ def test_an_export_keeps_checkpoints_and_episodes_takes_more_evaluations_elsewhe
     assert exported["exported"]["from"] == str(run.resolve())
 
     shutil.rmtree(run)  # the export stands alone: its own checkpoint, its episodes not run again
+    # its summaries still name the run's episode directory, gone now: the tables read the one beside them
+    assert main(["dagger-table", str(export), "--metric", "refused"]) == 0
+    assert re.search(r"^\| w/o reflect@test \| \d+\.\d \|$", capsys.readouterr().out, re.M)
+    assert main(["dagger-table", str(export), "--phases"]) == 0
+    phases = capsys.readouterr().out.splitlines()
+    assert phases[0].startswith("| run | iter | rollouts min | rollouts/min (workers) | states | train examples |")
+    # the fabricated phases: 1 s of rollouts at 120 a minute, 1 training step; the evaluation's time measured
+    assert re.fullmatch(r"\| run \| 1 \| 0\.0 \| 120\.0 \| - \| - \| 1 \| - \| - \| "
+                        r"propose 1 eps, \d+\.\d s/ep; \d+\.\d min in all \|", phases[2]), phases[2]
     assert main(["dagger-eval", str(export), "--modes", "propose,reflect-sim", *base]) == 0
     results = [json.loads(line) for line in (export / "iter_1" / "eval" / "results.jsonl").read_text().splitlines()]
     assert sorted(r["mode"] for r in results) == ["propose", "reflect-sim"]
