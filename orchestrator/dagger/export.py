@@ -21,9 +21,9 @@ def export_run(run_dir: Path, out_dir: Path) -> dict:
     adds evaluations to (episodes already there are not run again) and that
     ``dagger-table`` reads, so its cells can be checked and completed later, on
     another machine; it cannot be resumed with more iterations. Exporting again into
-    an export of the same run adds the iterations it lacks and keeps those it holds as
-    they are, with the evaluations added to it there (their checkpoints must be the
-    same weights). Returns what was copied."""
+    an export of the same run (or of the run ``dagger-restore`` made from it) adds the
+    iterations it lacks and keeps those it holds as they are, with the evaluations
+    added to it there (their checkpoints must be the same weights). Returns what was copied."""
     run_dir, out_dir = Path(run_dir), Path(out_dir)
     state = read_run_state(run_dir)
     if loop_running(state):
@@ -79,7 +79,11 @@ def _earlier_export(state: dict, out_dir: Path) -> dict | None:
     earlier = read_run_state(out_dir)
     if not earlier.get("exported"):
         raise DaggerError(f"{out_dir} holds a DAgger run, not an export: export to another directory")
-    if earlier.get("fingerprint") != state.get("fingerprint"):
+    # a run dagger-restore made from this export is that run gone on (its config then names the coin key the
+    # original left to its default, so the fingerprints differ)
+    restored_from = state.get("restored_from", {}).get("export")
+    from_here = restored_from is not None and Path(restored_from).resolve() == out_dir.resolve()
+    if earlier.get("fingerprint") != state.get("fingerprint") and not from_here:
         raise DaggerError(f"{out_dir} is an export of another DAgger run ({earlier.get('command', '?')}): export "
                           "to another directory")
     return earlier

@@ -671,3 +671,9 @@ def test_a_restored_export_makes_its_rollouts_again_keeps_its_training_and_goes_
     assert summary["restored"]["differences"] == [] and summary["dataset"]["steps"] > 0
     assert {str(restored / "iter_1" / "dataset"), str(restored / "iter_2" / "dataset")} <= set(trained[0].data)
     assert again["2"]["phases"]["train"]["checkpoint"] == str(restored / "iter_2" / "checkpoint")
+    # exported back into the export it came from: iteration 2 added, iteration 1 kept as the export held it
+    held = json.loads((export / "state.json").read_text())["iterations"]["1"]
+    assert main(["dagger-export", str(restored), "--out", str(export)]) == 0
+    exported = json.loads((export / "state.json").read_text())
+    assert list(exported["iterations"]) == ["1", "2"] and exported["iterations"]["1"] == held
+    assert (export / "iter_2" / "checkpoint" / "model.safetensors").is_file()
