@@ -371,12 +371,22 @@ def _histogram(values) -> dict[str, int]:
     return {str(k): counts[k] for k in sorted(counts)}
 
 
+def markdown_row(cells: Sequence[str]) -> str:
+    """One markdown table row."""
+    return "| " + " | ".join(cells) + " |"
+
+
+def markdown_header(cells: Sequence[str]) -> list[str]:
+    """A markdown table's header row and the rule under it."""
+    return [markdown_row(cells), "|" + "---|" * len(cells)]
+
+
 def markdown_table(summary: dict) -> str:
     components = sorted({c for m in summary["modes"].values() for c in m["time_per_step_s"]})
     header = ["mode", "episodes", "success % (mean ± std over seeds)", "steps (mean)", "at step limit",
               "revised/step", "time/step s"]
     header += [f"{c} s/step" for c in components] + ["failed", "models"]
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines = markdown_header(header)
     for mode, m in summary["modes"].items():
         per_step = m["time_per_step_s"]
         cells = [
@@ -390,5 +400,5 @@ def markdown_table(summary: dict) -> str:
         ]
         cells += [f"{per_step.get(c, 0.0):.3f}" for c in components]
         cells += [str(m["failed"]), ", ".join(m["model_versions"]) or "-"]
-        lines.append("| " + " | ".join(cells) + " |")
+        lines.append(markdown_row(cells))
     return "\n".join(lines)

@@ -10,7 +10,7 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 from ..data.files import write_json
-from ..evaluate import load_results
+from ..evaluate import load_results, markdown_header, markdown_row
 from .state import PHASES, DaggerState
 
 SUMMARY_FILE = "summary.json"
@@ -182,11 +182,6 @@ def _refused_cell(summary: dict, variant: dict) -> str:
 TABLE_METRICS: dict[str, Callable[[dict, dict], str]] = {"success": _success_cell, "refused": _refused_cell}
 
 
-def _row(cells: Sequence[str]) -> str:
-    """One markdown table row."""
-    return "| " + " | ".join(cells) + " |"
-
-
 def variant_table(iterations: Sequence[dict], metric: str = "success", paper: bool = False) -> str:
     """Markdown: one row per variant (paper Table 1 order first), one column per
     iteration; a cell is the variant's ``metric`` (``TABLE_METRICS``): success % (±
@@ -222,15 +217,16 @@ def variant_table(iterations: Sequence[dict], metric: str = "success", paper: bo
         return (order.index(base) if base in order else len(order), label)
 
     header = ["variant"] + [f"iter {k}" for k in columns]
-    lines = [_row(header), "|" + "---|" * len(header)]
+    lines = markdown_header(header)
     with_paper_row: set[str] = set()
     for label in sorted(rows, key=rank):
-        lines.append(_row([label] + [rows[label].get(k, "-") for k in columns]))
+        lines.append(markdown_row([label] + [rows[label].get(k, "-") for k in columns]))
         base = label.split(" (")[0]
         theirs = PAPER_SUCCESS.get(base) if paper else None  # once per variant, under its first run's row
         if theirs and base not in with_paper_row:
             with_paper_row.add(base)
-            lines.append(_row([PAPER_LABEL + base] + [f"{theirs[k]:.1f}" if k in theirs else "-" for k in columns]))
+            paper_cells = [f"{theirs[k]:.1f}" if k in theirs else "-" for k in columns]
+            lines.append(markdown_row([PAPER_LABEL + base] + paper_cells))
     if not rows:
         lines.append("| (no evaluated iteration yet) |" + " - |" * len(columns))
     return "\n".join(lines)
@@ -269,7 +265,7 @@ def phase_table(iterations: Sequence[dict]) -> str:
     yet shows the rollout time the export recorded."""
     header = ["run", "iter", "rollouts min", "rollouts/min (workers)", "states", "train examples", "train steps",
               "train min", "s/step", "evaluation"]
-    lines = [_row(header), "|" + "---|" * len(header)]
+    lines = markdown_header(header)
     for s in sorted(iterations, key=lambda s: (s.get("run", "?"), int(s["iteration"]))):
         rollouts, training = s.get("rollouts"), s.get("training") or {}
         if rollouts:
@@ -283,7 +279,7 @@ def phase_table(iterations: Sequence[dict]) -> str:
         steps, seconds = training.get("steps"), training.get("train_seconds")
         train_cells = [str(training.get("train_examples", "-")), str(steps or "-"), _minutes(seconds),
                        f"{seconds / steps:.2f}" if steps and seconds else "-"]
-        lines.append(_row([s.get("run", "?"), str(s["iteration"])] + rollout_cells + train_cells
+        lines.append(markdown_row([s.get("run", "?"), str(s["iteration"])] + rollout_cells + train_cells
                           + [_evaluation_cell(s)]))
     return "\n".join(lines)
 
