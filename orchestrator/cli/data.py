@@ -141,7 +141,7 @@ def _export_lerobot(args: argparse.Namespace) -> int:
 
 def add_commands(sub) -> None:
     co = sub.add_parser("collect", help="roll out the expert and build the LLaVA training set")
-    co.add_argument("--tasks", default="train", help="task set: train, eval<N>, seeds:<a>-<b>")
+    co.add_argument("--tasks", default="train", help="task set: train, eval<N>, seeds:<a>-<b>, hard:<a>-<b>")
     co.add_argument("--inits", type=int, default=5, help="init seeds 0..N-1 per task")
     co.add_argument("--workers", type=int, default=2, help="worker processes, one simulator each")
     co.add_argument("--out", required=True, help="output directory (a rerun skips finished episodes)")
@@ -174,7 +174,7 @@ def add_commands(sub) -> None:
 
     ct = sub.add_parser("collect-transitions",
                         help="roll out sub-optimal (noised expert) policies: (I_t, a_t, I_t+1) for the dynamics model")
-    ct.add_argument("--tasks", default="seeds:0-99", help="task set: train, eval<N>, seeds:<a>-<b>")
+    ct.add_argument("--tasks", default="seeds:0-99", help="task set: train, eval<N>, seeds:<a>-<b>, hard:<a>-<b>")
     ct.add_argument("--inits", type=int, default=1, help="init seeds 0..N-1 per task and p")
     ct.add_argument("--p", default="0.2,0.5,0.7,0.9,1.0",
                     help="probabilities of replacing the expert's action by a random one (one episode each)")

@@ -134,7 +134,7 @@ def _start_model_server(service: str, prefix: str, checkpoint: str | None, threa
 def add_commands(sub) -> None:
     ev = sub.add_parser("eval", help="batch evaluation of one or more modes")
     ev.add_argument("--mode", action="append", required=True, help="planner mode(s); repeat or comma-separate")
-    ev.add_argument("--tasks", default="eval100", help="task set: eval100, eval<N>, train, seeds:<a>-<b>")
+    ev.add_argument("--tasks", default="eval100", help="task set: eval100, eval<N>, train, seeds:<a>-<b>, hard:<a>-<b>")
     ev.add_argument("--limit", type=int, default=0, help="only the first N tasks of the set")
     ev.add_argument("--seeds", type=int, default=1, help="seed runs (init_seed 0..N-1), at most 5")
     ev.add_argument("--concurrency", type=int, default=2, help="episodes in parallel")

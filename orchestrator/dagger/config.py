@@ -43,7 +43,9 @@ class DaggerConfig(Options):
                           le=50)
     init: str = option(DEFAULT_INIT, "--init", "checkpoint of iteration 1's policy", path=True)
     data: tuple[str, ...] = option((), "--data", "expert data (collect output dirs) in every training set", path=True)
-    tasks: str = option(f"seeds:0-{HELD_OUT_FROM - 1}", "--tasks", "boards the rollouts use (training seeds only)")
+    tasks: str = option(f"seeds:0-{HELD_OUT_FROM - 1}", "--tasks",
+                        "boards the rollouts use (training seeds only; hard:<a>-<b>: those with 5 or more pieces, "
+                        "as eval100's)")
     init_seeds: int = option(5, "--init-seeds", "init seeds 0..N-1 a rollout picks from", ge=1, le=1000)
     max_steps: int = option(MAX_STEPS, "--max-steps", "step limit of a rollout", ge=1, le=MAX_EPISODE_STEPS)
     image_size: int = option(224, "--image-size", "square frame side in pixels", ge=MIN_IMAGE_SIDE, le=MAX_IMAGE_SIDE)

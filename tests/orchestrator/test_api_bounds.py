@@ -60,6 +60,8 @@ def test_an_evaluation_larger_than_the_bound_is_refused_before_anything_is_built
     many = httpx.post(f"{api}/v1/evaluations", json={"modes": ["random", "expert"], "tasks": "eval30", "seeds": 2},
                       timeout=10)
     assert many.status_code == 422 and "asks for 120" in many.json()["error"]  # 30 x 2 x 2
+    wide = httpx.post(f"{api}/v1/evaluations", json={"modes": ["random"], "tasks": "hard:0-2000000"}, timeout=10)
+    assert wide.status_code == 422 and "scans at most 10000" in wide.json()["error"], wide.text  # no board made
     assert time.perf_counter() - started < 5.0
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss_before < 50_000  # kB: no list of 2 M seeds
 

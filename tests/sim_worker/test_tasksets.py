@@ -9,10 +9,12 @@ from services.sim_worker.assembly.tasksets import (
     EVAL_INIT_SEEDS,
     EVAL_MIN_PIECES,
     EVAL_SEED_START,
+    HARD_SCAN_MAX,
     TRAIN_SEEDS,
     eval_task_seeds,
     is_held_out,
     task_set,
+    task_set_size,
 )
 
 
@@ -61,14 +63,32 @@ def test_named_sets(eval100):
     assert task_set("seeds:4-4") == [4]
 
 
-@pytest.mark.parametrize("name", ["", "eval", "evalx", "test", "seeds:8-5", "seeds:1", "train "])
+def test_hard_range_keeps_the_boards_as_hard_as_eval100s():
+    hard = task_set("hard:0-199")
+    assert hard == [s for s in range(200) if len(generate_board(s).pieces) >= EVAL_MIN_PIECES]
+    assert 50 < len(hard) < 150, "about half the training boards have 5 or more pieces"
+    assert task_set_size("hard:0-199") == len(hard)
+    assert task_set("hard:0-199", limit=3) == hard[:3]
+    assert not is_held_out(hard[-1]), "a hard range of training seeds stays a training set"
+
+
+def test_hard_range_refuses_what_it_cannot_answer():
+    with pytest.raises(ValueError, match=f"at most {HARD_SCAN_MAX}"):
+        task_set_size(f"hard:0-{HARD_SCAN_MAX}")
+    easy = next(s for s in range(100) if len(generate_board(s).pieces) < EVAL_MIN_PIECES)
+    with pytest.raises(ValueError, match="no board with at least 5 pieces"):
+        task_set(f"hard:{easy}-{easy}")
+
+
+@pytest.mark.parametrize("name", ["", "eval", "evalx", "test", "seeds:8-5", "seeds:1", "train ", "hard:9-3",
+                                  "hard:5", "hard 0-9"])
 def test_bad_names_raise(name):
     with pytest.raises(ValueError):
         task_set(name)
 
 
 def test_unknown_name_lists_the_valid_ones():
-    with pytest.raises(ValueError, match="eval100.*train.*seeds:"):
+    with pytest.raises(ValueError, match="eval100.*train.*seeds:.*hard:"):
         task_set("nope")
 
 

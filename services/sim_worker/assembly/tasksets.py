@@ -4,7 +4,8 @@ A task is a board seed (`generator.generate_board(seed)`). The evaluation set is
 paper's: the first boards from seed 1000000 upward with at least 5 pieces ("hard").
 Training uses seeds 0-999, all sizes, which never reach the evaluation range (900-999
 held out for scoring, see `is_held_out`; seeds from 1000 up to the evaluation range
-may add training boards).
+may add training boards). ``hard:<a>-<b>`` picks the boards of a training range as
+hard as the evaluation set's, where a policy's loops are.
 """
 
 from __future__ import annotations
@@ -25,8 +26,11 @@ EVAL_INIT_SEEDS = (0, 1, 2, 3, 4)
 task with init_seed = s, so run s of every method starts from the same table layouts."""
 
 _EVAL_NAME = re.compile(r"eval(\d+)")
-_RANGE_NAME = re.compile(r"seeds:(\d+)-(\d+)")
-VALID_NAMES = ("eval100", "eval<N>", "train", "seeds:<a>-<b>")
+_RANGE_NAME = re.compile(r"(seeds|hard):(\d+)-(\d+)")
+VALID_NAMES = ("eval100", "eval<N>", "train", "seeds:<a>-<b>", "hard:<a>-<b>")
+HARD_SCAN_MAX = 10_000
+"""Widest seed range a ``hard:<a>-<b>`` set may scan: each board is generated to count
+its pieces (about 4 ms a board, so 10,000 seeds take some 40 s)."""
 
 
 def is_held_out(seed: int, held_out_from: int = HELD_OUT_FROM) -> bool:
@@ -55,19 +59,29 @@ def _eval_task_seeds(count: int) -> tuple[int, ...]:
 
 
 def task_set_size(name: str) -> int:
-    """How many seeds the task set ``name`` holds, found without building it (a
-    ValueError for an unknown name or an empty range)."""
+    """How many seeds the task set ``name`` holds, found without building it, except
+    that a ``hard:<a>-<b>`` set generates its boards to count their pieces (a
+    ValueError for an unknown name, an empty range or a hard range past
+    ``HARD_SCAN_MAX`` seeds)."""
     if name == "train":
         return len(TRAIN_SEEDS)
     if match := _EVAL_NAME.fullmatch(name):
         return int(match.group(1))
     if match := _RANGE_NAME.fullmatch(name):
-        first, last = int(match.group(1)), int(match.group(2))
+        kind, first, last = match.group(1), int(match.group(2)), int(match.group(3))
         if first > last:
             raise ValueError(f"empty seed range in {name!r}: {first} > {last}")
         if last > MAX_SEED:
             raise ValueError(f"seed range {name!r} ends past the largest board seed {MAX_SEED}")
-        return last - first + 1
+        if kind == "seeds":
+            return last - first + 1
+        if last - first + 1 > HARD_SCAN_MAX:
+            raise ValueError(f"{name!r} scans {last - first + 1} seeds; a hard:<a>-<b> set scans at most "
+                             f"{HARD_SCAN_MAX} (each board is generated to count its pieces)")
+        hard = len(_hard_seeds(first, last))
+        if not hard:
+            raise ValueError(f"{name!r} holds no board with at least {EVAL_MIN_PIECES} pieces")
+        return hard
     raise ValueError(f"unknown task set {name!r}; valid names: {', '.join(VALID_NAMES)}")
 
 
@@ -76,7 +90,9 @@ def task_set(name: str, limit: int = 0) -> list[int]:
     rest are never built).
 
     "eval100": the 100 evaluation tasks; "eval<N>": the first N of that sequence;
-    "train": seeds 0-999; "seeds:<a>-<b>": seeds a to b, both included.
+    "train": seeds 0-999; "seeds:<a>-<b>": seeds a to b, both included;
+    "hard:<a>-<b>": the seeds a to b whose board is as hard as an evaluation task's
+    (at least ``EVAL_MIN_PIECES`` pieces), so that training visits what eval100 asks.
     """
     if limit < 0:
         raise ValueError(f"limit must be >= 0 (0: the whole set), got {limit}")
@@ -86,5 +102,12 @@ def task_set(name: str, limit: int = 0) -> list[int]:
         return list(TRAIN_SEEDS[:count])
     if _EVAL_NAME.fullmatch(name):
         return eval_task_seeds(count)
-    first = int(_RANGE_NAME.fullmatch(name).group(1))
-    return list(range(first, first + count))
+    kind, first, last = _RANGE_NAME.fullmatch(name).groups()
+    if kind == "hard":
+        return list(_hard_seeds(int(first), int(last))[:count])
+    return list(range(int(first), int(first) + count))
+
+
+@cache
+def _hard_seeds(first: int, last: int) -> tuple[int, ...]:
+    return tuple(s for s in range(first, last + 1) if len(generate_board(s).pieces) >= EVAL_MIN_PIECES)

@@ -781,7 +781,7 @@ class EvaluationRequest(RequestModel):
     """``POST /v1/evaluations``: a batch evaluation of planner modes on a task set."""
 
     modes: list[str] = Field(min_length=1, description="planner modes to compare")
-    tasks: str = Field("eval100", description="task set: eval100, eval<N>, train, seeds:<a>-<b>")
+    tasks: str = Field("eval100", description="task set: eval100, eval<N>, train, seeds:<a>-<b>, hard:<a>-<b>")
     limit: int = Field(0, ge=0, description="only the first N tasks of the set (0: all)")
     seeds: int = Field(1, ge=1, description="seed runs (init_seed 0..N-1)")
     max_steps: int = Field(MAX_STEPS, ge=1)
