@@ -1,4 +1,6 @@
-"""``reflectvlm eval``: a batch evaluation of one or more planner modes."""
+"""``reflectvlm eval``: a batch evaluation of one or more planner modes;
+``reflectvlm eval-loops``: where an evaluated policy loops, and what the expert would
+do there."""
 
 from __future__ import annotations
 
@@ -11,6 +13,7 @@ import threading
 from pathlib import Path
 
 from ..episode import MAX_STEPS
+from ..loops import ASKED_STEPS, LOOP_WINDOW
 from ..planners.vlm import AVOID_REFUSED_HELP, DEFAULT_HORIZON
 from ..video import DEFAULT_FPS, MAX_FPS, MIN_FPS
 from .common import StopOnSignals, same_command, service_call_options
@@ -131,6 +134,36 @@ def _start_model_server(service: str, prefix: str, checkpoint: str | None, threa
     return start_service(service, log_dir=out / "logs", extra_env=env, timeout=300, own_session=True)
 
 
+def _eval_loops(args: argparse.Namespace) -> int:
+    from ..envs.assembly import connect_sim
+    from ..evaluate import RESULTS, load_results
+    from ..loops import loop_episodes, markdown, replay_loops, summarise
+
+    results = Path(args.results)
+    if not (results / RESULTS).exists():
+        raise SystemExit(f"{results} holds no {RESULTS}: expected the --out directory of a `reflectvlm eval` "
+                         "(or a DAgger iteration's eval/ directory)")
+    rows = list(load_results(results).values())
+    try:
+        loops = loop_episodes(rows, args.mode, args.max_steps, args.window)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
+    if not any(r.get("mode") == args.mode for r in rows):
+        modes = sorted({r.get("mode") for r in rows})
+        raise SystemExit(f"{results / RESULTS} has no {args.mode!r} episodes; its modes: {', '.join(modes)}")
+    sim, owned = connect_sim(args.sim_url)
+    try:
+        replay = replay_loops(loops, sim, args.asked)
+    finally:
+        if owned and callable(getattr(sim, "close", None)):
+            sim.close()
+    summary = summarise(rows, loops, replay, args.mode, args.max_steps)
+    print(markdown(summary))
+    if args.json:
+        Path(args.json).write_text(json.dumps(summary, indent=1) + "\n")
+    return 0
+
+
 def add_commands(sub) -> None:
     ev = sub.add_parser("eval", help="batch evaluation of one or more modes")
     ev.add_argument("--mode", action="append", required=True, help="planner mode(s); repeat or comma-separate")
@@ -167,3 +200,14 @@ def add_commands(sub) -> None:
                     help="on Ctrl-C or SIGTERM, seconds the running episodes may take to finish before they are cut "
                          "at their next step (a second Ctrl-C cuts them at once); nothing unfinished is written")
     ev.set_defaults(func=_eval)
+
+    lo = sub.add_parser("eval-loops", help="where an evaluated policy loops (failed at the step limit in a cycle of "
+                                           "at most 2 actions), with the expert asked at the last steps of each")
+    lo.add_argument("results", help="a `reflectvlm eval --out` directory (its results.jsonl)")
+    lo.add_argument("--mode", default="propose", help="the evaluated mode to analyse")
+    lo.add_argument("--window", type=int, default=LOOP_WINDOW, help="the last steps that must cycle")
+    lo.add_argument("--asked", type=int, default=ASKED_STEPS, help="the last steps of a loop the expert is asked at")
+    lo.add_argument("--max-steps", type=int, default=MAX_STEPS, help="the evaluation's step limit")
+    lo.add_argument("--sim-url", action="append", help="sim worker URL(s); default: a simulator in this process")
+    lo.add_argument("--json", help="also write the figures to this JSON file")
+    lo.set_defaults(func=_eval_loops)
