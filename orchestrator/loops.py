@@ -46,6 +46,11 @@ class LoopStep:
         return self.action == self.expert or self.action in self.acceptable
 
 
+def at_step_limit(row: dict, max_steps: int) -> bool:
+    """Did the episode ``row`` fail by running out of steps?"""
+    return not row.get("success") and len(row.get("steps") or []) >= max_steps
+
+
 def loop_episodes(rows: Iterable[dict], mode: str, max_steps: int, window: int = LOOP_WINDOW) -> list[dict]:
     """The rows of ``mode`` that failed at the step limit with their last ``window``
     actions at most :data:`MAX_CYCLE` distinct ones."""
@@ -53,10 +58,9 @@ def loop_episodes(rows: Iterable[dict], mode: str, max_steps: int, window: int =
         raise ValueError(f"window must be >= 2 steps (a cycle shows only over several), got {window}")
     loops = []
     for row in rows:
-        steps = row.get("steps") or []
-        if row.get("mode") != mode or row.get("success") or len(steps) < max(max_steps, window):
+        if row.get("mode") != mode or not at_step_limit(row, max(max_steps, window)):
             continue
-        if len({s["action"] for s in steps[-window:]}) <= MAX_CYCLE:
+        if len({s["action"] for s in row["steps"][-window:]}) <= MAX_CYCLE:
             loops.append(row)
     return loops
 
@@ -100,7 +104,7 @@ def summarise(rows: Sequence[dict], loops: Sequence[dict], replay: dict, mode: s
     """The figures of a loop analysis: how many episodes loop, and the asked steps by
     :func:`classify`, most frequent first."""
     of_mode = [r for r in rows if r.get("mode") == mode]
-    at_limit = [r for r in of_mode if not r.get("success") and len(r.get("steps") or []) >= max_steps]
+    at_limit = [r for r in of_mode if at_step_limit(r, max_steps)]
     kinds = Counter(classify(s) for s in replay["asked"])
     return {"mode": mode, "episodes": len(of_mode), "at_step_limit": len(at_limit), "looping": len(loops),
             "asked_steps": len(replay["asked"]), "diverged": replay["diverged"],

@@ -155,7 +155,7 @@ def _eval_loops(args: argparse.Namespace) -> int:
     try:
         replay = replay_loops(loops, sim, args.asked)
     finally:
-        if owned and callable(getattr(sim, "close", None)):
+        if owned:
             sim.close()
     summary = summarise(rows, loops, replay, args.mode, args.max_steps)
     print(markdown(summary))

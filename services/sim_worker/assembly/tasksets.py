@@ -41,6 +41,11 @@ def is_held_out(seed: int, held_out_from: int = HELD_OUT_FROM) -> bool:
     return held_out_from <= seed < TRAIN_SEEDS.stop or seed >= EVAL_SEED_START
 
 
+def is_hard(seed: int) -> bool:
+    """Is board ``seed`` as hard as an evaluation task (at least ``EVAL_MIN_PIECES`` pieces)?"""
+    return len(generate_board(seed).pieces) >= EVAL_MIN_PIECES
+
+
 def eval_task_seeds(count: int = 100) -> list[int]:
     """The first `count` seeds >= EVAL_SEED_START whose default board has >= 5 pieces."""
     if count < 0:
@@ -52,7 +57,7 @@ def eval_task_seeds(count: int = 100) -> list[int]:
 def _eval_task_seeds(count: int) -> tuple[int, ...]:
     seeds, seed = [], EVAL_SEED_START
     while len(seeds) < count:
-        if len(generate_board(seed).pieces) >= EVAL_MIN_PIECES:
+        if is_hard(seed):
             seeds.append(seed)
         seed += 1
     return tuple(seeds)
@@ -110,4 +115,4 @@ def task_set(name: str, limit: int = 0) -> list[int]:
 
 @cache
 def _hard_seeds(first: int, last: int) -> tuple[int, ...]:
-    return tuple(s for s in range(first, last + 1) if len(generate_board(s).pieces) >= EVAL_MIN_PIECES)
+    return tuple(s for s in range(first, last + 1) if is_hard(s))
